@@ -1,0 +1,282 @@
+"""Configuration of the `saivla` policy. Defaults are the paper's (Table "Key hyperparameters", Appendix
+"Main default hyperparameters"); a CPU-sized preset lives in ``configs/policy/``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
+
+DEFAULT_CEREBRUM_ID = "Qwen/Qwen3-VL-2B-Instruct"
+"""Real default for users (the paper uses Qwen-VL 8B; 4B/32B in scaling studies). Needs the Hub or a local copy."""
+
+_DTYPE_NAMES = ("float32", "float16", "bfloat16")
+
+
+@PreTrainedConfig.register_subclass("saivla")
+@dataclass
+class SaiVLAConfig(PreTrainedConfig):
+    """Configuration for SaiVLA-0: frozen Cerebrum → Pons adapter → Cerebellum with the ParaCAT head.
+
+    Args:
+        n_obs_steps: observation steps passed to the policy (only the current one is supported).
+        chunk_size: K, the number of future steps decoded in parallel by one Cerebellum forward (paper: 20).
+        n_action_steps: steps executed from each chunk before the next forward (execute-and-reuse: all K).
+        normalization_mapping: LeRobot normalization per feature type. Actions stay IDENTITY because the ternary
+            tokenizer and the executor work in physical units (radians, metres).
+
+        cerebrum_model_id: Hub id or local directory of the frozen VLM, or ``"embedded:tiny-qwen3-vl"`` for the
+            tiny offline model shipped with the package (random weights, no pretrained semantics).
+        cerebrum_revision: Hub revision (branch, tag or commit) of the Cerebrum.
+        cerebrum_trust_remote_code: allow custom modelling code from the Cerebrum's repository.
+        cerebrum_layer_indices: explicit indices into the VLM's ``hidden_states`` (0 = embedding output,
+            i = decoder layer i, negative counts from the end). Overrides ``cerebrum_layer_fractions``.
+        cerebrum_layer_fractions: layers as fractions of decoder depth; default early / mid / late
+            (first, middle, last layer: the paper's l_1, l_m, l_L).
+        cerebrum_image_size: (H, W) each view is resized to before the VLM's processor.
+        cerebrum_torch_dtype: dtype the VLM runs in.
+        cerebrum_feature_dtype: dtype of the exposed features; float16 as in the Stage-A cache, so live and
+            cached features are identical inputs to the Pons.
+        cerebrum_interval: N, the Cerebrum runs once every N Cerebellum chunks (paper: 5).
+        prompt_template: "json" (paper default), "concise" or "extended".
+        prompt_shuffle_prob: probability of shuffling the JSON field order, in training only (paper: 0.5).
+        prompt_synonym_prob: per-word probability of synonym substitution, in training only.
+        prompt_seed: seed of the prompt augmentation RNG.
+
+        pons_num_context_tokens: Nc, context tokens pooled by the Pons adapter (paper: 24).
+        dim_model: d, the shared model width of Pons and Cerebellum (paper: 1024).
+        n_heads: attention heads of the Cerebellum transformer (paper: 8).
+        n_layers: L, depth of the encoder-only Cerebellum transformer (paper: 6).
+        dim_feedforward: feed-forward width of the Cerebellum transformer blocks.
+        dropout: dropout in the Cerebellum transformer.
+        image_size: (H, W) of the main view fed to the Cerebellum ViT (paper: 1028x800 resized to 256x256).
+        patch_size: ViT patch size (paper: 16).
+        use_roi: use the two geometry-tied wrist ROIs when calibration is available (ablation A2 turns it off).
+        roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
+
+        joint_step_deg: δθ, the ternary step of joint-angle dimensions, in degrees (paper: 1°).
+        cartesian_step_mm: δp, the ternary step of Cartesian position dimensions, in millimetres (paper: 5 mm).
+
+        label_smoothing: ε of the cross-entropy label smoothing (paper: 0.05).
+        class_weight_min / class_weight_max: clip range of the inverse-frequency class weights (paper: [0.5, 2]).
+        entropy_weight: λ_H of the entropy regulariser (paper range 1e-3..5e-3).
+        temporal_kl_weight: λ_T of the temporal KL between step k and stop-grad(step k-1) (paper range 1e-3..5e-3).
+
+        temperature_start / temperature_end: τ annealed over training (paper: 1.5 → 0.7).
+        temperature_anneal_steps: optimizer steps over which τ is annealed.
+        hysteresis_up / hysteresis_down: θ↑ / θ↓ of the hysteresis rule (paper: 0.2 / 0.2).
+        ema_alpha: α of the EMA on the executed step Δ̂⊙δ (paper: 0.8).
+        entropy_cap: Hmax in nats; steps with a higher entropy are uncertain (paper: 0.9; ln 3 ≈ 1.10 is the max).
+
+        optimizer_*: AdamW (paper: lr 1e-4, weight decay 0.05, gradient clipping 1.0).
+        scheduler_*: linear warmup (paper: 2k steps) then cosine decay.
+    """
+
+    # Input / output structure.
+    n_obs_steps: int = 1
+    chunk_size: int = 20  # K: steps decoded per forward (paper: 20)
+    n_action_steps: int = 20  # steps executed per chunk before the next forward (execute-and-reuse: K)
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    # Cerebrum (frozen VLM).
+    cerebrum_model_id: str = DEFAULT_CEREBRUM_ID  # Hub id, local dir or 'embedded:tiny-qwen3-vl'
+    cerebrum_revision: str | None = None  # Hub revision (branch, tag or commit) of the Cerebrum
+    cerebrum_trust_remote_code: bool = False  # allow custom modelling code from the Cerebrum repo
+    cerebrum_layer_indices: list[int] | None = None  # 0 = embeddings, -1 = last; overrides fractions
+    # Fractions of decoder depth: early / mid / late.
+    cerebrum_layer_fractions: list[float] = field(default_factory=lambda: [0.0, 0.5, 1.0])
+    cerebrum_image_size: tuple[int, int] = (
+        256,
+        256,
+    )  # (H, W) each view is resized to before the VLM processor
+    cerebrum_torch_dtype: str = "float32"  # dtype the VLM runs in: float32, bfloat16 or float16
+    cerebrum_feature_dtype: str = "float16"  # dtype of exposed features (= Stage-A cache dtype)
+    cerebrum_interval: int = 5  # N: one Cerebrum call every N chunks (paper: 5)
+
+    # Prompts.
+    prompt_template: str = "json"  # json (paper default), concise or extended
+    prompt_shuffle_prob: float = 0.5  # JSON field-order shuffle probability, training only (paper: 0.5)
+    prompt_synonym_prob: float = 0.2  # per-word synonym substitution probability, training only
+    prompt_seed: int = 0  # seed of the prompt augmentation RNG
+
+    # Pons adapter.
+    pons_num_context_tokens: int = 24  # Nc: context tokens pooled by the Pons (paper: 24)
+
+    # Cerebellum.
+    dim_model: int = 1024  # d: width of Pons and Cerebellum (paper: 1024)
+    n_heads: int = 8  # Cerebellum attention heads (paper: 8)
+    n_layers: int = 6  # L: Cerebellum encoder depth (paper: 6)
+    dim_feedforward: int = 4096  # feed-forward width of the Cerebellum blocks
+    dropout: float = 0.1  # dropout in the Cerebellum transformer
+    image_size: tuple[int, int] = (
+        256,
+        256,
+    )  # (H, W) of the main view for the ViT (paper: 1028x800 -> 256x256)
+    patch_size: int = 16  # ViT patch size (paper: 16)
+    use_roi: bool = True  # two geometry-tied wrist ROIs when calibration exists (ablation A2: off)
+    roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
+
+    # Ternary control grid.
+    joint_step_deg: float = 1.0  # δθ: ternary step of joint dims in degrees (paper: 1)
+    cartesian_step_mm: float = 5.0  # δp: ternary step of Cartesian position dims in mm (paper: 5)
+
+    # Loss.
+    label_smoothing: float = 0.05  # ε of the label smoothing (paper: 0.05)
+    class_weight_min: float = 0.5  # lower clip of inverse-frequency class weights (paper: 0.5)
+    class_weight_max: float = 2.0  # upper clip of inverse-frequency class weights (paper: 2.0)
+    entropy_weight: float = 1e-3  # λ_H entropy regulariser (paper: 1e-3..5e-3)
+    temporal_kl_weight: float = 1e-3  # λ_T temporal KL step k vs sg(step k-1) (paper: 1e-3..5e-3)
+
+    # Execution (inference stability).
+    temperature_start: float = 1.5  # τ at the start of training (paper: 1.5)
+    temperature_end: float = 0.7  # τ after annealing, used at inference (paper: 0.7)
+    temperature_anneal_steps: int = 20_000  # optimizer steps over which τ anneals
+    hysteresis_up: float = 0.2  # θ↑ of the hysteresis rule (paper: 0.2)
+    hysteresis_down: float = 0.2  # θ↓ of the hysteresis rule (paper: 0.2)
+    ema_alpha: float = 0.8  # α of the EMA on executed steps (paper: 0.8)
+    entropy_cap: float = 0.9  # Hmax in nats; higher-entropy steps are uncertain (paper: 0.9)
+
+    # Training preset.
+    optimizer_lr: float = 1e-4  # AdamW learning rate (paper: 1e-4)
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
+    optimizer_grad_clip_norm: float = 1.0  # gradient clipping norm (paper: 1.0)
+    scheduler_warmup_steps: int = 2_000  # linear warmup steps (paper: 2k)
+    scheduler_decay_steps: int = 20_000  # cosine decay steps (paper LIBERO run: 20k)
+    scheduler_decay_lr: float = 0.0  # learning rate at the end of the cosine decay
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_positive(
+            "chunk_size",
+            "n_action_steps",
+            "cerebrum_interval",
+            "pons_num_context_tokens",
+            "dim_model",
+            "n_heads",
+            "n_layers",
+            "dim_feedforward",
+            "patch_size",
+            "temperature_anneal_steps",
+        )
+        if self.n_obs_steps != 1:
+            raise ValueError(f"`n_obs_steps` must be 1 (only the current observation is used). Got {self.n_obs_steps=}")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                "`n_action_steps` cannot exceed `chunk_size` (one forward decodes `chunk_size` steps). "
+                f"Got {self.n_action_steps=} and {self.chunk_size=}"
+            )
+        if self.dim_model % self.n_heads != 0:
+            raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")
+        for name in ("image_size", "roi_size", "cerebrum_image_size"):
+            size = getattr(self, name)
+            if len(size) != 2 or min(size) <= 0:
+                raise ValueError(f"`{name}` must be (height, width) with positive entries. Got {name}={size}")
+        for name in ("image_size", "roi_size"):
+            size = getattr(self, name)
+            if size[0] % self.patch_size or size[1] % self.patch_size:
+                raise ValueError(
+                    f"`{name}` must be a multiple of `patch_size` in both dimensions. "
+                    f"Got {name}={size} and {self.patch_size=}"
+                )
+        if self.cerebrum_layer_indices is not None and len(self.cerebrum_layer_indices) == 0:
+            raise ValueError("`cerebrum_layer_indices` must list at least one layer or be null.")
+        if not self.cerebrum_layer_fractions or not all(0.0 <= f <= 1.0 for f in self.cerebrum_layer_fractions):
+            raise ValueError(
+                "`cerebrum_layer_fractions` must be a non-empty list of fractions of depth in [0, 1]. "
+                f"Got {self.cerebrum_layer_fractions=}"
+            )
+        for name in ("cerebrum_torch_dtype", "cerebrum_feature_dtype"):
+            if getattr(self, name) not in _DTYPE_NAMES:
+                raise ValueError(f"`{name}` must be one of {list(_DTYPE_NAMES)}. Got {name}={getattr(self, name)!r}")
+        if self.prompt_template not in PROMPT_TEMPLATES:
+            raise ValueError(f"`prompt_template` must be one of {list(PROMPT_TEMPLATES)}. Got {self.prompt_template=}")
+        for name in ("prompt_shuffle_prob", "prompt_synonym_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"`{name}` must be a probability in [0, 1]. Got {name}={getattr(self, name)}")
+        for name in ("ema_alpha", "dropout", "label_smoothing"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"`{name}` must be in [0, 1). Got {name}={getattr(self, name)}")
+        if not 0.0 < self.class_weight_min <= self.class_weight_max:
+            raise ValueError(
+                "Class weights need 0 < `class_weight_min` <= `class_weight_max`. "
+                f"Got {self.class_weight_min=} and {self.class_weight_max=}"
+            )
+        if self.temperature_start <= 0 or self.temperature_end <= 0:
+            raise ValueError(f"Temperatures must be > 0. Got {self.temperature_start=} and {self.temperature_end=}")
+        if not 0.0 < self.entropy_cap <= math.log(3):
+            raise ValueError(
+                f"`entropy_cap` is in nats and must be in (0, ln 3 = {math.log(3):.4f}]. Got {self.entropy_cap=}"
+            )
+        if self.joint_step_deg <= 0 or self.cartesian_step_mm <= 0:
+            raise ValueError(
+                f"Ternary step sizes must be > 0. Got {self.joint_step_deg=} and {self.cartesian_step_mm=}"
+            )
+
+    def _check_positive(self, *names: str) -> None:
+        for name in names:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"`{name}` must be > 0. Got {name}={getattr(self, name)}")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
+
+    def validate_features(self) -> None:
+        """The policy needs an `action` output and at least one camera; the state is optional."""
+        action = self.action_feature
+        if action is None:
+            raise ValueError(
+                f"SaiVLA needs an '{ACTION}' output feature of type ACTION; got output features "
+                f"{sorted(self.output_features or {})}."
+            )
+        if len(action.shape) != 1:
+            raise ValueError(f"'{ACTION}' must be a vector (D,), got shape {tuple(action.shape)}.")
+        if not self.image_features:
+            raise ValueError(
+                "SaiVLA needs at least one camera input ('observation.images.<name>', type VISUAL); got input "
+                f"features {sorted(self.input_features or {})}."
+            )
+        state = (self.input_features or {}).get(OBS_STATE)
+        if state is not None and (state.type is not FeatureType.STATE or len(state.shape) != 1):
+            raise ValueError(
+                f"'{OBS_STATE}' must be a STATE vector (S,), got {state.type} with shape {tuple(state.shape)}."
+            )
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
