@@ -35,7 +35,12 @@ from lerobot.utils.import_utils import register_third_party_plugins
 register_third_party_plugins()
 cls = PreTrainedConfig.get_choice_class("saivla")
 config = cls(device="cpu")
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+policy_cls = get_policy_class("saivla")
+preprocessor, postprocessor = make_pre_post_processors(config)
 print(json.dumps({"before": before, "module": cls.__module__, "name": cls.__name__,
+                  "policy": f"{policy_cls.__module__}.{policy_cls.__name__}",
+                  "pipelines": [type(preprocessor).__name__, type(postprocessor).__name__],
                   "K": config.chunk_size, "Nc": config.pons_num_context_tokens, "N": config.cerebrum_interval,
                   "doc": "pons_num_context_tokens" in cls.__doc__}))
 """
@@ -43,6 +48,8 @@ print(json.dumps({"before": before, "module": cls.__module__, "name": cls.__name
     assert report["before"] is False  # nothing but discovery registered it
     assert report["module"] == "lerobot_saivla.configuration_saivla"
     assert report["name"] == "SaiVLAConfig"
+    assert report["policy"] == "lerobot_saivla.modeling_saivla.SaiVLAPolicy"
+    assert report["pipelines"] == ["DataProcessorPipeline", "DataProcessorPipeline"]  # PolicyProcessorPipeline alias
     assert (report["K"], report["Nc"], report["N"]) == (20, 24, 5)
     assert report["doc"]
 

@@ -5,3 +5,27 @@ TINY_CEREBRUM_IMAGE_SIZE = (64, 64)
 
 EMBEDDED_NUM_LAYERS = 6
 EMBEDDED_HIDDEN_SIZE = 64
+
+TINY_POLICY_OVERRIDES = {
+    "device": "cpu",
+    "cerebrum_model_id": "embedded:tiny-qwen3-vl",
+    "cerebrum_image_size": TINY_CEREBRUM_IMAGE_SIZE,
+    "cerebrum_interval": 2,
+    "text_encoder_id": "embedded:all-minilm-l6-v2",
+    "text_max_length": 12,
+    "chunk_size": 4,
+    "n_action_steps": 4,
+    "pons_num_context_tokens": 4,
+    "dim_model": 32,
+    "n_heads": 2,
+    "n_layers": 1,
+    "dim_feedforward": 64,
+    "dropout": 0.0,
+    "image_size": (32, 32),
+    "patch_size": 16,
+    "vision_dim": 16,
+    "vision_layers": 1,
+    "vision_heads": 2,
+    "temperature_anneal_steps": 10,
+}
+"""A policy of a few ten thousand trainable parameters over 32x32 views (4 patch tokens per view)."""

@@ -1,0 +1,262 @@
+"""Execution policy of the ternary ParaCAT head (paper §Cerebellum (ParaCAT), §Execution Policy and Scheduling).
+
+One Cerebellum forward yields logits for K steps × D dimensions; the executor plays them back step by step
+without re-forwarding (execute-and-reuse) and turns the per-step class probabilities into smooth targets:
+
+- temperature: p = softmax(o / τ), with the inference τ at the end of the paper's 1.5 → 0.7 anneal;
+- hysteresis (paper): Δ̂_t = +1 if p(+1) - p(0) > θ↑, -1 if p(-1) - p(0) > θ↓, else Δ̂_{t-1};
+- return to 0 (our departure): the paper's rule read literally never leaves ±1 once it moved, so an arm that
+  started moving would never stop; we output 0 when p(0) - max(p(+1), p(-1)) > return_to_zero_margin;
+- entropy cap (paper: Hmax = 0.9 nats; ln 3 ≈ 1.10 is the maximum for 3 classes): the paper calls a step with a
+  higher entropy uncertain without saying what to do; our executor holds (Δ̂ = 0 for that dimension and
+  step) rather than trusting the hysteresis memory;
+- EMA (paper): u_t = α·u_{t-1} + (1 - α)·Δ̂_t ⊙ δ. It lags a constant-speed motion by α/(1-α)·δ (4δ at
+  α = 0.8) and leaves no final error once the decisions return to 0;
+- integration: absolute targets x_t = x_{t-1} + u_t (delta mode returns u_t, the per-step delta).
+
+Anchoring (DESIGN.md): anchoring the integration on the measured state at every chunk makes a robot that lags
+behind its targets drift backwards (each chunk restarts from where the robot is, not where it was told to
+go). The executor anchors on the measured state on the first chunk after `reset`, then keeps integrating from
+the last commanded target, and re-anchors a dimension on the measured state only when the two differ by
+more than ``reanchor_tolerance``·δ (a blocked or pushed arm).
+
+Decision memory Δ̂, EMA state u and the commanded target persist across chunks within an episode; call
+`reset` between episodes. Class index c in {0, 1, 2} is the decision c - 1 in {-1, 0, +1}.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from lerobot_saivla.validation import check_finite, check_shape
+
+
+@dataclass
+class ExecutorConfig:
+    """Settings of `TernaryExecutor` (defaults: the paper's inference settings).
+
+    Args:
+        temperature: τ of the softmax at inference (paper: 0.7, the end of the 1.5 → 0.7 anneal).
+        hysteresis_up / hysteresis_down: θ↑ / θ↓ of the hysteresis rule (paper: 0.2 / 0.2).
+        return_to_zero_margin: decide 0 when p(0) - max(p(+1), p(-1)) exceeds it (our departure; None
+            gives the paper's literal rule, which never returns to 0).
+        ema_alpha: α of the EMA on the executed step (paper: 0.8; 0 disables the EMA).
+        entropy_cap: Hmax in nats; a step with a higher entropy holds (Δ̂ = 0). None disables the cap.
+        reanchor_tolerance: re-anchor a dimension on the measured state when it differs from the last
+            commanded target by more than this many steps δ (inf never re-anchors after the first chunk).
+        delta_actions: output per-step deltas u_t instead of absolute targets (LIBERO-style datasets).
+    """
+
+    temperature: float = 0.7
+    hysteresis_up: float = 0.2
+    hysteresis_down: float = 0.2
+    return_to_zero_margin: float | None = 0.2
+    ema_alpha: float = 0.8
+    entropy_cap: float | None = 0.9
+    reanchor_tolerance: float = 5.0
+    delta_actions: bool = False
+
+    def __post_init__(self) -> None:
+        if not (self.temperature > 0 and math.isfinite(self.temperature)):
+            raise ValueError(f"`temperature` must be finite and > 0 (paper: 0.7); got {self.temperature!r}.")
+        for name in ("hysteresis_up", "hysteresis_down"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 1.0:
+                raise ValueError(
+                    f"`{name}` is a threshold on a difference of probabilities and must be in [0, 1) "
+                    f"(paper: 0.2); got {value!r}."
+                )
+        if self.return_to_zero_margin is not None and not 0.0 <= self.return_to_zero_margin < 1.0:
+            raise ValueError(
+                "`return_to_zero_margin` is a threshold on a difference of probabilities and must be in [0, 1), "
+                f"or None for the paper's literal hysteresis; got {self.return_to_zero_margin!r}."
+            )
+        if not 0.0 <= self.ema_alpha < 1.0:
+            raise ValueError(f"`ema_alpha` must be in [0, 1) (paper: 0.8; 0 disables the EMA); got {self.ema_alpha!r}.")
+        if self.entropy_cap is not None and not 0.0 < self.entropy_cap <= math.log(3):
+            raise ValueError(
+                f"`entropy_cap` is in nats and must be in (0, ln 3 = {math.log(3):.4f}] (paper: 0.9), or None to "
+                f"disable it; got {self.entropy_cap!r}."
+            )
+        if not self.reanchor_tolerance > 0:
+            raise ValueError(
+                "`reanchor_tolerance` is in steps δ and must be > 0 (math.inf never re-anchors); "
+                f"got {self.reanchor_tolerance!r}."
+            )
+        if not isinstance(self.delta_actions, bool):
+            raise ValueError(f"`delta_actions` must be a bool; got {self.delta_actions!r}.")
+
+
+class TernaryExecutor:
+    """Turn chunks of ParaCAT logits into per-step targets with hysteresis, return-to-0, entropy cap and EMA.
+
+    Args:
+        step: (D,) ternary step δ per dimension in physical units (the tokenizer's `step`).
+        config: the execution settings.
+    """
+
+    def __init__(self, step: Tensor, config: ExecutorConfig) -> None:
+        step = check_shape("step", step, "(D,)", (None,), "Pass the tokenizer's per-dimension step δ.")
+        check_finite("step", step)
+        if step.numel() == 0 or not bool((step > 0).all()):
+            raise ValueError(f"`step` must hold D >= 1 steps δ > 0 in physical units; got {step.tolist()}.")
+        if not isinstance(config, ExecutorConfig):
+            raise TypeError(f"`config` must be an ExecutorConfig; got {type(config).__name__}.")
+        self.config = config
+        self._step = step.detach().to(torch.float32).clone()  # (D,)
+        self.reset()
+
+    @property
+    def action_dim(self) -> int:
+        return self._step.numel()
+
+    def reset(self) -> None:
+        """Forget the episode: decision memory, EMA state, commanded target and the current chunk."""
+        self._decision: Tensor | None = None  # (B, D) Δ̂ of the previous step
+        self._ema: Tensor | None = None  # (B, D) u of the previous step
+        self._target: Tensor | None = None  # (B, D) last commanded absolute target
+        self._probs: Tensor | None = None  # (B, K, D, 3) probabilities of the current chunk
+        self._chunk_step: Tensor | None = None  # (D,) δ on the chunk's device and dtype
+        self._index = 0  # next step of the current chunk
+
+    @property
+    def remaining(self) -> int:
+        """Steps left in the current chunk (0 when none was started)."""
+        return 0 if self._probs is None else self._probs.shape[1] - self._index
+
+    @property
+    def needs_chunk(self) -> bool:
+        """True when the next `step` needs a new chunk (after reset or once the chunk is exhausted)."""
+        return self.remaining == 0
+
+    def probabilities(self, logits: Tensor) -> Tensor:
+        """softmax(logits / τ) over the last axis. (..., 3) → (..., 3)."""
+        if not isinstance(logits, Tensor):
+            raise TypeError(f"`logits` must be a torch.Tensor of shape (..., 3); got {type(logits).__name__}.")
+        if logits.ndim == 0 or logits.shape[-1] != 3:
+            raise ValueError(
+                f"`logits` must have shape (..., 3) for the classes -1 / 0 / +1; got shape {tuple(logits.shape)}."
+            )
+        logits = logits.to(torch.promote_types(logits.dtype, torch.float32))
+        return torch.softmax(logits / self.config.temperature, dim=-1)
+
+    def decide(self, probs: Tensor, prev: Tensor) -> Tensor:
+        """One step of decisions from the class probabilities. (B, D, 3), (B, D) → (B, D) in {-1, 0, +1}.
+
+        Hysteresis (paper): +1 if p(+1) - p(0) > θ↑; -1 if p(-1) - p(0) > θ↓; otherwise keep `prev`.
+        Return to 0 (our departure): 0 if p(0) - max(p(+1), p(-1)) > return_to_zero_margin.
+        Entropy cap: where the entropy of p exceeds Hmax the step is uncertain and the executor holds (0),
+        whatever the hysteresis memory says.
+        """
+        probs = check_shape(
+            "probs", probs, f"(B, D={self.action_dim}, 3)", (None, self.action_dim, 3), "Pass one step's probabilities."
+        )
+        prev = check_shape(
+            "prev",
+            prev,
+            f"(B={probs.shape[0]}, D={self.action_dim})",
+            tuple(probs.shape[:2]),
+            "Pass Δ̂ of the last step.",
+        )
+        config = self.config
+        p_neg, p_zero, p_pos = probs.unbind(-1)  # each (B, D)
+        decision = torch.where(
+            p_pos - p_zero > config.hysteresis_up,
+            1.0,
+            torch.where(p_neg - p_zero > config.hysteresis_down, -1.0, prev.to(probs.dtype)),
+        )  # (B, D)
+        if config.return_to_zero_margin is not None:
+            decision = torch.where(p_zero - torch.maximum(p_pos, p_neg) > config.return_to_zero_margin, 0.0, decision)
+        if config.entropy_cap is not None:
+            entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
+            decision = torch.where(entropy > config.entropy_cap, 0.0, decision)
+        return decision
+
+    def start_chunk(self, logits: Tensor, measured_state: Tensor | None) -> None:
+        """Store a new chunk of logits (B, K, D, 3) and anchor the integration (absolute mode).
+
+        Steps left over from the previous chunk are dropped; the decision memory and the EMA carry over.
+
+        Args:
+            logits: (B, K, D, 3) ParaCAT logits of one forward.
+            measured_state: (B, D) unnormalized measured state, required in absolute mode (ignored in
+                delta mode). It anchors the first chunk after `reset`, and afterwards any dimension that
+                is more than ``reanchor_tolerance``·δ away from the last commanded target.
+        """
+        dim = self.action_dim
+        logits = check_shape(
+            "logits",
+            logits,
+            f"(B, K, D={dim}, 3)",
+            (None, None, dim, 3),
+            "Pass the ParaCAT logits of one forward (batch, chunk steps, action dims, classes).",
+        )
+        check_finite("logits", logits)
+        batch = logits.shape[0]
+        if self._decision is not None and self._decision.shape[0] != batch:
+            raise ValueError(
+                f"`logits` has batch size {batch} but this episode ran with batch size {self._decision.shape[0]}; "
+                "call reset() before starting a different batch."
+            )
+        probs = self.probabilities(logits)  # (B, K, D, 3)
+        dtype, device = probs.dtype, probs.device
+        step = self._step.to(device=device, dtype=dtype)  # (D,)
+        if not self.config.delta_actions:
+            if measured_state is None:
+                raise ValueError(
+                    f"`measured_state` of shape (B={batch}, D={dim}) is required in absolute mode to anchor the "
+                    "targets; got None. Pass the unnormalized observation.state, or set delta_actions=True."
+                )
+            state = check_shape(
+                "measured_state",
+                measured_state,
+                f"(B={batch}, D={dim})",
+                (batch, dim),
+                "Pass the unnormalized measured state of every batch element.",
+            )
+            check_finite("measured_state", state)
+            state = state.to(device=device, dtype=dtype)  # (B, D)
+            if self._target is None:
+                self._target = state.clone()
+            else:
+                target = self._target.to(device=device, dtype=dtype)  # (B, D)
+                diverged = (state - target).abs() > self.config.reanchor_tolerance * step  # (B, D)
+                self._target = torch.where(diverged, state, target)
+        if self._decision is None or self._ema is None:
+            self._decision = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D)
+            self._ema = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D)
+        else:
+            self._decision = self._decision.to(device=device, dtype=dtype)
+            self._ema = self._ema.to(device=device, dtype=dtype)
+        self._probs = probs
+        self._chunk_step = step
+        self._index = 0
+
+    def step(self) -> Tensor:
+        """Execute the next step of the chunk: (B, D) absolute targets, or per-step deltas in delta mode."""
+        if self._probs is None:
+            raise RuntimeError("No chunk to execute: call start_chunk(logits, measured_state) first.")
+        if self._index >= self._probs.shape[1]:
+            raise RuntimeError(
+                f"The chunk's {self._probs.shape[1]} steps are all executed; call start_chunk(...) with the next "
+                "forward's logits (see `needs_chunk`)."
+            )
+        probs = self._probs[:, self._index]  # (B, D, 3)
+        decision = self.decide(probs, self._decision)  # (B, D)
+        alpha = self.config.ema_alpha
+        self._ema = alpha * self._ema + (1.0 - alpha) * decision * self._chunk_step  # (B, D)
+        self._decision = decision
+        self._index += 1
+        if self.config.delta_actions:
+            return self._ema.clone()
+        self._target = self._target + self._ema  # (B, D)
+        return self._target.clone()
+
+    def rollout_chunk(self, logits: Tensor, measured_state: Tensor | None) -> Tensor:
+        """Start a chunk and execute all its K steps. (B, K, D, 3) → (B, K, D)."""
+        self.start_chunk(logits, measured_state)
+        return torch.stack([self.step() for _ in range(logits.shape[1])], dim=1)  # (B, K, D)

@@ -1,0 +1,102 @@
+"""ParaCAT training loss (paper §Cerebellum "ParaCAT", §Optimization and Regularization).
+
+    L = Σ_kj w · CE(p_kj, LabelSmooth(y_kj, ε)) + λ_H Σ_kj H(p_kj) + λ_T Σ_{k≥2, j} KL(p_kj ‖ sg(p_{k−1,j}))
+
+with p = softmax(o / τ). The class weight w comes from the inverse label frequency of each dimension, clipped to
+[0.5, 2] (tokenizer calibration); the per-frame robust weight down-weights speed spikes; padded steps
+(``action_is_pad``) are masked out of every term. Sums are normalised by the number of unmasked (k, j) cells
+so the loss scale does not depend on K, D or the padding.
+
+The entropy term enters with a plus sign as written in the paper, so λ_H > 0 penalises uncertainty
+(sharpens p); pass a negative λ_H for the opposite, maximum-entropy regulariser.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class ParaCATLossOutput:
+    loss: Tensor
+    cross_entropy: Tensor
+    entropy: Tensor
+    temporal_kl: Tensor
+    stats: dict[str, float]
+
+
+def paracat_loss(
+    logits: Tensor,
+    labels: Tensor,
+    *,
+    class_weights: Tensor,
+    frame_weights: Tensor | None = None,
+    action_is_pad: Tensor | None = None,
+    temperature: float = 1.0,
+    label_smoothing: float = 0.05,
+    entropy_weight: float = 1e-3,
+    temporal_kl_weight: float = 1e-3,
+) -> ParaCATLossOutput:
+    """Args:
+    logits: (B, K, D, 3) ParaCAT logits. labels: (B, K, D) in {-1, 0, +1}.
+    class_weights: (D, 3) per-dimension class weights. frame_weights: (B, K) robust weights in (0, 1].
+    action_is_pad: (B, K) bool, True on padded steps beyond the episode end.
+    """
+    batch, chunk, dims, _ = logits.shape
+    valid = torch.ones(batch, chunk, dtype=torch.bool, device=logits.device)
+    if action_is_pad is not None:
+        valid = ~action_is_pad.bool()
+    cell_mask = valid[..., None].expand(batch, chunk, dims).float()  # (B, K, D)
+    cells = cell_mask.sum().clamp_min(1.0)
+
+    log_p = torch.log_softmax(logits.float() / temperature, dim=-1)  # (B, K, D, 3)
+    p = log_p.exp()
+    classes = (labels + 1).long()  # (B, K, D) in {0, 1, 2}
+    target = torch.full_like(log_p, label_smoothing / 3.0)
+    target.scatter_(-1, classes[..., None], 1.0 - label_smoothing + label_smoothing / 3.0)
+    weight = class_weights.to(log_p)[torch.arange(dims, device=logits.device)[None, None, :], classes]  # (B, K, D)
+    if frame_weights is not None:
+        weight = weight * frame_weights.to(log_p)[..., None]
+    cross_entropy = (-(target * log_p).sum(-1) * weight * cell_mask).sum() / cells
+
+    entropy = (-(p * log_p).sum(-1) * cell_mask).sum() / cells
+
+    if chunk > 1:
+        previous = log_p[:, :-1].detach()  # sg(p_{k-1})
+        kl = (p[:, 1:] * (log_p[:, 1:] - previous)).sum(-1)  # (B, K-1, D)
+        pair_mask = cell_mask[:, 1:] * cell_mask[:, :-1]
+        temporal_kl = (kl * pair_mask).sum() / pair_mask.sum().clamp_min(1.0)
+    else:
+        temporal_kl = torch.zeros((), device=logits.device)
+
+    loss = cross_entropy + entropy_weight * entropy + temporal_kl_weight * temporal_kl
+    if not torch.isfinite(loss):
+        raise FloatingPointError(
+            f"The ParaCAT loss is not finite (cross-entropy {cross_entropy.item()}, entropy {entropy.item()}, "
+            f"temporal KL {temporal_kl.item()}); check the inputs for NaN/inf and lower the learning rate."
+        )
+    return ParaCATLossOutput(loss, cross_entropy, entropy, temporal_kl, _decoding_stats(logits, labels, cell_mask))
+
+
+@torch.no_grad()
+def _decoding_stats(logits: Tensor, labels: Tensor, cell_mask: Tensor) -> dict[str, float]:
+    """Per-dimension accuracy, the 3x3 confusion (overall) and the jitter of argmax decisions, for logging."""
+    predicted = logits.argmax(-1) - 1  # (B, K, D)
+    mask = cell_mask.bool()
+    stats: dict[str, float] = {"accuracy": float((predicted == labels)[mask].float().mean())}
+    per_dim = ((predicted == labels).float() * cell_mask).sum((0, 1)) / cell_mask.sum((0, 1)).clamp_min(1.0)
+    stats.update({f"accuracy_dim{j}": float(a) for j, a in enumerate(per_dim)})
+    for true in (-1, 0, 1):
+        for guess in (-1, 0, 1):
+            stats[f"confusion_{true:+d}_{guess:+d}"] = float(((labels == true) & (predicted == guess) & mask).sum())
+    if logits.shape[1] > 1:
+        flips = (predicted[:, 1:] * predicted[:, :-1] < 0) & mask[:, 1:] & mask[:, :-1]
+        stats["jitter_rate"] = float(flips.float().sum() / (mask[:, 1:] & mask[:, :-1]).float().sum().clamp_min(1.0))
+        label_flips = (labels[:, 1:] * labels[:, :-1] < 0) & mask[:, 1:] & mask[:, :-1]
+        stats["label_jitter_rate"] = float(
+            label_flips.float().sum() / (mask[:, 1:] & mask[:, :-1]).float().sum().clamp_min(1.0)
+        )
+    return stats

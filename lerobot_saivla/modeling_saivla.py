@@ -1,0 +1,394 @@
+"""The `saivla` policy: frozen Cerebrum → Pons → Cerebellum / ParaCAT → executor (paper §Method).
+
+Training (`forward`): the batch's action chunk (B, K, D) is turned into ternary labels by the error-feedback
+tokenizer, anchored on the measured state; the Cerebrum's multi-layer features of the current frame go through
+the Pons into Nc context tokens; the Cerebellum decodes (B, K, D, 3) logits; the loss is the ParaCAT loss.
+
+Inference (`select_action`): execute-and-reuse. One Cerebellum forward yields K steps that the executor runs in
+order (hysteresis, EMA, entropy cap, temperature); the Cerebrum runs once every N chunks and its context tokens
+are reused in between; `reset()` clears all of it.
+
+Neither the frozen Cerebrum nor a frozen text encoder is a registered submodule: their weights are never written
+into the policy checkpoint (they load from their own ids), but they follow the policy's device moves.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import torch
+from lerobot.configs.types import NormalizationMode
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_saivla.cerebellum import Cerebellum, CerebellumTextEncoder
+from lerobot_saivla.cerebrum.model import FrozenCerebrum, resolve_model_path
+from lerobot_saivla.configuration_saivla import SaiVLAConfig
+from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
+from lerobot_saivla.loss import paracat_loss
+from lerobot_saivla.pons import PonsAdapter
+from lerobot_saivla.tokenizer import (
+    TernaryActionTokenizer,
+    TernaryCalibration,
+    calibrate_ternary_tokenizer,
+    infer_dim_kinds,
+)
+from lerobot_saivla.validation import check_finite
+
+logger = logging.getLogger(__name__)
+
+TASK = "task"
+ACTION_IS_PAD = "action_is_pad"
+_EPS = 1e-8  # LeRobot's normalizer epsilon, to undo its normalization exactly
+
+
+def read_cerebrum_hidden_size(model_id: str, revision: str | None, trust_remote_code: bool) -> int:
+    """Width of the VLM's hidden states from its config file alone (no weights are loaded)."""
+    from transformers import AutoConfig
+
+    try:
+        config = AutoConfig.from_pretrained(
+            resolve_model_path(model_id), revision=revision, trust_remote_code=trust_remote_code
+        )
+    except OSError as err:
+        raise OSError(
+            f"Could not read the config of the Cerebrum {model_id!r}: {err}\nOffline, point "
+            "--policy.cerebrum_model_id at a local copy, or set --policy.cerebrum_hidden_size when training on a "
+            "feature cache."
+        ) from err
+    return int(config.get_text_config().hidden_size)
+
+
+class SaiVLAPolicy(PreTrainedPolicy):
+    """SaiVLA-0 (Cerebrum / Pons / Cerebellum with ParaCAT) for LeRobot."""
+
+    config_class = SaiVLAConfig
+    name = "saivla"
+
+    def __init__(
+        self,
+        config: SaiVLAConfig,
+        dataset_stats: dict[str, dict[str, Tensor]] | None = None,
+        dataset_meta=None,
+        **kwargs,
+    ) -> None:
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.action_dim = int(config.action_feature.shape[0])
+        self.image_keys = list(config.image_features)
+        self.cerebrum_image_keys = list(config.cerebrum_image_keys or self.image_keys[:1])
+        unknown = [key for key in self.cerebrum_image_keys if key not in config.image_features]
+        if unknown:
+            raise ValueError(f"cerebrum_image_keys {unknown} are not camera inputs; cameras: {self.image_keys}.")
+        state = config.robot_state_feature
+        self.state_dim = int(state.shape[0]) if state is not None else 0
+        if not config.delta_actions and self.state_dim != self.action_dim:
+            raise ValueError(
+                f"Absolute actions are tokenized relative to the measured state, so '{OBS_STATE}' must have the "
+                f"action's width {self.action_dim}; got state width {self.state_dim}. For datasets whose actions "
+                "are per-step deltas, set --policy.delta_actions=true."
+            )
+
+        if config.tokenizer_calibration is None:
+            config.tokenizer_calibration = self._calibrate(dataset_meta).to_dict()
+        calibration = TernaryCalibration.from_dict(config.tokenizer_calibration)
+        if calibration.action_dim != self.action_dim:
+            raise ValueError(
+                f"tokenizer_calibration is for {calibration.action_dim} action dims, the policy has {self.action_dim}."
+            )
+        self.tokenizer = TernaryActionTokenizer(calibration)
+        self.register_buffer("class_weights", torch.tensor(calibration.class_weights, dtype=torch.float32))
+        self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))  # τ schedule, survives resume
+        self._register_state_stats(dataset_stats)
+
+        if config.cerebrum_hidden_size is None:
+            config.cerebrum_hidden_size = read_cerebrum_hidden_size(
+                config.cerebrum_model_id, config.cerebrum_revision, config.cerebrum_trust_remote_code
+            )
+        n_cerebrum_layers = len(config.cerebrum_layer_indices or config.cerebrum_layer_fractions)
+        self.pons = PonsAdapter(
+            [config.cerebrum_hidden_size] * n_cerebrum_layers,
+            config.dim_model,
+            config.pons_num_context_tokens,
+            config.n_heads,
+            config.dropout,
+        )
+        text_encoder = CerebellumTextEncoder(
+            config.text_encoder_id, frozen=config.freeze_text_encoder, max_length=config.text_max_length
+        )
+        self.cerebellum = Cerebellum(
+            action_dim=self.action_dim,
+            chunk_size=config.chunk_size,
+            state_dim=self.state_dim,
+            num_views=len(self.image_keys),
+            dim_model=config.dim_model,
+            n_heads=config.n_heads,
+            n_layers=config.n_layers,
+            dim_feedforward=config.dim_feedforward,
+            dropout=config.dropout,
+            image_size=config.image_size,
+            patch_size=config.patch_size,
+            vision_dim=config.vision_dim,
+            vision_layers=config.vision_layers,
+            vision_heads=config.vision_heads,
+            text_dim=text_encoder.hidden_size,
+        )
+        # Frozen helpers live outside the module tree (not in state_dict); see `_apply` and `train`.
+        self._frozen: dict[str, nn.Module] = {}
+        if config.freeze_text_encoder:
+            self._frozen["text_encoder"] = text_encoder
+        else:
+            self.text_encoder_trainable = text_encoder
+        self.executor = TernaryExecutor(self.tokenizer.step, self._executor_config())
+        self.cerebrum_calls = 0
+        self.reset()
+
+    # Construction helpers.
+
+    def _calibrate(self, dataset_meta) -> TernaryCalibration:
+        config = self.config
+        kinds = infer_dim_kinds(config.action_feature_names, self.action_dim, config.action_dim_kinds)
+        root = getattr(dataset_meta, "root", None)
+        if root is None:
+            raise ValueError(
+                "The ternary tokenizer is calibrated from the dataset's episodes, but no dataset metadata was "
+                "given. Build the policy with `make_policy(cfg, ds_meta=...)` (lerobot-train does), load a "
+                "checkpoint, or set `tokenizer_calibration` in the config."
+            )
+        from lerobot_saivla.dataset_io import load_episode_columns
+
+        keys = [ACTION] if config.delta_actions else [ACTION, OBS_STATE]
+        episodes = load_episode_columns(root, keys)
+        calibration = calibrate_ternary_tokenizer(
+            [a.float() for a in episodes[ACTION]],
+            None if config.delta_actions else [s.float() for s in episodes[OBS_STATE]],
+            kinds,
+            joint_step_deg=config.joint_step_deg,
+            cartesian_step_mm=config.cartesian_step_mm,
+            gripper_step=config.gripper_step,
+            delta_actions=config.delta_actions,
+            class_weight_min=config.class_weight_min,
+            class_weight_max=config.class_weight_max,
+            chunk_size=config.chunk_size,
+            smoothing_window=config.tokenizer_smoothing_window,
+        )
+        logger.info("Calibrated the ternary tokenizer on %d episodes from %s", len(episodes[ACTION]), root)
+        return calibration
+
+    def _register_state_stats(self, dataset_stats) -> None:
+        """Buffers that undo the preprocessor's state normalization (the executor integrates in physical units)."""
+        width = max(self.state_dim, 1)
+        shift, scale = torch.zeros(width), torch.ones(width)
+        mode = self.config.normalization_mapping.get("STATE", NormalizationMode.IDENTITY)
+        stats = (dataset_stats or {}).get(OBS_STATE)
+        if self.state_dim and stats is not None and mode is not NormalizationMode.IDENTITY:
+            as_tensor = {k: torch.as_tensor(v, dtype=torch.float32).flatten() for k, v in stats.items()}
+            if mode is NormalizationMode.MEAN_STD:
+                shift, scale = as_tensor["mean"], as_tensor["std"] + _EPS
+            elif mode is NormalizationMode.MIN_MAX:  # x_norm = 2 (x - min) / (max - min) - 1
+                span = (as_tensor["max"] - as_tensor["min"]).clamp_min(_EPS)
+                shift, scale = as_tensor["min"] + span / 2, span / 2
+            else:
+                raise ValueError(f"SaiVLA undoes MEAN_STD, MIN_MAX or IDENTITY state normalization, not {mode}.")
+        self.register_buffer("state_shift", shift)
+        self.register_buffer("state_scale", scale)
+
+    def _executor_config(self) -> ExecutorConfig:
+        config = self.config
+        return ExecutorConfig(
+            temperature=config.temperature_end,
+            hysteresis_up=config.hysteresis_up,
+            hysteresis_down=config.hysteresis_down,
+            return_to_zero_margin=config.return_to_zero_margin,
+            ema_alpha=config.ema_alpha,
+            entropy_cap=config.entropy_cap,
+            reanchor_tolerance=config.reanchor_tolerance,
+            delta_actions=config.delta_actions,
+        )
+
+    @property
+    def text_encoder(self) -> CerebellumTextEncoder:
+        return self._frozen.get("text_encoder") or self.text_encoder_trainable
+
+    @property
+    def cerebrum(self) -> FrozenCerebrum:
+        """The frozen Cerebrum, built on first use (a cache-driven run never builds it)."""
+        if "cerebrum" not in self._frozen:
+            config = self.config
+            cerebrum = FrozenCerebrum(
+                config.cerebrum_model_id,
+                revision=config.cerebrum_revision,
+                layer_indices=config.cerebrum_layer_indices,
+                layer_fractions=None if config.cerebrum_layer_indices else config.cerebrum_layer_fractions,
+                image_size=config.cerebrum_image_size,
+                prompt_template=config.prompt_template,
+                prompt_shuffle_prob=config.prompt_shuffle_prob,
+                synonym_prob=config.prompt_synonym_prob,
+                prompt_seed=config.prompt_seed,
+                torch_dtype=config.cerebrum_torch_dtype,
+                feature_dtype=config.cerebrum_feature_dtype,
+                trust_remote_code=config.cerebrum_trust_remote_code,
+            )
+            if cerebrum.hidden_size != config.cerebrum_hidden_size:
+                raise ValueError(
+                    f"The Cerebrum {config.cerebrum_model_id!r} has hidden size {cerebrum.hidden_size}, but this "
+                    f"policy's Pons was built for {config.cerebrum_hidden_size}."
+                )
+            cerebrum.to(self.state_shift.device).train(self.training)
+            self._frozen["cerebrum"] = cerebrum
+        return self._frozen["cerebrum"]
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        for module in getattr(self, "_frozen", {}).values():
+            module._apply(fn, recurse)
+        return self
+
+    def train(self, mode: bool = True) -> SaiVLAPolicy:
+        super().train(mode)
+        for module in getattr(self, "_frozen", {}).values():
+            module.train(mode)
+        return self
+
+    # LeRobot policy API.
+
+    def get_optim_params(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def reset(self) -> None:
+        """Clear per-episode state: executor memory, reused context, Cerebrum cadence (forces a Cerebrum call)."""
+        self.executor.reset()
+        self._context: Tensor | None = None
+        self._chunks_since_cerebrum = 0
+
+    def update(self) -> None:
+        """Called by lerobot-train after each optimizer step: advances the temperature schedule."""
+        self.optimizer_step += 1
+
+    @property
+    def training_temperature(self) -> float:
+        """τ annealed linearly from `temperature_start` to `temperature_end` over `temperature_anneal_steps`."""
+        config = self.config
+        progress = min(1.0, float(self.optimizer_step) / config.temperature_anneal_steps)
+        return config.temperature_start + (config.temperature_end - config.temperature_start) * progress
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Args:
+        batch: `observation.images.<cam>` (B, 3, H, W) in [0, 1], `observation.state` (B, S) normalized,
+            `action` (B, K, D) in physical units, `action_is_pad` (B, K), `task` (B strings).
+        """
+        batch = dict(batch)
+        self._validate_observation(batch)
+        actions = batch.get(ACTION)
+        expected = (self.config.chunk_size, self.action_dim)
+        if actions is None or actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
+            got = None if actions is None else tuple(actions.shape)
+            raise ValueError(f"'{ACTION}' must be (B, {expected[0]}, {expected[1]}), got {got}.")
+        check_finite(ACTION, actions)
+        action_is_pad = batch.get(ACTION_IS_PAD)
+
+        anchor = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
+        targets = self.tokenizer.encode(actions, anchor, action_is_pad)
+        logits = self._chunk_logits(batch, self._context_tokens(batch))
+        output = paracat_loss(
+            logits,
+            targets.labels,
+            class_weights=self.class_weights,
+            frame_weights=targets.frame_weights,
+            action_is_pad=action_is_pad,
+            temperature=self.training_temperature,
+            label_smoothing=self.config.label_smoothing,
+            entropy_weight=self.config.entropy_weight,
+            temporal_kl_weight=self.config.temporal_kl_weight,
+        )
+        info = {
+            "cross_entropy": output.cross_entropy.item(),
+            "entropy": output.entropy.item(),
+            "temporal_kl": output.temporal_kl.item(),
+            "temperature": self.training_temperature,
+            **output.stats,
+        }
+        return output.loss, info
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """(B, K, D) absolute targets (or deltas in delta mode) decoded from one forward, without touching the
+        running executor's state."""
+        batch = dict(batch)
+        self._validate_observation(batch)
+        logits = self._chunk_logits(batch, self._context_tokens(batch))
+        executor = TernaryExecutor(self.tokenizer.step.to(logits.device), self._executor_config())
+        measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
+        return executor.rollout_chunk(logits, measured)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """(B, D) the next action. A new chunk is decoded when the last one is used up; the Cerebrum runs on the
+        first chunk after `reset()` and then once every `cerebrum_interval` chunks."""
+        batch = dict(batch)
+        self._validate_observation(batch)
+        if self.executor.needs_chunk:
+            if self._context is None or self._chunks_since_cerebrum >= self.config.cerebrum_interval:
+                self._context = self._context_tokens(batch)
+                self._chunks_since_cerebrum = 0
+            logits = self._chunk_logits(batch, self._context)
+            self._chunks_since_cerebrum += 1
+            measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
+            self.executor.start_chunk(logits, measured)
+        return self.executor.step()
+
+    # Internals.
+
+    def _context_tokens(self, batch: dict[str, Tensor]) -> Tensor:
+        """Cerebrum (frozen, float16 features) → Pons → C (B, Nc, d)."""
+        views = torch.stack([batch[key] for key in self.cerebrum_image_keys], dim=1)  # (B, V_c, 3, H, W)
+        features = self.cerebrum(views, _tasks(batch, views.shape[0]))
+        self.cerebrum_calls += 1
+        return self.pons(features.hidden_states, features.attention_mask.to(views.device))
+
+    def _chunk_logits(self, batch: dict[str, Tensor], context: Tensor) -> Tensor:
+        size = self.config.image_size
+        views = torch.stack(
+            [nn.functional.interpolate(batch[k], size=size, mode="bilinear", antialias=True) for k in self.image_keys]
+            if any(tuple(batch[k].shape[-2:]) != tuple(size) for k in self.image_keys)
+            else [batch[k] for k in self.image_keys],
+            dim=1,
+        )  # (B, V, 3, H, W)
+        text = self.text_encoder(_tasks(batch, views.shape[0]))
+        state = batch[OBS_STATE] if self.state_dim else None
+        return self.cerebellum(context, views, text, state)  # (B, K, D, 3)
+
+    def _raw_state(self, normalized: Tensor) -> Tensor:
+        return normalized * self.state_scale + self.state_shift  # (B, S) physical units
+
+    def _validate_observation(self, batch: dict[str, Tensor]) -> None:
+        for key, feature in self.config.image_features.items():
+            if key not in batch:
+                raise ValueError(
+                    f"Missing camera '{key}' (expected (B, {', '.join(map(str, feature.shape))})); the batch has "
+                    f"{sorted(k for k in batch if k.startswith('observation'))}."
+                )
+            image = batch[key]
+            if image.ndim != 4 or image.shape[1] != 3:
+                raise ValueError(f"Camera '{key}' must be (B, 3, H, W), got {tuple(image.shape)}.")
+            check_finite(key, image)
+        if self.state_dim:
+            state = batch.get(OBS_STATE)
+            if state is None or state.ndim != 2 or state.shape[1] != self.state_dim:
+                got = None if state is None else tuple(state.shape)
+                raise ValueError(f"'{OBS_STATE}' must be (B, {self.state_dim}), got {got}.")
+            check_finite(OBS_STATE, state)
+
+
+def _tasks(batch: dict, batch_size: int) -> list[str]:
+    tasks = batch.get(TASK)
+    if isinstance(tasks, str):
+        tasks = [tasks] * batch_size
+    if not isinstance(tasks, Sequence) or len(tasks) != batch_size:
+        raise ValueError(
+            f"SaiVLA needs the instruction under '{TASK}' as {batch_size} strings (one per sample); got {tasks!r}."
+        )
+    return list(tasks)

@@ -1,0 +1,297 @@
+"""Execution policy (paper §Execution Policy): round trip through tokenizer and executor, hysteresis, return to 0,
+entropy cap, EMA lag, anchoring, delta mode and input errors."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
+from lerobot_saivla.tokenizer import TernaryActionTokenizer, calibrate_ternary_tokenizer, labels_to_classes
+
+KINDS = ["joint", "joint", "cartesian", "gripper", "joint"]
+GRIPPER_STEP = 0.002
+NO_REANCHOR = math.inf  # the perfect-classifier round trips integrate on the commanded target throughout
+PAUSE = 60  # steps of zero motion at the end of a demonstration, enough for the EMA (0.8^60 ≈ 2e-6) to settle
+
+
+def demonstration(length: int = 360, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """A smooth (T + 1, D) trajectory, row 0 the initial state, and the steps δ (D,) from its calibration.
+
+    Every dimension moves at up to δ per step (one of them exactly δ at its peaks), with pauses and reversals,
+    and the trajectory ends with `PAUSE` steps of zero motion.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    t = torch.arange(length, dtype=torch.float64)
+    step = torch.tensor([math.radians(1.0), math.radians(1.0), 0.005, GRIPPER_STEP, math.radians(1.0)])
+    step = step.to(torch.float64)
+    phase = 2 * math.pi * torch.rand(2, len(KINDS), generator=generator, dtype=torch.float64)
+    period = torch.tensor([70.0, 95.0, 60.0, 120.0, 45.0], dtype=torch.float64)
+    gate = (2.0 * torch.sin(2 * math.pi * t[:, None] / 150.0 + phase[0])).clamp(0.0, 1.0)  # pauses, smooth ramps
+    speed = torch.sin(2 * math.pi * t[:, None] / period + phase[1]) * gate  # reversals, |speed| <= 1
+    speed = speed / speed.abs().amax(0) * torch.tensor([1.0, 0.8, 1.0, 0.9, 0.6], dtype=torch.float64)
+    velocity = torch.cat([speed * step, torch.zeros(PAUSE, len(KINDS), dtype=torch.float64)])  # (T, D)
+    start = torch.tensor([[0.3, -0.5, 0.4, 0.02, 1.2]], dtype=torch.float64)
+    return torch.cat([start, velocity]).cumsum(0), step
+
+
+def perfect_logits(labels: torch.Tensor) -> torch.Tensor:
+    """Logits of a perfect classifier: a large one-hot at the label's class. (B, K, D) → (B, K, D, 3)."""
+    return 20.0 * F.one_hot(labels_to_classes(labels), 3).float()
+
+
+def logits_of(probs: torch.Tensor) -> torch.Tensor:
+    """Logits whose softmax at τ = 1 is `probs`."""
+    return probs.log()
+
+
+def flips(decisions: list[float]) -> int:
+    return sum(a != b for a, b in itertools.pairwise(decisions))
+
+
+def entropy(p: list[float]) -> float:
+    return -sum(q * math.log(q) for q in p)
+
+
+# Round trip: demonstration → labels → perfect classifier → executor → targets.
+
+
+@pytest.fixture(scope="module")
+def round_trip():
+    trajectory, _ = demonstration()
+    actions, states = trajectory[1:], trajectory[:-1]  # a perfectly tracking robot: state_t = target_{t-1}
+    calibration = calibrate_ternary_tokenizer([actions], [states], KINDS, gripper_step=GRIPPER_STEP)
+    tokenizer = TernaryActionTokenizer(calibration)
+    encoded = tokenizer.encode(actions[None], trajectory[:1])  # one chunk: K = the whole demonstration
+    return trajectory, tokenizer, encoded
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.8])
+def test_perfect_classifier_round_trip_tracks_the_demonstration(round_trip, alpha):
+    trajectory, tokenizer, encoded = round_trip
+    step = tokenizer.step.double()
+    assert (encoded.labels[0, -PAUSE // 2 :] == 0).all()  # labels return to 0 during the final pause
+    executor = TernaryExecutor(tokenizer.step, ExecutorConfig(ema_alpha=alpha, reanchor_tolerance=NO_REANCHOR))
+    executed = executor.rollout_chunk(perfect_logits(encoded.labels), trajectory[:1].float())[0].double()  # (T, D)
+    error = (executed - trajectory[1:]).abs() / step  # (T, D) in units of δ
+
+    bound = 2.0 + alpha / (1.0 - alpha)
+    assert error.max() <= bound, f"max error {error.amax(0).tolist()} δ exceeds {bound} δ"
+    assert (error[-1] <= 2.0).all()  # no final error once the labels are back to 0
+    increments = executed.diff(dim=0)[-5:].abs() / step
+    assert increments.max() < 1e-3  # the arm is at rest
+    if alpha == 0.0:
+        assert error.max() <= 1.0 + 1e-4  # the error-feedback labeler keeps within one step
+        assert torch.allclose(executed, encoded.reconstruction[0], atol=1e-5)
+    else:
+        assert error.max() > 2.0  # the EMA's lag is visible while moving (the bound is not vacuous)
+
+
+def test_chunked_execution_continues_where_the_last_chunk_ended(round_trip):
+    """K = 20 chunks fed back-to-back (measured = commanded) reproduce the single-chunk rollout."""
+    trajectory, tokenizer, encoded = round_trip
+    logits = perfect_logits(encoded.labels)[:, :200]
+    config = ExecutorConfig(reanchor_tolerance=NO_REANCHOR)
+    whole = TernaryExecutor(tokenizer.step, config).rollout_chunk(logits, trajectory[:1].float())
+    executor = TernaryExecutor(tokenizer.step, config)
+    state, pieces = trajectory[:1].float(), []
+    for start in range(0, 200, 20):
+        assert executor.needs_chunk
+        pieces.append(executor.rollout_chunk(logits[:, start : start + 20], state))
+        state = pieces[-1][:, -1]
+        assert executor.remaining == 0
+    assert torch.allclose(torch.cat(pieces, 1), whole, atol=1e-6)
+
+
+# EMA.
+
+
+@pytest.mark.parametrize("alpha", [0.5, 0.8])
+def test_ema_lags_constant_speed_by_alpha_over_one_minus_alpha_and_settles(alpha):
+    step = torch.tensor([math.radians(1.0)])
+    labels = torch.cat([torch.ones(1, 80, 1), torch.zeros(1, 80, 1)], 1).long()
+    executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=alpha))
+    executed = executor.rollout_chunk(perfect_logits(labels), torch.zeros(1, 1))[0, :, 0].double()  # (T,)
+    ideal = labels[0, :, 0].cumsum(0).double() * step.double()  # the labels integrated without EMA
+    lag = (ideal - executed) / step.double()
+    assert lag[79].item() == pytest.approx(alpha / (1 - alpha), abs=1e-3)
+    assert (executed[79] - executed[78]).item() / step.item() == pytest.approx(1.0, abs=1e-4)  # steady speed δ
+    assert abs(lag[-1].item()) < 1e-3  # no final error after the labels return to 0
+    assert abs((executed[-1] - executed[-2]).item()) / step.item() < 1e-4
+
+
+# Hysteresis, return to 0 and entropy cap.
+
+
+@pytest.fixture
+def executor() -> TernaryExecutor:
+    return TernaryExecutor(torch.tensor([math.radians(1.0)]), ExecutorConfig())
+
+
+def run_decisions(executor: TernaryExecutor, sequence: list[list[float]]) -> list[float]:
+    prev, decisions = torch.zeros(1, 1), []
+    for p in sequence:
+        prev = executor.decide(torch.tensor([[p]]), prev)
+        decisions.append(prev.item())
+    return decisions
+
+
+@pytest.mark.parametrize(
+    ("strong", "weak", "baseline"),
+    [
+        # p(+1) - p(0) alternates 0.25 / 0.15: a memoryless threshold rule flips every step.
+        ([0.01, 0.37, 0.62], [0.01, 0.42, 0.57], "threshold"),
+        # p(+1) - p(0) alternates 0.25 / -0.05: the argmax flips every step.
+        ([0.05, 0.35, 0.60], [0.05, 0.50, 0.45], "argmax"),
+    ],
+)
+def test_hysteresis_holds_the_sign_under_oscillating_probabilities(executor, strong, weak, baseline):
+    for p in (strong, weak):  # neither the return-to-0 rule nor the entropy cap may fire
+        assert p[1] - max(p[0], p[2]) <= executor.config.return_to_zero_margin
+        assert entropy(p) < executor.config.entropy_cap
+    sequence = [strong, weak] * 20
+    if baseline == "threshold":
+        reference = [1.0 if p[2] - p[1] > executor.config.hysteresis_up else 0.0 for p in sequence]
+    else:
+        reference = [float(max(range(3), key=p.__getitem__) - 1) for p in sequence]
+    ours = run_decisions(executor, sequence)
+    assert flips(reference) == len(sequence) - 1  # the no-hysteresis baseline flips every step
+    assert flips(ours) <= 1 and ours[-1] == 1.0  # 0 → +1 once, then held
+
+
+def test_confident_zero_returns_to_zero_and_the_arm_stops():
+    moving, still = [0.05, 0.10, 0.85], [0.05, 0.90, 0.05]
+    probs = torch.tensor([moving] * 5 + [still] * 40).view(1, 45, 1, 3)
+    step = torch.tensor([math.radians(1.0)])
+    outputs = {}
+    for margin in (0.2, None):  # None: the paper's hysteresis read literally
+        config = ExecutorConfig(temperature=1.0, return_to_zero_margin=margin)
+        executor = TernaryExecutor(step, config)
+        executed = executor.rollout_chunk(logits_of(probs), torch.zeros(1, 1))[0, :, 0]
+        outputs[margin] = (executed.diff() / step).tolist()
+        assert executor.decide(probs[:, 0], torch.zeros(1, 1)).item() == 1.0
+        assert executor.decide(probs[:, -1], torch.ones(1, 1)).item() == (0.0 if margin is not None else 1.0)
+    assert abs(outputs[0.2][-1]) < 1e-3  # the arm comes to rest
+    assert outputs[None][-1] == pytest.approx(1.0, abs=1e-3)  # the literal rule keeps moving at full speed
+
+
+def test_entropy_cap_holds_even_with_a_moving_memory():
+    uncertain = torch.tensor([[[0.32, 0.35, 0.33]]])  # entropy ≈ 1.098 nats > 0.9
+    assert entropy([0.32, 0.35, 0.33]) > 0.9
+    moving = torch.ones(1, 1)
+    step = torch.tensor([math.radians(1.0)])
+    capped = TernaryExecutor(step, ExecutorConfig())
+    assert capped.decide(uncertain, moving).item() == 0.0
+    uncapped = TernaryExecutor(step, ExecutorConfig(entropy_cap=None))
+    assert uncapped.decide(uncertain, moving).item() == 1.0  # without the cap the hysteresis memory is kept
+    confident = torch.tensor([[[0.02, 0.18, 0.80]]])
+    assert capped.decide(confident, torch.zeros(1, 1)).item() == 1.0
+
+
+def test_probabilities_apply_the_temperature(executor):
+    logits = torch.tensor([[1.0, 0.0, -1.0]])
+    expected = torch.softmax(logits / 0.7, dim=-1)
+    assert torch.allclose(executor.probabilities(logits), expected)
+    assert executor.probabilities(logits)[0, 0] > torch.softmax(logits, dim=-1)[0, 0]  # τ < 1 sharpens
+
+
+def test_decide_is_vectorised_over_batch_and_dims():
+    executor = TernaryExecutor(torch.full((3,), 0.01), ExecutorConfig())
+    probs = torch.tensor(
+        [
+            [[0.80, 0.15, 0.05], [0.05, 0.15, 0.80], [0.05, 0.90, 0.05]],
+            [[0.30, 0.40, 0.30], [0.05, 0.50, 0.45], [0.45, 0.50, 0.05]],
+        ]
+    )  # (B=2, D=3, 3)
+    prev = torch.tensor([[0.0, 0.0, 1.0], [1.0, 1.0, -1.0]])
+    # Row 0: -1, +1, return to 0. Row 1: entropy cap (1.09 nats) holds, then hysteresis keeps +1 and -1.
+    assert executor.decide(probs, prev).tolist() == [[-1.0, 1.0, 0.0], [0.0, 1.0, -1.0]]
+
+
+# Anchoring.
+
+
+def test_first_chunk_anchors_on_the_measured_state_then_integrates_the_commanded_target():
+    step = torch.tensor([0.01, 0.01])
+    executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.0, reanchor_tolerance=5.0))
+    forward = perfect_logits(torch.ones(1, 10, 2, dtype=torch.long))
+    first = executor.rollout_chunk(forward, torch.tensor([[1.0, 2.0]]))
+    assert torch.allclose(first[0, -1], torch.tensor([1.10, 2.10]))
+    # The robot lags by 3δ on dim 0 (within tolerance) and is blocked 20δ behind on dim 1 (re-anchors).
+    measured = torch.tensor([[1.07, 1.90]])
+    second = executor.rollout_chunk(forward, measured)
+    assert second[0, 0, 0].item() == pytest.approx(1.11)  # continues from the commanded 1.10, no backwards drift
+    assert second[0, 0, 1].item() == pytest.approx(1.91)  # restarts from the measured 1.90
+    executor.reset()
+    assert executor.needs_chunk
+    assert torch.allclose(executor.rollout_chunk(forward, measured)[0, 0], measured[0] + 0.01)
+
+
+# Delta mode.
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.8])
+def test_delta_mode_round_trip_tracks_the_cumulative_deltas(alpha):
+    trajectory, _ = demonstration(seed=1)
+    deltas = trajectory.diff(dim=0)  # (T, D) per-step deltas, LIBERO-style
+    calibration = calibrate_ternary_tokenizer([deltas], None, KINDS, gripper_step=GRIPPER_STEP, delta_actions=True)
+    tokenizer = TernaryActionTokenizer(calibration)
+    encoded = tokenizer.encode(deltas[None], None)
+    decoded = tokenizer.decode(encoded.labels, None)
+    assert torch.allclose(decoded, encoded.labels * tokenizer.step)
+    executor = TernaryExecutor(tokenizer.step, ExecutorConfig(ema_alpha=alpha, delta_actions=True))
+    executed = executor.rollout_chunk(perfect_logits(encoded.labels), None)[0].double()  # (T, D) deltas
+    error = (executed.cumsum(0) - deltas.cumsum(0)).abs() / tokenizer.step.double()
+    assert error.max() <= 2.0 + alpha / (1.0 - alpha)
+    assert (error[-1] <= 2.0).all()
+
+
+# Errors.
+
+
+def test_step_without_a_chunk_or_past_its_end_raises():
+    executor = TernaryExecutor(torch.tensor([0.01]), ExecutorConfig())
+    with pytest.raises(RuntimeError, match="start_chunk"):
+        executor.step()
+    executor.start_chunk(torch.zeros(1, 2, 1, 3), torch.zeros(1, 1))
+    assert executor.remaining == 2 and not executor.needs_chunk
+    executor.step()
+    executor.step()
+    with pytest.raises(RuntimeError, match="all executed"):
+        executor.step()
+
+
+def test_bad_chunk_inputs_name_the_argument_and_shapes():
+    executor = TernaryExecutor(torch.full((4,), 0.01), ExecutorConfig())
+    with pytest.raises(ValueError, match=r"`logits` must have shape \(B, K, D=4, 3\); got shape \(2, 5, 3, 3\)"):
+        executor.start_chunk(torch.zeros(2, 5, 3, 3), torch.zeros(2, 4))
+    with pytest.raises(ValueError, match=r"`measured_state`.*required in absolute mode"):
+        executor.start_chunk(torch.zeros(2, 5, 4, 3), None)
+    with pytest.raises(ValueError, match=r"`measured_state` must have shape \(B=2, D=4\); got shape \(2, 3\)"):
+        executor.start_chunk(torch.zeros(2, 5, 4, 3), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="`logits` must be finite"):
+        executor.start_chunk(torch.full((2, 5, 4, 3), float("nan")), torch.zeros(2, 4))
+    executor.start_chunk(torch.zeros(2, 5, 4, 3), torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="call reset"):
+        executor.start_chunk(torch.zeros(3, 5, 4, 3), torch.zeros(3, 4))
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("temperature", 0.0),
+        ("hysteresis_up", 1.0),
+        ("hysteresis_down", -0.1),
+        ("return_to_zero_margin", 1.5),
+        ("ema_alpha", 1.0),
+        ("entropy_cap", 1.2),
+        ("reanchor_tolerance", 0.0),
+    ],
+)
+def test_invalid_executor_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        ExecutorConfig(**{field: value})

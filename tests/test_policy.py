@@ -1,0 +1,163 @@
+"""The `saivla` policy end to end on a tiny LeRobotDataset made here (paper §Method, §Execution Policy)."""
+
+import copy
+
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
+
+from lerobot_saivla import SaiVLAConfig
+from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+from tests.tiny_dataset import make_tiny_dataset
+from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny") / "dataset"
+    make_tiny_dataset(root, num_episodes=2, episode_length=24)
+    return LeRobotDataset("local/saivla_tiny", root=root, delta_timestamps={"action": [i / 10 for i in range(4)]})
+
+
+def _policy(dataset, **overrides):
+    config = SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides})
+    torch.manual_seed(0)
+    return make_policy(config, ds_meta=dataset.meta)
+
+
+def _batch(dataset, policy, indices=(0, 5, 30, 40)):
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    frames = [dataset[i] for i in indices]
+    batch = {
+        key: torch.stack([f[key] for f in frames]) for key in frames[0] if isinstance(frames[0][key], torch.Tensor)
+    }
+    batch["task"] = [f["task"] for f in frames]
+    return preprocessor(batch)
+
+
+@pytest.fixture(scope="module")
+def policy(dataset):
+    return _policy(dataset)
+
+
+def test_factory_resolves_policy_class_and_calibrates_from_the_dataset(policy):
+    assert get_policy_class("saivla") is SaiVLAPolicy
+    calibration = policy.config.tokenizer_calibration
+    assert calibration["dim_kinds"] == ["joint", "joint", "joint", "gripper"]
+    assert calibration["step"][0] == pytest.approx(torch.pi / 180)
+    assert calibration["step"][3] == pytest.approx(0.05 * 0.04)  # 5% of the gripper's range
+    assert policy.config.cerebrum_hidden_size == 64
+    # Neither frozen module is part of the checkpoint.
+    keys = policy.state_dict().keys()
+    assert not any(k.startswith(("cerebrum", "_frozen", "text_encoder")) or ".vlm." in k for k in keys)
+    assert "optimizer_step" in keys and "class_weights" in keys
+
+
+def test_forward_returns_a_finite_loss_and_leaves_the_batch_unchanged(policy, dataset):
+    batch = _batch(dataset, policy)
+    snapshot = {k: v.clone() if isinstance(v, torch.Tensor) else copy.deepcopy(v) for k, v in batch.items()}
+    policy.train()
+    loss, info = policy.forward(batch)
+    assert torch.isfinite(loss) and loss.requires_grad
+    assert {"cross_entropy", "entropy", "temporal_kl", "temperature", "accuracy", "jitter_rate"} <= set(info)
+    assert "confusion_+1_+1" in info and "accuracy_dim3" in info
+    assert batch.keys() == snapshot.keys()
+    for key, value in snapshot.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(batch[key], value), key
+        else:
+            assert batch[key] == value, key
+
+
+def test_only_pons_and_cerebellum_train_and_the_loss_decreases_on_one_batch(dataset):
+    policy = _policy(dataset)
+    batch = _batch(dataset, policy)
+    policy.train()
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    trainable = {id(p) for p in policy.get_optim_params()}
+    assert trainable == {id(p) for p in [*policy.pons.parameters(), *policy.cerebellum.parameters()]}
+    losses = []
+    for _ in range(25):
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0]
+    assert int(policy.optimizer_step) == 25
+    assert policy.training_temperature == pytest.approx(policy.config.temperature_end)
+
+
+def test_select_action_chunks_and_cerebrum_cadence(policy, dataset):
+    policy.eval()
+    batch = _batch(dataset, policy)
+    observation = {k: v for k, v in batch.items() if k != "action" and k != "action_is_pad"}
+    n, k = policy.config.cerebrum_interval, policy.config.chunk_size
+    policy.reset()
+    calls = policy.cerebrum_calls
+    actions = [policy.select_action(observation) for _ in range(3 * n * k)]
+    assert policy.cerebrum_calls - calls == 3  # one Cerebrum call per N chunks of K steps
+    assert all(a.shape == (4, 4) for a in actions)
+    policy.reset()
+    policy.select_action(observation)
+    assert policy.cerebrum_calls - calls == 4  # reset() forces a call
+    chunk = policy.predict_action_chunk(observation)
+    assert chunk.shape == (4, k, 4)
+    # Targets move at most δ per step from the measured state (EMA of ternary steps).
+    state = policy._raw_state(observation["observation.state"])
+    step = policy.tokenizer.step
+    assert ((chunk[:, 0] - state).abs() <= step + 1e-6).all()
+
+
+def test_save_and_load_give_identical_parameters_and_actions(policy, dataset, tmp_path):
+    policy.eval()
+    policy.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.pretrained_path = tmp_path
+    loaded = make_policy(config, ds_meta=dataset.meta)
+    assert loaded.config.tokenizer_calibration == policy.config.tokenizer_calibration
+    original, restored = policy.state_dict(), loaded.state_dict()
+    assert original.keys() == restored.keys()
+    for key in original:
+        assert torch.equal(original[key], restored[key]), key
+    batch = _batch(dataset, policy)
+    observation = {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
+    policy.reset()
+    loaded.reset()
+    for _ in range(6):
+        assert torch.equal(policy.select_action(observation), loaded.select_action(observation))
+
+
+def test_two_cameras_and_another_action_width(tmp_path):
+    root = tmp_path / "two_cams"
+    make_tiny_dataset(root, num_episodes=1, episode_length=12, cameras=("main", "wrist"))
+    dataset = LeRobotDataset("local/two_cams", root=root, delta_timestamps={"action": [i / 10 for i in range(4)]})
+    policy = _policy(dataset)
+    assert policy.cerebellum.num_views == 2 and policy.cerebrum_image_keys == ["observation.images.main"]
+    batch = _batch(dataset, policy, indices=(0, 3))
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (
+            lambda b: b.pop("observation.images.main"),
+            r"Missing camera 'observation.images.main' \(expected \(B, 3, 32, 32\)\)",
+        ),
+        (lambda b: b.update({"observation.state": b["observation.state"][:, :3]}), r"must be \(B, 4\), got \(4, 3\)"),
+        (lambda b: b.update({"action": b["action"][..., :2]}), r"'action' must be \(B, 4, 4\), got \(4, 4, 2\)"),
+        (lambda b: b["observation.state"].__setitem__((0, 0), float("nan")), "got 1 NaN/inf"),
+        (lambda b: b["action"].__setitem__((1, 2, 0), float("inf")), "`action` must be finite; got 1 NaN/inf"),
+        (lambda b: b.update({"task": ["only one"]}), "as 4 strings"),
+    ],
+)
+def test_bad_input_names_the_key_and_the_shapes(policy, dataset, mutate, message):
+    batch = _batch(dataset, policy)
+    mutate(batch)
+    with pytest.raises(ValueError, match=message):
+        policy.forward(batch)

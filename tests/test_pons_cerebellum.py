@@ -1,0 +1,92 @@
+"""Pons adapter and Cerebellum / ParaCAT on tiny sizes (paper §Pons Adapter, §Cerebellum)."""
+
+import pytest
+import torch
+
+from lerobot_saivla.cerebellum import Cerebellum, CerebellumTextEncoder
+from lerobot_saivla.pons import PonsAdapter
+
+
+def _cerebellum(action_dim, num_views, state_dim=5, chunk=3, text_dim=8):
+    torch.manual_seed(0)
+    return Cerebellum(
+        action_dim=action_dim, chunk_size=chunk, state_dim=state_dim, num_views=num_views, dim_model=16,
+        n_heads=2, n_layers=2, dim_feedforward=32, dropout=0.0, image_size=(32, 32), patch_size=16,
+        vision_dim=8, vision_layers=1, vision_heads=2, text_dim=text_dim,
+    )  # fmt: skip
+
+
+def test_pons_pools_multi_layer_states_into_nc_normalized_tokens():
+    torch.manual_seed(0)
+    pons = PonsAdapter([12, 12, 12], dim_model=16, num_context_tokens=5, n_heads=2)
+    states = [torch.randn(2, 7, 12).half() for _ in range(3)]  # float16, as from the cache
+    mask = torch.ones(2, 7, dtype=torch.bool)
+    mask[1, 5:] = False
+    context = pons(states, mask)
+    assert context.shape == (2, 5, 16) and context.dtype == torch.float32
+    assert torch.allclose(context.mean(-1), torch.zeros(2, 5), atol=1e-5)  # final LayerNorm
+    # Padded tokens do not influence the context.
+    perturbed = [s.clone() for s in states]
+    for s in perturbed:
+        s[1, 5:] = 100.0
+    assert torch.allclose(pons(perturbed, mask)[1], context[1], atol=1e-5)
+    assert not torch.allclose(pons(perturbed, mask)[0], context[0] + 1)
+    with pytest.raises(ValueError, match="built for 3 Cerebrum layers"):
+        pons(states[:2], mask)
+    with pytest.raises(ValueError, match=r"must be \(B, T, 12\)"):
+        pons([torch.randn(2, 7, 10)] * 3, mask)
+
+
+@pytest.mark.parametrize(("action_dim", "num_views"), [(1, 1), (7, 1), (14, 2), (16, 3)])
+def test_one_forward_gives_all_k_steps_of_logits(action_dim, num_views):
+    cerebellum = _cerebellum(action_dim, num_views)
+    context = torch.randn(2, 4, 16)
+    views = torch.rand(2, num_views, 3, 48, 40)  # resized to 32x32 inside
+    text = (torch.randn(2, 6, 8), torch.ones(2, 6, dtype=torch.bool))
+    logits = cerebellum(context, views, text, torch.randn(2, 5))
+    assert logits.shape == (2, 3, action_dim, 3)
+    assert torch.isfinite(logits).all()
+
+
+def test_cerebellum_uses_every_input():
+    cerebellum = _cerebellum(4, 2)
+    context, views = torch.randn(1, 4, 16), torch.rand(1, 2, 3, 32, 32)
+    text, state = (torch.randn(1, 6, 8), torch.ones(1, 6, dtype=torch.bool)), torch.randn(1, 5)
+    base = cerebellum(context, views, text, state)
+    for changed in (
+        cerebellum(
+            context + torch.randn_like(context), views, text, state
+        ),  # (a constant shift is LayerNorm-invariant)
+        cerebellum(context, views.flip(-1), text, state),
+        cerebellum(context, views, (text[0] + 1, text[1]), state),
+        cerebellum(context, views, text, state + 1),
+    ):
+        assert not torch.allclose(changed, base)
+    # Masked text tokens are ignored.
+    masked = (text[0].clone(), text[1].clone())
+    masked[1][0, 4:] = False
+    moved = (masked[0].clone(), masked[1])
+    moved[0][0, 4:] += 50.0
+    assert torch.allclose(
+        cerebellum(context, views, masked, state), cerebellum(context, views, moved, state), atol=1e-5
+    )
+
+
+def test_no_state_and_no_text_variants():
+    cerebellum = _cerebellum(3, 1, state_dim=0, text_dim=0)
+    assert cerebellum(torch.randn(2, 4, 16), torch.rand(2, 1, 3, 32, 32)).shape == (2, 3, 3, 3)
+    with pytest.raises(ValueError, match="built for 1 views, got 2"):
+        cerebellum(torch.randn(2, 4, 16), torch.rand(2, 2, 3, 32, 32))
+
+
+def test_frozen_text_encoder_is_frozen_and_memoised():
+    encoder = CerebellumTextEncoder("embedded:all-minilm-l6-v2", max_length=10)
+    assert encoder.hidden_size == 384
+    assert all(not p.requires_grad for p in encoder.encoder.parameters())
+    encoder.train()
+    assert not encoder.encoder.training
+    tokens, mask = encoder(["put the cube into the pot", "fold the cloth", "put the cube into the pot"])
+    assert tokens.shape == (3, 10, 384) and mask.shape == (3, 10)
+    assert torch.equal(tokens[0], tokens[2]) and not torch.equal(tokens[0], tokens[1])
+    assert mask[1].sum() < mask.shape[1]  # short instruction is padded
+    assert len(encoder._memo) == 2
