@@ -25,7 +25,7 @@ class ParaCATLossOutput:
     cross_entropy: Tensor
     entropy: Tensor
     temporal_kl: Tensor
-    stats: dict[str, float]
+    stats: dict[str, float | Tensor]
 
 
 def paracat_loss(
@@ -82,21 +82,37 @@ def paracat_loss(
 
 
 @torch.no_grad()
-def _decoding_stats(logits: Tensor, labels: Tensor, cell_mask: Tensor) -> dict[str, float]:
-    """Per-dimension accuracy, the 3x3 confusion (overall) and the jitter of argmax decisions, for logging."""
+def _decoding_stats(logits: Tensor, labels: Tensor, cell_mask: Tensor) -> dict[str, float | Tensor]:
+    """Decoding statistics of the argmax decisions for logging.
+
+    Scalars (LeRobot's training log averages them): accuracy, recall of moving (±1) and resting (0) labels, and
+    the jitter rate (sign flips between consecutive steps) of predictions and of labels. Tensors (ignored by the
+    log meters, available to callers): ``confusion_per_dim`` (D, 3, 3) counts [true class, predicted class],
+    ``accuracy_per_dim`` (D,) and ``jitter_per_dim`` (D,).
+    """
     predicted = logits.argmax(-1) - 1  # (B, K, D)
     mask = cell_mask.bool()
-    stats: dict[str, float] = {"accuracy": float((predicted == labels)[mask].float().mean())}
-    per_dim = ((predicted == labels).float() * cell_mask).sum((0, 1)) / cell_mask.sum((0, 1)).clamp_min(1.0)
-    stats.update({f"accuracy_dim{j}": float(a) for j, a in enumerate(per_dim)})
-    for true in (-1, 0, 1):
-        for guess in (-1, 0, 1):
-            stats[f"confusion_{true:+d}_{guess:+d}"] = float(((labels == true) & (predicted == guess) & mask).sum())
+    correct = (predicted == labels) & mask
+    moving = (labels != 0) & mask
+    resting = (labels == 0) & mask
+    cells_per_dim = mask.sum((0, 1)).clamp_min(1)  # (D,)
+    classes_true, classes_pred = (labels + 1).long(), (predicted + 1).long()
+    pair_index = (classes_true * 3 + classes_pred).masked_fill(~mask, 9)  # (B, K, D); 9 = masked bin
+    confusion = torch.stack(
+        [torch.bincount(pair_index[..., j].flatten(), minlength=10)[:9] for j in range(labels.shape[-1])]
+    ).view(-1, 3, 3)  # (D, 3, 3)
+    stats: dict[str, float | Tensor] = {
+        "accuracy": float(correct.sum() / mask.sum().clamp_min(1)),
+        "moving_recall": float((correct & moving).sum() / moving.sum().clamp_min(1)),
+        "resting_recall": float((correct & resting).sum() / resting.sum().clamp_min(1)),
+        "accuracy_per_dim": correct.sum((0, 1)) / cells_per_dim,
+        "confusion_per_dim": confusion,
+    }
     if logits.shape[1] > 1:
-        flips = (predicted[:, 1:] * predicted[:, :-1] < 0) & mask[:, 1:] & mask[:, :-1]
-        stats["jitter_rate"] = float(flips.float().sum() / (mask[:, 1:] & mask[:, :-1]).float().sum().clamp_min(1.0))
-        label_flips = (labels[:, 1:] * labels[:, :-1] < 0) & mask[:, 1:] & mask[:, :-1]
-        stats["label_jitter_rate"] = float(
-            label_flips.float().sum() / (mask[:, 1:] & mask[:, :-1]).float().sum().clamp_min(1.0)
-        )
+        pairs = mask[:, 1:] & mask[:, :-1]  # (B, K-1, D)
+        flips = (predicted[:, 1:] * predicted[:, :-1] < 0) & pairs
+        label_flips = (labels[:, 1:] * labels[:, :-1] < 0) & pairs
+        stats["jitter_rate"] = float(flips.sum() / pairs.sum().clamp_min(1))
+        stats["label_jitter_rate"] = float(label_flips.sum() / pairs.sum().clamp_min(1))
+        stats["jitter_per_dim"] = flips.sum((0, 1)) / pairs.sum((0, 1)).clamp_min(1)
     return stats

@@ -62,7 +62,9 @@ def test_forward_returns_a_finite_loss_and_leaves_the_batch_unchanged(policy, da
     loss, info = policy.forward(batch)
     assert torch.isfinite(loss) and loss.requires_grad
     assert {"cross_entropy", "entropy", "temporal_kl", "temperature", "accuracy", "jitter_rate"} <= set(info)
-    assert "confusion_+1_+1" in info and "accuracy_dim3" in info
+    assert info["confusion_per_dim"].shape == (4, 3, 3) and info["accuracy_per_dim"].shape == (4,)
+    # The per-dimension confusion counts every unpadded (sample, step) cell once.
+    assert int(info["confusion_per_dim"].sum()) == int((~batch["action_is_pad"]).sum()) * 4
     assert batch.keys() == snapshot.keys()
     for key, value in snapshot.items():
         if isinstance(value, torch.Tensor):
