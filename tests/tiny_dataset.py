@@ -64,3 +64,55 @@ def make_tiny_dataset(
         dataset.save_episode()
     dataset.finalize()
     return dataset
+
+
+def make_sim_dataset(
+    root: Path,
+    *,
+    suite: str = "put_in_pot",
+    task_id: int = 0,
+    num_episodes: int = 1,
+    episode_length: int = 24,
+    image_size: tuple[int, int] = (32, 32),
+    seed: int = 1_000_000,
+    repo_id: str = "local/saivla_sim_tiny",
+):
+    """Record the scripted expert in the bimanual sim (main view only) as a LeRobotDataset v3, truncated to
+    ``episode_length`` frames per episode. Seeds start at the generators' range (disjoint from evaluation)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.envs.model import STATE_NAMES
+
+    height, width = image_size
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (16,), "names": list(STATE_NAMES)},
+        "action": {"dtype": "float32", "shape": (16,), "names": list(STATE_NAMES)},
+        "observation.images.main": {
+            "dtype": "image",
+            "shape": (height, width, 3),
+            "names": ["height", "width", "channels"],
+        },
+    }
+    dataset = LeRobotDataset.create(repo_id, 20, features, root=root, use_videos=False)
+    env = SaiVLABimanualEnv(suite, task_id, height, width)
+    for episode in range(num_episodes):
+        observation, _ = env.reset(seed=seed + episode)
+        expert = ScriptedExpert(env)
+        expert.reset()
+        for _ in range(episode_length):
+            action = expert.act()
+            dataset.add_frame(
+                {
+                    "observation.state": observation["agent_pos"],
+                    "action": action.astype(np.float32),
+                    "observation.images.main": observation["pixels"]["main"],
+                    "task": env.task_description,
+                }
+            )
+            observation, *_ = env.step(action)
+        dataset.save_episode()
+    dataset.finalize()
+    env.close()
+    return dataset

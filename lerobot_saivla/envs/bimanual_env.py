@@ -1,0 +1,322 @@
+"""`saivla_bimanual`: two 7-DoF Franka Panda arms with parallel-jaw hands at a table (the paper's dual-arm setup,
+D = 16), as a Gymnasium env.
+
+Observation (LeRobot's env conventions, so `preprocess_observation` maps it to `observation.images.<cam>` and
+`observation.state`):
+    ``pixels``: {"main": (H, W, 3) uint8, and "left_wrist" / "right_wrist" when `wrist_cameras=True`}
+    ``agent_pos``: (16,) float32 — per arm, left first: 7 joint angles (rad) and the finger opening (m, 0..0.04).
+Action: (16,) absolute joint-position targets in the same layout (rad, and m for the hands).
+
+Control runs at 20 Hz (`CONTROL_FPS`) over a 2 ms physics step (25 substeps). Safety: each action is clipped to
+the joint limits and to a maximum change per step (Franka's joint velocity limits × 50 ms; 1 cm for the hands);
+a target that would put a fingertip below the table top or outside the workspace box is rejected (the previous
+target is held); NaN / inf or wrong-shape actions raise (or, with ``invalid_action="reject"``, are held and
+flagged); a physics divergence ends the episode with ``info["physics_diverged"]``.
+
+Camera calibration (intrinsics K, extrinsics R, t in the OpenCV convention) is exposed by `camera_calibration`
+and in ``info["camera_calibration"]`` at reset, not as per-frame observations.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from lerobot_saivla.envs.model import (
+    ACTION_DIM,
+    ACTION_HIGH,
+    ACTION_LOW,
+    ARMS,
+    CONTROL_FPS,
+    HOME_STATE,
+    JOINT_VELOCITY_LIMIT,
+    N_SUBSTEPS,
+    BimanualIndex,
+    compile_bimanual_model,
+)
+from lerobot_saivla.envs.tasks import MOVE_TOLERANCE, POT_INNER_RADIUS, POT_RIM_HEIGHT, TaskSpec, get_task
+
+MAX_TARGET_STEP = np.concatenate([JOINT_VELOCITY_LIMIT / CONTROL_FPS, [0.01]] * 2).astype(np.float32)
+"""Largest change of the commanded target per control step (rad for joints, m for the hands)."""
+WORKSPACE_LOW = np.array([-0.7, -0.65, 0.02])  # m: box for the grasp centre; z floor keeps the pads above the table
+WORKSPACE_HIGH = np.array([0.6, 0.65, 1.0])
+DEFAULT_IMAGE_SIZE = (800, 1028)  # (H, W): the paper's main view, captured at 1028x800
+
+
+def camera_calibration_from_model(model, data, camera: str, height: int, width: int) -> dict[str, object]:
+    """Exact pinhole calibration of a MuJoCo camera for an (height, width) image, OpenCV convention.
+
+    K = [[f, 0, cx], [0, f, cy], [0, 0, 1]] with f = (H / 2) / tan(fovy / 2), cx = W / 2, cy = H / 2 (pixel
+    centres at half-integers: pixel (u, v) covers [u, u + 1) x [v, v + 1)). Extrinsics map world to camera:
+    x_cam = R x_world + t, with the camera's z forward, x right and y down in the image.
+    """
+    cam = model.camera(camera)
+    fovy = math.radians(float(cam.fovy[0]))
+    focal = (height / 2.0) / math.tan(fovy / 2.0)
+    intrinsics = np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
+    # MuJoCo cameras look along -z with +y up; OpenCV looks along +z with +y down: flip y and z.
+    cam_to_world = data.cam_xmat[cam.id].reshape(3, 3)  # columns: camera axes in world
+    rotation = np.diag([1.0, -1.0, -1.0]) @ cam_to_world.T
+    translation = -rotation @ data.cam_xpos[cam.id]
+    return {"K": intrinsics, "R": rotation, "t": translation, "width": width, "height": height, "convention": "opencv"}
+
+
+def project_points(points: np.ndarray, calibration: dict) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) → pixel coordinates (N, 2) (u right, v down) and depth (N,) along the optical axis."""
+    cam = points @ np.asarray(calibration["R"]).T + np.asarray(calibration["t"])  # (N, 3)
+    depth = cam[:, 2]
+    pixels = cam @ np.asarray(calibration["K"]).T  # (N, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = pixels[:, :2] / pixels[:, 2:3]
+    return uv, depth
+
+
+class SaiVLABimanualEnv(gym.Env):
+    """The bimanual tabletop env for one task of a suite (see `lerobot_saivla.envs.tasks`).
+
+    Args:
+        task: suite name, "put_in_pot" or "move_by_distance".
+        task_id: index of the task within the suite.
+        observation_height / observation_width: main-view size (default 800 x 1028, the paper's; 256 x 256 for
+            fast runs). Wrist cameras render at `wrist_size`.
+        wrist_cameras: add the physical wrist cameras of both hands to the observation.
+        invalid_action: "raise" (default) or "reject" (hold the previous target, ``info["action_rejected"]``).
+        render_mode: "rgb_array" (the main view).
+    """
+
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
+
+    def __init__(
+        self,
+        task: str = "put_in_pot",
+        task_id: int = 0,
+        observation_height: int = DEFAULT_IMAGE_SIZE[0],
+        observation_width: int = DEFAULT_IMAGE_SIZE[1],
+        wrist_cameras: bool = False,
+        wrist_size: tuple[int, int] = (128, 128),
+        invalid_action: str = "raise",
+        render_mode: str | None = "rgb_array",
+    ) -> None:
+        super().__init__()
+        if invalid_action not in ("raise", "reject"):
+            raise ValueError(f"invalid_action must be 'raise' or 'reject', got {invalid_action!r}.")
+        if not (16 <= observation_height <= 1028 and 16 <= observation_width <= 1028):
+            raise ValueError(
+                f"Main view size must be within 16..1028 pixels per side, got {observation_height}x{observation_width}."
+            )
+        self.spec_task: TaskSpec = get_task(task, task_id)
+        self.suite, self.task_id = task, task_id
+        self.image_size = (observation_height, observation_width)
+        self.wrist_cameras = wrist_cameras
+        self.wrist_size = tuple(wrist_size)
+        self.invalid_action = invalid_action
+        self.render_mode = render_mode
+
+        import mujoco
+
+        self._mujoco = mujoco
+        self.has_pot = self.spec_task.pot_region is not None
+        self.model = compile_bimanual_model([self.spec_task.obj], wrist_cameras=wrist_cameras, with_pot=self.has_pot)
+        self.data = mujoco.MjData(self.model)
+        self.index = BimanualIndex(self.model)
+        self._scratch = mujoco.MjData(self.model)  # for forward kinematics of candidate targets
+        self._object_body = self.model.body(self.spec_task.obj.name).id
+        self._object_qpos = self.model.joint(f"{self.spec_task.obj.name}_free").qposadr[0]
+        self._object_qvel = self.model.joint(f"{self.spec_task.obj.name}_free").dofadr[0]
+        self._object_geom = self.model.geom(f"{self.spec_task.obj.name}_geom").id
+        self._pad_geoms = {self.model.geom(f"{arm}/{side}_pad").id for arm in ARMS for side in ("left", "right")}
+        self._renderers: dict[tuple[int, int], object] = {}
+
+        cameras = {"main": spaces.Box(0, 255, (*self.image_size, 3), np.uint8)}
+        if wrist_cameras:
+            cameras.update({f"{arm}_wrist": spaces.Box(0, 255, (*self.wrist_size, 3), np.uint8) for arm in ARMS})
+        self.observation_space = spaces.Dict(
+            {
+                "pixels": spaces.Dict(cameras),
+                # Joint / hand positions stay within their limits up to contact penetration (0.05 margin).
+                "agent_pos": spaces.Box(ACTION_LOW - 0.05, ACTION_HIGH + 0.05, (ACTION_DIM,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (ACTION_DIM,), np.float32)
+        self._target = HOME_STATE.copy()
+        self._start_xy = np.zeros(2)
+        self._start_yaw = 0.0
+
+    # Task text, as LeRobot's evaluation loop asks for it (`env.call("task_description")`).
+
+    @property
+    def task_description(self) -> str:
+        return self.spec_task.instruction
+
+    @property
+    def task(self) -> str:
+        return self.spec_task.instruction
+
+    @property
+    def prompt_fields(self) -> dict[str, object]:
+        return self.spec_task.prompt_fields
+
+    # Calibration.
+
+    def camera_names(self) -> list[str]:
+        return ["main", *([f"{arm}/wrist" for arm in ARMS] if self.wrist_cameras else [])]
+
+    def camera_calibration(self, camera: str = "main") -> dict[str, object]:
+        """K, R, t of a camera for the image size this env renders it at (wrist cameras move with the hand)."""
+        height, width = self.image_size if camera == "main" else self.wrist_size
+        return camera_calibration_from_model(self.model, self.data, camera, height, width)
+
+    # Gymnasium API.
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        mujoco = self._mujoco
+        mujoco.mj_resetDataKeyframe(self.model, self.data, self.index.home_key)
+        task = self.spec_task
+        if self.has_pot:
+            self.data.mocap_pos[self.model.body("pot").mocapid[0]] = [*self._sample(task.pot_region), 0.0]
+        xy = self._sample(task.object_region)
+        yaw = self.np_random.uniform(-math.pi / 6, math.pi / 6) if task.obj.shape != "sphere" else 0.0
+        position = [*xy, task.obj.half_height + 0.001]
+        quat = self._yaw_quat(yaw)
+        self.data.qpos[self._object_qpos : self._object_qpos + 7] = [*position, *quat]
+        mujoco.mj_forward(self.model, self.data)
+        for _ in range(N_SUBSTEPS * 4):  # let the object settle on the table
+            mujoco.mj_step(self.model, self.data)
+        self._target = HOME_STATE.copy()
+        self._start_xy = self.data.xpos[self._object_body][:2].copy()
+        self._start_yaw = self._object_yaw()
+        info = self._info()
+        info["camera_calibration"] = {name: self.camera_calibration(name) for name in self.camera_names()}
+        return self._observation(), info
+
+    def step(self, action):
+        flags = {"action_clamped": False, "action_rejected": False, "workspace_violation": False}
+        action = self._validated_action(action, flags)
+        if action is not None:
+            limited = np.clip(action, ACTION_LOW, ACTION_HIGH)
+            limited = np.clip(limited, self._target - MAX_TARGET_STEP, self._target + MAX_TARGET_STEP)
+            flags["action_clamped"] = bool(np.any(np.abs(limited - action) > 1e-6))
+            if self._inside_workspace(limited):
+                self._target = limited.astype(np.float32)
+            else:
+                flags["workspace_violation"] = True
+        self.data.ctrl[self.index.actuators] = self._target
+        warnings_before = self._warning_count()
+        for _ in range(N_SUBSTEPS):
+            self._mujoco.mj_step(self.model, self.data)
+        # mj_step leaves positions one substep behind qpos: refresh them so that the rendered view, the sites and
+        # the returned state describe the same instant.
+        self._mujoco.mj_forward(self.model, self.data)
+        diverged = self._warning_count() > warnings_before or not np.all(np.isfinite(self.data.qpos))
+        info = self._info()
+        info.update(flags)
+        info["physics_diverged"] = diverged
+        if diverged:
+            self._mujoco.mj_resetDataKeyframe(self.model, self.data, self.index.home_key)
+            self._mujoco.mj_forward(self.model, self.data)
+            info["is_success"] = False
+        success = bool(info["is_success"])
+        return self._observation(), float(success), success or diverged, False, info
+
+    def render(self):
+        return self._render("main", self.image_size)
+
+    def close(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+
+    # Internals.
+
+    def _sample(self, region) -> np.ndarray:
+        (x0, x1), (y0, y1) = region
+        return np.array([self.np_random.uniform(x0, x1), self.np_random.uniform(y0, y1)])
+
+    @staticmethod
+    def _yaw_quat(yaw: float) -> list[float]:
+        return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+    def _object_yaw(self) -> float:
+        w, x, y, z = self.data.xquat[self._object_body]
+        return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+    def _warning_count(self) -> int:
+        """MuJoCo's instability warnings (it resets the state itself when it issues one)."""
+        mjwarn = self._mujoco.mjtWarning
+        unstable = (mjwarn.mjWARN_BADQPOS, mjwarn.mjWARN_BADQVEL, mjwarn.mjWARN_BADQACC)
+        return sum(int(self.data.warning[int(w)].number) for w in unstable)
+
+    def _validated_action(self, action, flags: dict) -> np.ndarray | None:
+        array = np.asarray(action, dtype=np.float64)
+        problem = None
+        if array.shape != (ACTION_DIM,):
+            problem = (
+                f"Expected an action of shape ({ACTION_DIM},): per arm 7 joint targets (rad) and 1 hand opening "
+                f"(m), left arm first; got shape {array.shape}."
+            )
+        elif not np.all(np.isfinite(array)):
+            problem = f"The action contains NaN/inf at indices {np.flatnonzero(~np.isfinite(array)).tolist()}."
+        if problem is None:
+            return array
+        if self.invalid_action == "raise":
+            raise ValueError(problem + " Pass invalid_action='reject' to hold the previous target instead.")
+        flags["action_rejected"] = True
+        return None
+
+    def _inside_workspace(self, target: np.ndarray) -> bool:
+        scratch = self._scratch
+        scratch.qpos[:] = self.data.qpos
+        scratch.qpos[self.index.arm_qpos] = target
+        self._mujoco.mj_kinematics(self.model, scratch)
+        for arm in ARMS:
+            tip = scratch.site_xpos[self.index.tcp_sites[arm]]
+            if np.any(tip < WORKSPACE_LOW) or np.any(tip > WORKSPACE_HIGH):
+                return False
+        return True
+
+    def _object_touched_by_hand(self) -> bool:
+        for contact in self.data.contact[: self.data.ncon]:
+            pair = {int(contact.geom1), int(contact.geom2)}
+            if self._object_geom in pair and pair & self._pad_geoms:
+                return True
+        return False
+
+    def _info(self) -> dict:
+        task = self.spec_task
+        position = self.data.xpos[self._object_body]
+        speed = float(np.linalg.norm(self.data.qvel[self._object_qvel : self._object_qvel + 3]))
+        released = not self._object_touched_by_hand()
+        info = {"task": task.instruction, "is_success": False}
+        if task.suite == "put_in_pot":
+            pot = self.data.mocap_pos[self.model.body("pot").mocapid[0]]
+            radial = float(np.linalg.norm(position[:2] - pot[:2]))
+            info["pot_distance"] = radial
+            info["is_success"] = bool(radial < POT_INNER_RADIUS and position[2] < POT_RIM_HEIGHT and released)
+        else:
+            goal = self._start_xy + np.asarray(task.displacement)
+            error = float(np.linalg.norm(position[:2] - goal))
+            yaw_error = (self._object_yaw() - self._start_yaw + math.pi) % (2 * math.pi) - math.pi
+            info["position_error"] = error
+            info["orientation_error"] = abs(yaw_error)
+            info["is_success"] = bool(error <= MOVE_TOLERANCE and released and speed < 0.02)
+        return info
+
+    def _render(self, camera: str, size: tuple[int, int]) -> np.ndarray:
+        if size not in self._renderers:
+            self._renderers[size] = self._mujoco.Renderer(self.model, height=size[0], width=size[1])
+        renderer = self._renderers[size]
+        renderer.update_scene(self.data, camera)
+        return renderer.render()
+
+    def _observation(self) -> dict:
+        pixels = {"main": self._render("main", self.image_size)}
+        if self.wrist_cameras:
+            for arm in ARMS:
+                pixels[f"{arm}_wrist"] = self._render(f"{arm}/wrist", self.wrist_size)
+        state = self.data.qpos[self.index.arm_qpos].astype(np.float32)
+        return {"pixels": pixels, "agent_pos": state}

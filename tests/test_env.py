@@ -1,0 +1,246 @@
+"""The bimanual MuJoCo env `saivla_bimanual` (model, tasks, safety, calibration, LeRobot integration)."""
+
+import math
+import warnings
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import lerobot_saivla.envs  # noqa: F401  (registers the gym ids)
+from lerobot_saivla.envs import GYM_IDS
+from lerobot_saivla.envs.bimanual_env import MAX_TARGET_STEP, SaiVLABimanualEnv, project_points
+from lerobot_saivla.envs.expert import GRIPPER_STEP, JOINT_STEP, ScriptedExpert
+from lerobot_saivla.envs.kinematics import forward_kinematics
+from lerobot_saivla.envs.model import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    ARMS,
+    HOME_STATE,
+    build_bimanual_spec,
+    compile_bimanual_model,
+)
+from lerobot_saivla.envs.tasks import OBJECTS, TASKS
+
+SIZE = 48
+
+
+@pytest.fixture
+def env():
+    env = SaiVLABimanualEnv("put_in_pot", 0, SIZE, SIZE)
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("suite", list(GYM_IDS))
+def test_gymnasium_check_env_passes_for_every_suite(suite):
+    env = gym.make(GYM_IDS[suite], task_id=0, observation_height=SIZE, observation_width=SIZE)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a checker warning fails the test...
+        # ...except its advice to normalise Box actions: ours are physical joint targets, by design.
+        warnings.filterwarnings("ignore", message=".*symmetric and normalized space.*")
+        check_env(env.unwrapped, skip_render_check=False)
+    env.close()
+
+
+@pytest.mark.parametrize("with_pot", [True, False])
+def test_mjcf_compiles_and_steps_one_second_under_random_control_without_warnings(with_pot):
+    model = compile_bimanual_model(list(OBJECTS.values()), wrist_cameras=True, with_pot=with_pot)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+    rng = np.random.default_rng(0)
+    low, high = model.actuator_ctrlrange.T
+    for step in range(int(1.0 / model.opt.timestep)):
+        if step % 25 == 0:
+            data.ctrl[:] = rng.uniform(low, high)
+        mujoco.mj_step(model, data)
+    assert all(w.number == 0 for w in data.warning), [(i, w.number) for i, w in enumerate(data.warning) if w.number]
+    assert np.all(np.isfinite(data.qpos))
+
+
+def test_model_structure():
+    spec = build_bimanual_spec([OBJECTS["red cube"]])
+    model = spec.compile()
+    for arm in ARMS:
+        assert [model.joint(f"{arm}/joint{i}").name for i in range(1, 8)]
+        assert model.site(f"{arm}/tcp") and model.camera(f"{arm}/wrist")
+    assert model.nu == 16 and model.key("home")
+    # Franka joint limits on every arm joint.
+    np.testing.assert_allclose(model.jnt_range[model.joint("left/joint4").id], [-3.0718, -0.0698])
+    np.testing.assert_allclose(model.jnt_range[model.joint("right/joint6").id], [-0.0175, 3.7525])
+
+
+def test_same_seed_gives_identical_observations(env):
+    first, _ = env.reset(seed=7)
+    trajectory_a = [env.step(HOME_STATE + 0.01)[0] for _ in range(3)]
+    second, _ = env.reset(seed=7)
+    trajectory_b = [env.step(HOME_STATE + 0.01)[0] for _ in range(3)]
+    for a, b in zip([first, *trajectory_a], [second, *trajectory_b], strict=True):
+        assert np.array_equal(a["pixels"]["main"], b["pixels"]["main"])
+        assert np.array_equal(a["agent_pos"], b["agent_pos"])
+    third, _ = env.reset(seed=8)
+    assert not np.array_equal(first["pixels"]["main"], third["pixels"]["main"])
+
+
+def test_observation_layout_and_task_text(env):
+    observation, info = env.reset(seed=0)
+    assert observation["pixels"]["main"].shape == (SIZE, SIZE, 3) and observation["pixels"]["main"].dtype == np.uint8
+    assert observation["agent_pos"].shape == (16,) and observation["agent_pos"].dtype == np.float32
+    np.testing.assert_allclose(observation["agent_pos"], HOME_STATE, atol=1e-3)
+    assert env.task_description == info["task"] == "put the red cube into the pot"
+    assert set(env.prompt_fields) == {"goal", "constraints", "objects", "failure_cases", "environment"}
+    assert "camera_calibration" in info and set(info["camera_calibration"]["main"]) >= {"K", "R", "t"}
+
+
+def test_wrist_cameras_are_optional_observations():
+    env = SaiVLABimanualEnv("move_by_distance", 2, SIZE, SIZE, wrist_cameras=True, wrist_size=(24, 32))
+    observation, info = env.reset(seed=0)
+    assert set(observation["pixels"]) == {"main", "left_wrist", "right_wrist"}
+    assert observation["pixels"]["left_wrist"].shape == (24, 32, 3)
+    assert set(info["camera_calibration"]) == {"main", "left/wrist", "right/wrist"}
+    env.close()
+
+
+def test_actions_are_clipped_to_limits_and_per_step_change(env):
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(HOME_STATE + 1.0)  # far beyond the per-step limit
+    assert info["action_clamped"]
+    joints = [i for i in range(16) if i % 8 != 7]  # the hands start fully open: +1 m is clipped to the limit
+    np.testing.assert_allclose(np.abs(env._target - HOME_STATE)[joints], MAX_TARGET_STEP[joints], rtol=1e-5)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.full(16, 100.0, dtype=np.float32))
+    assert info["action_clamped"] and np.all(env._target <= ACTION_HIGH) and np.all(env._target >= ACTION_LOW)
+
+
+def test_workspace_guard_holds_targets_that_would_hit_the_table(env):
+    env.reset(seed=0)
+    target = HOME_STATE.copy()
+    infos = []
+    for _ in range(60):  # push the left elbow down until the hand would go through the table
+        target[1] += math.radians(5)
+        target[3] += math.radians(3)
+        *_, info = env.step(target)
+        infos.append(info)
+    assert any(i["workspace_violation"] for i in infos)
+    tcp = env.data.site_xpos[env.index.tcp_sites["left"]]
+    assert tcp[2] > 0.0  # the grasp centre never went below the table top
+
+
+def test_bad_actions_raise_or_are_rejected(env):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(16,\).*got shape \(15,\)"):
+        env.step(np.zeros(15))
+    with pytest.raises(ValueError, match=r"NaN/inf at indices \[3\]"):
+        env.step(np.where(np.arange(16) == 3, np.nan, HOME_STATE))
+    rejecting = SaiVLABimanualEnv("put_in_pot", 0, SIZE, SIZE, invalid_action="reject")
+    rejecting.reset(seed=0)
+    before = rejecting._target.copy()
+    *_, info = rejecting.step(np.full(16, np.inf))
+    assert info["action_rejected"] and np.array_equal(rejecting._target, before)
+    rejecting.close()
+
+
+def test_physics_divergence_ends_the_episode_with_a_flag(env):
+    env.reset(seed=0)
+    env.data.qvel[:] = 1e12  # blow the simulation up
+    _, _, terminated, _, info = env.step(HOME_STATE)
+    assert info["physics_diverged"] and terminated and not info["is_success"]
+    observation, _ = env.reset(seed=0)  # and the env is usable again
+    assert np.all(np.isfinite(observation["agent_pos"]))
+
+
+def test_projection_of_the_end_effectors_matches_the_rendered_marker_within_one_pixel():
+    env = SaiVLABimanualEnv("put_in_pot", 0, 240, 320)
+    env.reset(seed=0)
+    target = HOME_STATE.copy()
+    target[[0, 3, 8, 11]] += np.radians([10, 8, -12, 6])  # move both hands away from the home pose
+    for _ in range(10):
+        env.step(target)
+    calibration = env.camera_calibration("main")
+    # The same robot with a small visual-only marker sphere at each end-effector site, in the env's state.
+    spec = build_bimanual_spec([OBJECTS["red cube"]], wrist_cameras=False)
+    for arm in ARMS:
+        spec.body(f"{arm}/hand").add_geom(
+            name=f"{arm}/marker", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.03, 0, 0],
+            pos=list(env.model.site_pos[env.index.tcp_sites[arm]]), contype=0, conaffinity=0, rgba=[0, 1, 0, 1],
+            group=5,
+        )  # fmt: skip
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    data.qpos[:] = env.data.qpos
+    data.mocap_pos[:] = env.data.mocap_pos
+    mujoco.mj_forward(model, data)
+    renderer = mujoco.Renderer(model, 240, 320)
+    renderer.enable_segmentation_rendering()
+    only_markers = mujoco.MjvOption()
+    only_markers.geomgroup[:] = 0
+    only_markers.geomgroup[5] = 1  # nothing occludes the markers
+    renderer.update_scene(data, "main", scene_option=only_markers)
+    segmentation = renderer.render()  # (H, W, 2): object id, object type
+    for arm in ARMS:
+        marker = model.geom(f"{arm}/marker").id
+        mask = (segmentation[..., 0] == marker) & (segmentation[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
+        rows, cols = np.nonzero(mask)
+        assert len(rows) > 10, f"{arm} marker not visible"
+        rendered = np.array([cols.mean() + 0.5, rows.mean() + 0.5])  # centroid in pixel-centre coordinates
+        position = env.data.site_xpos[env.index.tcp_sites[arm]]
+        np.testing.assert_allclose(data.geom_xpos[marker], position, atol=1e-9)
+        (projected,), (depth,) = project_points(position[None], calibration)
+        assert depth > 0
+        assert np.abs(projected - rendered).max() < 1.0, (arm, projected, rendered)
+    renderer.close()
+    env.close()
+
+
+def test_forward_kinematics_from_state_matches_the_simulator(env):
+    env.reset(seed=0)
+    target = HOME_STATE.copy()
+    target[[0, 3, 9, 12]] += np.radians([4, -3, -5, 2])
+    for _ in range(20):
+        observation, *_ = env.step(target)
+    poses = forward_kinematics(observation["agent_pos"])
+    for arm in ARMS:
+        site = env.index.tcp_sites[arm]
+        np.testing.assert_allclose(poses[arm]["position"], env.data.site_xpos[site], atol=1e-5)
+        np.testing.assert_allclose(poses[arm]["rotation"].flatten(), env.data.site_xmat[site], atol=1e-5)
+    batch = forward_kinematics(np.stack([observation["agent_pos"]] * 3))
+    assert batch["left"]["position"].shape == (3, 3)
+    with pytest.raises(ValueError, match=r"\(16,\) or \(N, 16\)"):
+        forward_kinematics(np.zeros(7))
+
+
+@pytest.mark.parametrize(("suite", "task_id"), [("put_in_pot", 0), ("put_in_pot", 9), ("move_by_distance", 3)])
+def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
+    env = SaiVLABimanualEnv(suite, task_id, 32, 32)
+    observation, _ = env.reset(seed=1_000_123)
+    expert = ScriptedExpert(env)
+    expert.reset()
+    previous = observation["agent_pos"].copy()
+    commands = [previous]
+    for _ in range(env.spec_task.max_steps):
+        action = expert.act()
+        commands.append(action)
+        observation, _, terminated, _, info = env.step(action)
+        assert not info["action_clamped"] and not info["workspace_violation"]
+        if terminated:
+            break
+    assert info["is_success"], info
+    steps = np.abs(np.diff(np.array(commands), axis=0))  # (T, 16)
+    joint_dims = [i for i in range(16) if i % 8 != 7]
+    assert steps[:, joint_dims].max() <= JOINT_STEP + 1e-6  # inside the ternary grid's 1° per step
+    assert steps[:, [7, 15]].max() <= GRIPPER_STEP + 1e-6
+    env.close()
+
+
+def test_tasks_have_instructions_prompts_and_horizons():
+    assert len(TASKS["put_in_pot"]) == 10 and len(TASKS["move_by_distance"]) == 10
+    instructions = {t.instruction for suite in TASKS.values() for t in suite}
+    assert len(instructions) == 20 - 5  # put_in_pot: 5 objects x 2 placements share an instruction per object
+    assert TASKS["move_by_distance"][0].instruction == "move the red cube left by 10 cm"
+    assert TASKS["move_by_distance"][0].displacement == (0.0, 0.1)
+    with pytest.raises(ValueError, match=r"task ids 0\.\.9"):
+        SaiVLABimanualEnv("put_in_pot", 10, SIZE, SIZE)
+    with pytest.raises(ValueError, match="Unknown task suite"):
+        SaiVLABimanualEnv("fold", 0, SIZE, SIZE)
