@@ -62,3 +62,4 @@ def test_wheel_ships_the_embedded_model(tmp_path):
     assert "lerobot_policy_saivla.py" in names
     for file in embedded_cerebrum_dir().iterdir():
         assert f"lerobot_saivla/cerebrum/assets/tiny_qwen3_vl/{file.name}" in names
+    assert {"lerobot_saivla/envs/assets/panda_arm.xml", "lerobot_saivla/envs/assets/scene.xml"} <= names

@@ -19,6 +19,7 @@ from lerobot_saivla.envs.model import (
     ACTION_LOW,
     ARMS,
     HOME_STATE,
+    ClothSpec,
     build_bimanual_spec,
     compile_bimanual_model,
 )
@@ -45,9 +46,9 @@ def test_gymnasium_check_env_passes_for_every_suite(suite):
     env.close()
 
 
-@pytest.mark.parametrize("with_pot", [True, False])
-def test_mjcf_compiles_and_steps_one_second_under_random_control_without_warnings(with_pot):
-    model = compile_bimanual_model(list(OBJECTS.values()), wrist_cameras=True, with_pot=with_pot)
+@pytest.mark.parametrize(("with_pot", "cloth"), [(True, None), (False, None), (False, ClothSpec())])
+def test_mjcf_compiles_and_steps_one_second_under_random_control_without_warnings(with_pot, cloth):
+    model = compile_bimanual_model(list(OBJECTS.values()), wrist_cameras=True, with_pot=with_pot, cloth=cloth)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
     rng = np.random.default_rng(0)
@@ -211,7 +212,15 @@ def test_forward_kinematics_from_state_matches_the_simulator(env):
         forward_kinematics(np.zeros(7))
 
 
-@pytest.mark.parametrize(("suite", "task_id"), [("put_in_pot", 0), ("put_in_pot", 9), ("move_by_distance", 3)])
+@pytest.mark.parametrize(
+    ("suite", "task_id"),
+    [
+        ("put_in_pot", 0),
+        ("put_in_pot", 9),
+        ("move_by_distance", 3),
+        pytest.param("fold_cloth", 2, marks=pytest.mark.integration),  # cloth physics: ~20 s
+    ],
+)
 def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
     env = SaiVLABimanualEnv(suite, task_id, 32, 32)
     observation, _ = env.reset(seed=1_000_123)
@@ -235,9 +244,9 @@ def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
 
 
 def test_tasks_have_instructions_prompts_and_horizons():
-    assert len(TASKS["put_in_pot"]) == 10 and len(TASKS["move_by_distance"]) == 10
+    assert [len(TASKS[s]) for s in ("put_in_pot", "move_by_distance", "fold_cloth")] == [10, 10, 5]
     instructions = {t.instruction for suite in TASKS.values() for t in suite}
-    assert len(instructions) == 20 - 5  # put_in_pot: 5 objects x 2 placements share an instruction per object
+    assert len(instructions) == 25 - 5  # put_in_pot: 5 objects x 2 placements share an instruction per object
     assert TASKS["move_by_distance"][0].instruction == "move the red cube left by 10 cm"
     assert TASKS["move_by_distance"][0].displacement == (0.0, 0.1)
     with pytest.raises(ValueError, match=r"task ids 0\.\.9"):

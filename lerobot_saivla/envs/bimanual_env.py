@@ -38,7 +38,14 @@ from lerobot_saivla.envs.model import (
     BimanualIndex,
     compile_bimanual_model,
 )
-from lerobot_saivla.envs.tasks import MOVE_TOLERANCE, POT_INNER_RADIUS, POT_RIM_HEIGHT, TaskSpec, get_task
+from lerobot_saivla.envs.tasks import (
+    FOLD_TOLERANCE,
+    MOVE_TOLERANCE,
+    POT_INNER_RADIUS,
+    POT_RIM_HEIGHT,
+    TaskSpec,
+    get_task,
+)
 
 MAX_TARGET_STEP = np.concatenate([JOINT_VELOCITY_LIMIT / CONTROL_FPS, [0.01]] * 2).astype(np.float32)
 """Largest change of the commanded target per control step (rad for joints, m for the hands)."""
@@ -119,15 +126,22 @@ class SaiVLABimanualEnv(gym.Env):
         import mujoco
 
         self._mujoco = mujoco
-        self.has_pot = self.spec_task.pot_region is not None
-        self.model = compile_bimanual_model([self.spec_task.obj], wrist_cameras=wrist_cameras, with_pot=self.has_pot)
+        task = self.spec_task
+        self.has_pot = task.pot_region is not None
+        self.model = compile_bimanual_model(
+            [task.obj] if task.obj else [], wrist_cameras=wrist_cameras, with_pot=self.has_pot, cloth=task.cloth
+        )
         self.data = mujoco.MjData(self.model)
         self.index = BimanualIndex(self.model)
         self._scratch = mujoco.MjData(self.model)  # for forward kinematics of candidate targets
-        self._object_body = self.model.body(self.spec_task.obj.name).id
-        self._object_qpos = self.model.joint(f"{self.spec_task.obj.name}_free").qposadr[0]
-        self._object_qvel = self.model.joint(f"{self.spec_task.obj.name}_free").dofadr[0]
-        self._object_geom = self.model.geom(f"{self.spec_task.obj.name}_geom").id
+        if task.obj is not None:
+            self._object_body = self.model.body(task.obj.name).id
+            self._object_qpos = self.model.joint(f"{task.obj.name}_free").qposadr[0]
+            self._object_qvel = self.model.joint(f"{task.obj.name}_free").dofadr[0]
+            self._object_geom = self.model.geom(f"{task.obj.name}_geom").id
+        if task.cloth is not None:  # each cloth vertex is a body with x, y, z slide joints
+            vertex_bodies = [self.model.body(f"cloth_{i}").id for i in range(task.cloth.count**2)]
+            self._cloth_x_qpos = self.model.body_jntadr[vertex_bodies]  # first joint of each vertex: x
         self._pad_geoms = {self.model.geom(f"{arm}/{side}_pad").id for arm in ARMS for side in ("left", "right")}
         self._renderers: dict[tuple[int, int], object] = {}
 
@@ -180,16 +194,20 @@ class SaiVLABimanualEnv(gym.Env):
         if self.has_pot:
             self.data.mocap_pos[self.model.body("pot").mocapid[0]] = [*self._sample(task.pot_region), 0.0]
         xy = self._sample(task.object_region)
-        yaw = self.np_random.uniform(-math.pi / 6, math.pi / 6) if task.obj.shape != "sphere" else 0.0
-        position = [*xy, task.obj.half_height + 0.001]
-        quat = self._yaw_quat(yaw)
-        self.data.qpos[self._object_qpos : self._object_qpos + 7] = [*position, *quat]
+        if task.cloth is not None:
+            self.data.qpos[self._cloth_x_qpos] += xy[0]
+            self.data.qpos[self._cloth_x_qpos + 1] += xy[1]
+        else:
+            yaw = self.np_random.uniform(-math.pi / 6, math.pi / 6) if task.obj.shape != "sphere" else 0.0
+            position = [*xy, task.obj.half_height + 0.001]
+            self.data.qpos[self._object_qpos : self._object_qpos + 7] = [*position, *self._yaw_quat(yaw)]
         mujoco.mj_forward(self.model, self.data)
         for _ in range(N_SUBSTEPS * 4):  # let the object settle on the table
             mujoco.mj_step(self.model, self.data)
         self._target = HOME_STATE.copy()
-        self._start_xy = self.data.xpos[self._object_body][:2].copy()
-        self._start_yaw = self._object_yaw()
+        if task.obj is not None:
+            self._start_xy = self.data.xpos[self._object_body][:2].copy()
+            self._start_yaw = self._object_yaw()
         info = self._info()
         info["camera_calibration"] = {name: self.camera_calibration(name) for name in self.camera_names()}
         return self._observation(), info
@@ -279,19 +297,41 @@ class SaiVLABimanualEnv(gym.Env):
                 return False
         return True
 
-    def _object_touched_by_hand(self) -> bool:
+    def _touched_by_hand(self) -> bool:
+        """Whether a finger pad touches the task object (or, for cloth tasks, any cloth vertex)."""
         for contact in self.data.contact[: self.data.ncon]:
-            pair = {int(contact.geom1), int(contact.geom2)}
-            if self._object_geom in pair and pair & self._pad_geoms:
+            geoms = {int(g) for g in contact.geom}
+            if not geoms & self._pad_geoms:
+                continue
+            if self.spec_task.cloth is not None and max(int(f) for f in contact.flex) >= 0:
+                return True
+            if self.spec_task.obj is not None and self._object_geom in geoms:
                 return True
         return False
 
+    def fold_plan(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """For cloth tasks: (arm, current position of the corner to pick, of the corner to lay it on)."""
+        cloth, vertices = self.spec_task.cloth, self.data.flexvert_xpos
+        return [
+            (arm, vertices[cloth.vertex(*start)].copy(), vertices[cloth.vertex(*goal)].copy())
+            for arm, start, goal in self.spec_task.folds
+        ]
+
     def _info(self) -> dict:
         task = self.spec_task
+        info = {"task": task.instruction, "is_success": False}
+        if task.cloth is not None:
+            vertices = self.data.flexvert_xpos
+            errors = [
+                float(np.linalg.norm(vertices[task.cloth.vertex(*s)] - vertices[task.cloth.vertex(*g)]))
+                for _, s, g in task.folds
+            ]
+            info["fold_error"] = max(errors)
+            info["is_success"] = bool(max(errors) < FOLD_TOLERANCE and not self._touched_by_hand())
+            return info
         position = self.data.xpos[self._object_body]
         speed = float(np.linalg.norm(self.data.qvel[self._object_qvel : self._object_qvel + 3]))
-        released = not self._object_touched_by_hand()
-        info = {"task": task.instruction, "is_success": False}
+        released = not self._touched_by_hand()
         if task.suite == "put_in_pot":
             pot = self.data.mocap_pos[self.model.body("pot").mocapid[0]]
             radial = float(np.linalg.norm(position[:2] - pot[:2]))

@@ -5,8 +5,9 @@ Every commanded joint moves at most `JOINT_STEP` per control step (0.9°, inside
 far inside Franka's velocity limits) and the hand at most `GRIPPER_STEP` (inside the tokenizer's gripper δ, 5 %
 of its 4 cm range), so a SaiVLA policy can track the demonstrations on its ternary grid.
 
-Phases: above the object → down to the grasp → close → lift → over the goal → down → open → up → hold.
-The other arm holds its home pose.
+Pick-and-place phases: above the object → down to the grasp → close → lift → over the goal → down → open → up.
+The other arm holds its home pose. Cloth folds: each arm pinches a corner, carries it in an arc over the cloth
+and lays it on the opposite corner; both arms move at once.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ GRASP_HEIGHT = 0.025  # m: lowest grasp-centre height above the table
 APPROACH_HEIGHT = 0.12  # m above the grasp height
 CARRY_HEIGHT = 0.17  # m: grasp-centre height while carrying
 POT_RELEASE_HEIGHT = 0.13  # m: grasp-centre height when releasing over the pot
+CLOTH_PINCH_HEIGHT = 0.021  # m: grasp-centre height that pinches a cloth corner (pads just above the table)
+CLOTH_ARC_HEIGHT = 0.10  # m: top of the arc a cloth corner travels when folded
+CLOTH_PINCH_INSET = 0.008  # m: the pinch point lies this far inside the corner along its bisector
 
 
 @dataclass
@@ -58,8 +62,47 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+class _ArmController:
+    """Follows one arm's list of phases: a Cartesian carrot, DLS IK, per-step joint and hand rate limits."""
+
+    def __init__(self, expert: ScriptedExpert, arm: str, phases: list[Phase], rotation: np.ndarray) -> None:
+        model = expert.env.model
+        self.expert, self.arm, self.phases, self.rotation = expert, arm, phases, rotation
+        self.offset = ARMS.index(arm) * 8  # slice of this arm in the 16-D action
+        self.dofs = np.array([model.joint(f"{arm}/{j}").dofadr[0] for j in ARM_JOINTS])
+        self.qpos_adr = np.array([model.joint(f"{arm}/{j}").qposadr[0] for j in ARM_JOINTS])
+        self.site = model.site(f"{arm}/tcp").id
+        self.phase_index, self.settle_left = 0, None
+
+    @property
+    def done(self) -> bool:
+        return self.phase_index >= len(self.phases)
+
+    def step(self, command: np.ndarray) -> None:
+        """Write this arm's next 8 targets into ``command`` (16,)."""
+        if self.done:
+            return
+        phase = self.phases[self.phase_index]
+        sl = slice(self.offset, self.offset + 7)
+        q = command[sl].astype(np.float64)
+        tcp = self.expert._fk(self.qpos_adr, self.site, q)
+        delta = phase.position - tcp
+        distance = float(np.linalg.norm(delta))
+        carrot = tcp + delta * min(1.0, CARTESIAN_STEP / max(distance, 1e-9))
+        q_goal = self.expert._ik(self, q, carrot)
+        command[sl] = np.clip(q + np.clip(q_goal - q, -JOINT_STEP, JOINT_STEP), JOINT_LOWER, JOINT_UPPER)
+        gripper = command[self.offset + 7]
+        command[self.offset + 7] = gripper + np.clip(phase.gripper - gripper, -GRIPPER_STEP, GRIPPER_STEP)
+        reached = distance < phase.tolerance and abs(command[self.offset + 7] - phase.gripper) < 1e-6
+        if reached:
+            self.settle_left = phase.settle if self.settle_left is None else self.settle_left - 1
+            if self.settle_left <= 0:
+                self.phase_index += 1
+                self.settle_left = None
+
+
 class ScriptedExpert:
-    """Expert for one `SaiVLABimanualEnv` (either suite). Call `reset()` after `env.reset()`, then `act()`.
+    """Expert for one `SaiVLABimanualEnv` (any suite). Call `reset()` after `env.reset()`, then `act()`.
 
     Args:
         env: the (unwrapped) env; the expert reads its MuJoCo model and state, never writes them.
@@ -70,114 +113,116 @@ class ScriptedExpert:
 
         self._mujoco = mujoco
         self.env = env
-        model = env.model
-        self.scratch = mujoco.MjData(model)
-        self.arm = env.spec_task.arm
-        self.arm_offset = ARMS.index(self.arm) * 8  # slice of this arm in the 16-D action
-        self.dofs = np.array([model.joint(f"{self.arm}/{j}").dofadr[0] for j in ARM_JOINTS])
-        self.qpos_adr = np.array([model.joint(f"{self.arm}/{j}").qposadr[0] for j in ARM_JOINTS])
-        self.site = model.site(f"{self.arm}/tcp").id
-        self.phases: list[Phase] = []
-        self.command = np.zeros(16, dtype=np.float32)
+        self.scratch = mujoco.MjData(env.model)
+        self.controllers: list[_ArmController] = []
 
     # Planning.
 
     def reset(self) -> None:
         env = self.env
-        self.command = env._target.copy()
-        self.phase_index, self.settle_left = 0, None
         task = env.spec_task
+        if task.suite == "fold_cloth":
+            self.controllers = [self._plan_fold(arm, start, goal) for arm, start, goal in env.fold_plan()]
+            return
         position = env.data.xpos[env._object_body].copy()
         grasp_z = max(position[2], GRASP_HEIGHT)
-        # Orientation: the home hand orientation turned about world z to square the fingers with the object.
-        self._fk(self.command[self.arm_offset : self.arm_offset + 7])
-        home_rotation = self.scratch.site_xmat[self.site].reshape(3, 3).copy()
         yaw = 0.0
-        if task.obj.shape == "box":
-            object_yaw = env._object_yaw()
-            yaw = (object_yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
-        self.rotation = _rot_z(yaw) @ home_rotation
-        above = np.array([position[0], position[1], grasp_z + APPROACH_HEIGHT])
+        if task.obj.shape == "box":  # square the fingers with the box faces
+            yaw = (env._object_yaw() + math.pi / 4) % (math.pi / 2) - math.pi / 4
         grasp = np.array([position[0], position[1], grasp_z])
-        lift = np.array([position[0], position[1], CARRY_HEIGHT])
         if task.suite == "put_in_pot":
             pot = env.data.mocap_pos[env.model.body("pot").mocapid[0]]
-            over = np.array([pot[0], pot[1], CARRY_HEIGHT])
             release = np.array([pot[0], pot[1], POT_RELEASE_HEIGHT])
         else:
             dx, dy = task.displacement
-            goal = grasp + np.array([dx, dy, 0.0])
-            over = np.array([goal[0], goal[1], CARRY_HEIGHT])
-            release = goal + np.array([0.0, 0.0, 0.002])
-        self.phases = [
-            Phase(above, GRIPPER_OPEN),
+            release = grasp + np.array([dx, dy, 0.002])
+        phases = [
+            Phase(grasp + np.array([0.0, 0.0, APPROACH_HEIGHT]), GRIPPER_OPEN),
             Phase(grasp, GRIPPER_OPEN, settle=2, tolerance=0.003),
             Phase(grasp, GRIPPER_CLOSED, settle=6),
-            Phase(lift, GRIPPER_CLOSED),
-            Phase(over, GRIPPER_CLOSED),
+            Phase(np.array([grasp[0], grasp[1], CARRY_HEIGHT]), GRIPPER_CLOSED),
+            Phase(np.array([release[0], release[1], CARRY_HEIGHT]), GRIPPER_CLOSED),
             Phase(release, GRIPPER_CLOSED, settle=4, tolerance=0.003),
             Phase(release, GRIPPER_OPEN, settle=4),
             Phase(release + np.array([0.0, 0.0, 0.10]), GRIPPER_OPEN),
         ]
+        self.controllers = [_ArmController(self, task.arm, phases, self._home_rotation(task.arm, yaw))]
+
+    def _plan_fold(self, arm: str, start: np.ndarray, goal: np.ndarray) -> _ArmController:
+        """Pinch a cloth corner at ``start``, carry it in an arc and drop it onto ``goal``.
+
+        The fingers close across the corner's bisector, so both pads land on the table beside the cloth and
+        sweep the corner tip between them (pads descending onto the cloth would pierce its thin mesh).
+        """
+        centre = self.env.data.flexvert_xpos.mean(axis=0)
+        bisector = (start - centre)[:2] / max(float(np.linalg.norm((start - centre)[:2])), 1e-9)
+        across = np.array([-bisector[1], bisector[0]])  # desired closing axis
+        home = self._home_rotation(arm, 0.0)
+        closing = home[:2, 1] / max(float(np.linalg.norm(home[:2, 1])), 1e-9)  # hand y axis = closing axis
+        yaw = math.atan2(closing[0] * across[1] - closing[1] * across[0], float(closing @ across))
+        yaw = (yaw + math.pi / 2) % math.pi - math.pi / 2  # the two pads are symmetric
+        inward = np.array([*(-CLOTH_PINCH_INSET * bisector), 0.0])
+        pinch = np.array([start[0], start[1], CLOTH_PINCH_HEIGHT]) + inward
+        lay = np.array([goal[0], goal[1], CLOTH_PINCH_HEIGHT + 0.03])  # drop the corner from above the stack
+        middle = (pinch + lay) / 2.0
+        phases = [
+            Phase(pinch + np.array([0.0, 0.0, 0.08]), GRIPPER_OPEN),
+            Phase(pinch, GRIPPER_OPEN, settle=2, tolerance=0.003),
+            Phase(pinch, GRIPPER_CLOSED, settle=6),
+            Phase(np.array([middle[0], middle[1], CLOTH_ARC_HEIGHT]), GRIPPER_CLOSED, tolerance=0.01),
+            Phase(lay, GRIPPER_CLOSED, settle=4),
+            Phase(lay, GRIPPER_OPEN, settle=8),
+            Phase(lay + np.array([0.0, 0.0, 0.08]), GRIPPER_OPEN),
+        ]
+        return _ArmController(self, arm, phases, self._home_rotation(arm, yaw))
+
+    def _home_rotation(self, arm: str, yaw: float) -> np.ndarray:
+        """The home hand orientation (pointing down), turned by ``yaw`` about the world z axis."""
+        offset = ARMS.index(arm) * 8
+        qpos_adr = np.array([self.env.model.joint(f"{arm}/{j}").qposadr[0] for j in ARM_JOINTS])
+        site = self.env.model.site(f"{arm}/tcp").id
+        self._fk(qpos_adr, site, self.env._target[offset : offset + 7].astype(np.float64))
+        return _rot_z(yaw) @ self.scratch.site_xmat[site].reshape(3, 3).copy()
 
     # Execution.
 
     @property
     def done(self) -> bool:
-        return self.phase_index >= len(self.phases)
+        return all(controller.done for controller in self.controllers)
 
     def act(self) -> np.ndarray:
-        """The next 16-D absolute target (this arm moves, the other holds)."""
-        if self.done:
-            return self.command.copy()
-        phase = self.phases[self.phase_index]
-        self.command = self.env._target.copy()  # continue from what the env accepted (safety may hold a target)
-        sl = slice(self.arm_offset, self.arm_offset + 7)
-        q = self.command[sl].astype(np.float64)
-        tcp = self._fk(q)
-        delta = phase.position - tcp
-        distance = float(np.linalg.norm(delta))
-        carrot = tcp + delta * min(1.0, CARTESIAN_STEP / max(distance, 1e-9))
-        q_goal = self._ik(q, carrot, self.rotation)
-        q_new = q + np.clip(q_goal - q, -JOINT_STEP, JOINT_STEP)
-        self.command[sl] = np.clip(q_new, JOINT_LOWER, JOINT_UPPER)
-        gripper = self.command[self.arm_offset + 7]
-        self.command[self.arm_offset + 7] = gripper + np.clip(phase.gripper - gripper, -GRIPPER_STEP, GRIPPER_STEP)
-
-        reached = distance < phase.tolerance and abs(self.command[self.arm_offset + 7] - phase.gripper) < 1e-6
-        if reached:
-            self.settle_left = phase.settle if self.settle_left is None else self.settle_left - 1
-            if self.settle_left <= 0:
-                self.phase_index += 1
-                self.settle_left = None
-        return self.command.copy()
+        """The next 16-D absolute target (planned arms move, the others hold)."""
+        command = self.env._target.copy()  # continue from what the env accepted (safety may hold a target)
+        for controller in self.controllers:
+            controller.step(command)
+        return command
 
     # Kinematics on the scratch data (the env's own model, so the expert's FK is the sim's FK).
 
-    def _fk(self, q: np.ndarray) -> np.ndarray:
+    def _fk(self, qpos_adr: np.ndarray, site: int, q: np.ndarray) -> np.ndarray:
+        """Position of ``site`` with the arm joints at ``qpos_adr`` set to ``q`` (the rest as measured)."""
         scratch = self.scratch
         scratch.qpos[:] = self.env.data.qpos
-        scratch.qpos[self.qpos_adr] = q
+        scratch.qpos[qpos_adr] = q
         self._mujoco.mj_kinematics(self.env.model, scratch)
         self._mujoco.mj_comPos(self.env.model, scratch)
-        return scratch.site_xpos[self.site].copy()
+        return scratch.site_xpos[site].copy()
 
-    def _ik(self, q: np.ndarray, position: np.ndarray, rotation: np.ndarray, iterations: int = 8) -> np.ndarray:
+    def _ik(self, controller: _ArmController, q: np.ndarray, position: np.ndarray, iterations: int = 8) -> np.ndarray:
         """Damped least squares on position + orientation, with a null-space pull towards the home posture."""
         model = self.env.model
         jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
         home = np.array(HOME_ARM_QPOS)
         q = q.copy()
         for _ in range(iterations):
-            tcp = self._fk(q)
-            current = self.scratch.site_xmat[self.site].reshape(3, 3)
-            error = np.concatenate([position - tcp, _rotvec(rotation @ current.T)])  # (6,)
+            tcp = self._fk(controller.qpos_adr, controller.site, q)
+            current = self.scratch.site_xmat[controller.site].reshape(3, 3)
+            error = np.concatenate([position - tcp, _rotvec(controller.rotation @ current.T)])  # (6,)
             if np.linalg.norm(error[:3]) < 1e-4 and np.linalg.norm(error[3:]) < 1e-3:
                 break
-            self._mujoco.mj_jacSite(model, self.scratch, jacp, jacr, self.site)
-            jac = np.vstack([jacp[:, self.dofs], jacr[:, self.dofs]])  # (6, 7)
+            self._mujoco.mj_jacSite(model, self.scratch, jacp, jacr, controller.site)
+            jac = np.vstack([jacp[:, controller.dofs], jacr[:, controller.dofs]])  # (6, 7)
             damped = jac.T @ np.linalg.inv(jac @ jac.T + 1e-4 * np.eye(6))  # (7, 6)
             null = np.eye(7) - damped @ jac
-            q = q + damped @ error + null @ (0.05 * (home - q))
-            q = np.clip(q, JOINT_LOWER, JOINT_UPPER)
+            q = np.clip(q + damped @ error + null @ (0.05 * (home - q)), JOINT_LOWER, JOINT_UPPER)
         return q

@@ -45,6 +45,33 @@ N_SUBSTEPS = round(1.0 / (CONTROL_FPS * TIMESTEP))  # 25 physics steps per contr
 
 
 @dataclass(frozen=True)
+class ClothSpec:
+    """A square cloth: a MuJoCo flexcomp grid of ``count`` x ``count`` vertices ``spacing`` m apart, with
+    inextensible edges (vertex radius 3 mm, 30 g). Vertex (ix, iy) has index ``ix * count + iy`` and rests at
+    x = (ix - (count - 1) / 2) * spacing, y likewise, about the table centre."""
+
+    count: int = 9
+    spacing: float = 0.025
+    mass: float = 0.03
+
+    @property
+    def half_extent(self) -> float:
+        return (self.count - 1) * self.spacing / 2.0
+
+    def vertex(self, ix: int, iy: int) -> int:
+        return ix * self.count + iy
+
+    def xml(self) -> str:
+        return (
+            f'<flexcomp name="cloth" type="grid" count="{self.count} {self.count} 1" '
+            f'spacing="{self.spacing} {self.spacing} {self.spacing}" pos="0 0 0.004" radius="0.003" dim="2" '
+            f'mass="{self.mass}" rgba="0.85 0.85 0.95 1">'
+            '<contact condim="3" selfcollide="none" solref="0.005 1" friction="1.2 0.05 0.001"/>'
+            '<edge equality="true" damping="0.02"/></flexcomp>'
+        )
+
+
+@dataclass(frozen=True)
 class ObjectSpec:
     """A graspable task object. Sizes are MuJoCo geom sizes (half extents / radius, half length), in metres."""
 
@@ -75,11 +102,21 @@ def _geom_type(shape: str):
     return types[shape]
 
 
-def build_bimanual_spec(objects: Sequence[ObjectSpec] = (), *, wrist_cameras: bool = True, with_pot: bool = True):
-    """The scene with both arms and ``objects`` (free bodies named by `ObjectSpec.name`) and a `home` key."""
+def build_bimanual_spec(
+    objects: Sequence[ObjectSpec] = (),
+    *,
+    wrist_cameras: bool = True,
+    with_pot: bool = True,
+    cloth: ClothSpec | None = None,
+):
+    """The scene with both arms, ``objects`` (free bodies named by `ObjectSpec.name`), an optional cloth, and
+    a `home` key."""
     import mujoco
 
-    scene = mujoco.MjSpec.from_file(str(SCENE_XML))
+    scene_xml = SCENE_XML.read_text()
+    if cloth is not None:  # flexcomp is an MJCF macro: it enters as XML, before the arms are attached
+        scene_xml = scene_xml.replace("</worldbody>", f"{cloth.xml()}\n  </worldbody>", 1)
+    scene = mujoco.MjSpec.from_string(scene_xml)
     if not with_pot:
         scene.delete(scene.body("pot"))
     for arm in ARMS:
@@ -117,9 +154,15 @@ def build_bimanual_spec(objects: Sequence[ObjectSpec] = (), *, wrist_cameras: bo
     return scene
 
 
-def compile_bimanual_model(objects: Sequence[ObjectSpec] = (), *, wrist_cameras: bool = True, with_pot: bool = True):
+def compile_bimanual_model(
+    objects: Sequence[ObjectSpec] = (),
+    *,
+    wrist_cameras: bool = True,
+    with_pot: bool = True,
+    cloth: ClothSpec | None = None,
+):
     """Compiled `mujoco.MjModel` of `build_bimanual_spec`."""
-    return build_bimanual_spec(objects, wrist_cameras=wrist_cameras, with_pot=with_pot).compile()
+    return build_bimanual_spec(objects, wrist_cameras=wrist_cameras, with_pot=with_pot, cloth=cloth).compile()
 
 
 class BimanualIndex:

@@ -8,13 +8,16 @@ a success criterion and a max horizon. All randomness is drawn from the env's RN
   hand touches it.
 - ``move_by_distance``: 10 tasks "move the <object> <direction> by <d> cm". Success: the object rests, released,
   within 1 cm (xy) of its start position plus the commanded displacement. Position and yaw errors are reported.
+- ``fold_cloth`` (experimental: the flex cloth makes physics ~10x slower): 5 tasks, half folds with both arms
+  and diagonal folds with one arm. Success: every folded corner lies within 3 cm of its target corner and no hand
+  touches the cloth.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from lerobot_saivla.envs.model import ObjectSpec
+from lerobot_saivla.envs.model import ClothSpec, ObjectSpec
 
 OBJECTS: dict[str, ObjectSpec] = {
     "red cube": ObjectSpec("red_cube", "box", (0.02, 0.02, 0.02), (0.85, 0.12, 0.1, 1.0)),
@@ -24,13 +27,14 @@ OBJECTS: dict[str, ObjectSpec] = {
     "purple ball": ObjectSpec("purple_ball", "sphere", (0.022,), (0.55, 0.2, 0.7, 1.0), mass=0.04),
 }
 
-SUITES = ("put_in_pot", "move_by_distance")
+SUITES = ("put_in_pot", "move_by_distance", "fold_cloth")
 DIRECTIONS = {"left": (0.0, 1.0), "right": (0.0, -1.0), "forward": (1.0, 0.0), "backward": (-1.0, 0.0)}
 """Directions in the world frame as seen from the robots: left = +y, forward = +x (away from the robots)."""
 
 POT_INNER_RADIUS = 0.065  # m, success radius of the object centre around the pot axis
 POT_RIM_HEIGHT = 0.085  # m
 MOVE_TOLERANCE = 0.01  # m, success tolerance of move_by_distance (paper: precision tasks, ≤ 1 cm)
+FOLD_TOLERANCE = 0.03  # m, each folded corner must lie within this distance of its target corner
 
 
 @dataclass(frozen=True)
@@ -46,11 +50,14 @@ class TaskSpec:
     pot_region: tuple[tuple[float, float], tuple[float, float]] | None = None
     direction: str | None = None
     distance_cm: float | None = None
-    prompt_extra: dict = field(default_factory=dict)
+    cloth: ClothSpec | None = None
+    # fold_cloth: (arm, corner to pick, corner to lay it on); corners as (ix, iy) vertex grid indices.
+    folds: tuple[tuple[str, tuple[int, int], tuple[int, int]], ...] = ()
+    fold_text: str = ""
 
     @property
-    def obj(self) -> ObjectSpec:
-        return OBJECTS[self.object_name]
+    def obj(self) -> ObjectSpec | None:
+        return OBJECTS.get(self.object_name)
 
     @property
     def displacement(self) -> tuple[float, float]:
@@ -64,6 +71,8 @@ class TaskSpec:
     def instruction(self) -> str:
         if self.suite == "put_in_pot":
             return f"put the {self.object_name} into the pot"
+        if self.suite == "fold_cloth":
+            return self.fold_text
         return f"move the {self.object_name} {self.direction} by {self.distance_cm:g} cm"
 
     @property
@@ -73,6 +82,10 @@ class TaskSpec:
             constraints = ["release the object inside the pot", "do not knock the pot", f"use the {self.arm} arm"]
             objects = [self.object_name, "pot"]
             failures = [f"the {self.object_name} slips from the hand", f"the {self.object_name} lands outside the pot"]
+        elif self.suite == "fold_cloth":
+            constraints = ["pinch the corners, do not drag the cloth", "lay the corners on their targets"]
+            objects = ["cloth"]
+            failures = ["a corner slips out of the hand", "the cloth is folded unevenly"]
         else:
             constraints = [f"end within {MOVE_TOLERANCE * 100:g} cm of the target", "keep the object upright"]
             objects = [self.object_name]
@@ -135,7 +148,48 @@ def _move_by_distance_tasks() -> list[TaskSpec]:
     ]
 
 
-TASKS: dict[str, list[TaskSpec]] = {"put_in_pot": _put_in_pot_tasks(), "move_by_distance": _move_by_distance_tasks()}
+def _fold_cloth_tasks() -> list[TaskSpec]:
+    """Half folds with both arms and diagonal folds with one arm. ix grows away from the robots (+x), iy to
+    their left (+y); corner n = count - 1."""
+    small, large = ClothSpec(count=9), ClothSpec(count=11)
+    specs = []
+    for cloth, text_size in ((small, ""), (large, " large")):
+        n = cloth.count - 1
+        specs.append(
+            (cloth, f"fold the{text_size} cloth in half towards the robots",
+             (("left", (n, n), (0, n)), ("right", (n, 0), (0, 0))))
+        )  # fmt: skip
+    n = small.count - 1
+    specs.insert(
+        1, (small, "fold the cloth in half away from the robots", (("left", (0, n), (n, n)), ("right", (0, 0), (n, 0))))
+    )
+    specs.insert(
+        2, (small, "fold the far left corner of the cloth onto the near right corner", (("left", (n, n), (0, 0)),))
+    )
+    specs.insert(
+        3, (small, "fold the far right corner of the cloth onto the near left corner", (("right", (n, 0), (0, n)),))
+    )
+    return [
+        TaskSpec(
+            suite="fold_cloth",
+            task_id=i,
+            object_name="cloth",
+            arm=folds[0][0],
+            object_region=((-0.02, 0.04), (-0.02, 0.02)),
+            max_steps=500,
+            cloth=cloth,
+            folds=folds,
+            fold_text=text,
+        )
+        for i, (cloth, text, folds) in enumerate(specs)
+    ]
+
+
+TASKS: dict[str, list[TaskSpec]] = {
+    "put_in_pot": _put_in_pot_tasks(),
+    "move_by_distance": _move_by_distance_tasks(),
+    "fold_cloth": _fold_cloth_tasks(),
+}
 
 
 def get_task(suite: str, task_id: int) -> TaskSpec:

@@ -120,6 +120,6 @@
     <position name="joint5" joint="joint5" class="panda_wrist"/>
     <position name="joint6" joint="joint6" class="panda_wrist" ctrlrange="-0.0175 3.7525"/>
     <position name="joint7" joint="joint7" class="panda_wrist"/>
-    <position name="gripper" joint="finger_joint1" kp="300" dampratio="1" ctrlrange="0 0.04" forcerange="-20 20"/>
+    <position name="gripper" joint="finger_joint1" kp="300" dampratio="1" ctrlrange="0 0.04" forcerange="-5 5"/>
   </actuator>
 </mujoco>

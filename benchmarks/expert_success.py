@@ -1,0 +1,136 @@
+"""Scripted-expert success on every task of the bimanual suites over fixed seeds (paper suites, issue acceptance:
+≥ 90 % on put_in_pot and move_by_distance).
+
+Seeds are drawn from the generators' range (≥ 1 000 000), disjoint from evaluation seeds.
+
+    python benchmarks/expert_success.py --seeds 20 --output-dir benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from tqdm import tqdm
+
+from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
+from lerobot_saivla.envs.tasks import TASKS
+
+
+def run_task(suite: str, task_id: int, seeds: int) -> dict:
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+
+    env = SaiVLABimanualEnv(suite, task_id, 16, 16)
+    episodes = []
+    for index in range(seeds):
+        seed = EVAL_SEED_LIMIT + 10_000 * task_id + index
+        env.reset(seed=seed)
+        expert = ScriptedExpert(env)
+        expert.reset()
+        info, steps = {}, 0
+        while steps < env.spec_task.max_steps:
+            _, _, terminated, _, info = env.step(expert.act())
+            steps += 1
+            if terminated:
+                break
+        episodes.append(
+            {
+                "seed": seed,
+                "success": bool(info["is_success"]),
+                "steps": steps,
+                "position_error": info.get("position_error"),
+                "orientation_error": info.get("orientation_error"),
+                "fold_error": info.get("fold_error"),
+                "interventions": int(info["action_clamped"] or info["workspace_violation"]),
+            }
+        )
+    env.close()
+    successes = [e["success"] for e in episodes]
+    row = {
+        "suite": suite,
+        "task_id": task_id,
+        "instruction": env.spec_task.instruction,
+        "episodes": len(episodes),
+        "success_rate": sum(successes) / len(successes),
+        "mean_steps": statistics.mean(e["steps"] for e in episodes),
+        "episodes_detail": episodes,
+    }
+    if suite == "move_by_distance":
+        errors = [e["position_error"] for e in episodes]
+        row["position_error_cm_median"] = 100 * statistics.median(errors)
+        row["position_error_cm_max"] = 100 * max(errors)
+        row["orientation_error_deg_median"] = statistics.median(e["orientation_error"] for e in episodes) * 57.29578
+    return row
+
+
+def to_markdown(report: dict) -> str:
+    lines = [
+        "# Scripted expert success on the bimanual suites",
+        "",
+        f"Command: `{report['command']}`  ",
+        f"{report['seeds']} seeds per task (from {EVAL_SEED_LIMIT}, the generators' range); wall time "
+        f"{report['wall_s']:.0f} s.",
+        "",
+        "| suite | task | instruction | success | mean steps | position error cm (median / max) "
+        "| yaw error ° (median) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in report["rows"]:
+        error = (
+            f"{row['position_error_cm_median']:.2f} / {row['position_error_cm_max']:.2f}"
+            if "position_error_cm_median" in row
+            else "–"
+        )
+        yaw = f"{row['orientation_error_deg_median']:.2f}" if "orientation_error_deg_median" in row else "–"
+        lines.append(
+            f"| {row['suite']} | {row['task_id']} | {row['instruction']} | {100 * row['success_rate']:.0f} % | "
+            f"{row['mean_steps']:.0f} | {error} | {yaw} |"
+        )
+    for suite, rate in report["suite_success"].items():
+        lines.append(f"\n**{suite}**: {100 * rate:.1f} % over all tasks and seeds.")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--suites", nargs="*", default=list(TASKS))
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    args = parser.parse_args(argv)
+    jobs = [(suite, task.task_id) for suite in args.suites for task in TASKS[suite]]
+    start = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        futures = [pool.submit(run_task, suite, task_id, args.seeds) for suite, task_id in jobs]
+        rows = [future.result() for future in tqdm(futures, desc="tasks")]
+    report = {
+        "command": "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+        "seeds": args.seeds,
+        "wall_s": time.perf_counter() - start,
+        "rows": rows,
+        "suite_success": {
+            suite: statistics.mean(r["success_rate"] for r in rows if r["suite"] == suite) for suite in args.suites
+        },
+    }
+    args.output_dir.mkdir(parents=True, exist_ok=True)
+    for path, text in (
+        (args.output_dir / "expert_success.json", json.dumps(report, indent=2)),
+        (args.output_dir / "expert_success.md", to_markdown(report)),
+    ):
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    print(to_markdown(report))
+
+
+if __name__ == "__main__":
+    main()
