@@ -38,9 +38,8 @@ def main() -> int:
             mujoco.mj_step(model, data)
         warnings = sum(w.number for w in data.warning)
         cameras = [model.camera(i).name for i in range(model.ncam)]
-        print(
-            f"mujoco {mujoco.__version__}: with_pot={with_pot} nq={model.nq} nu={model.nu} cameras={cameras} warnings={warnings}"
-        )
+        print(f"mujoco {mujoco.__version__}: with_pot={with_pot} nq={model.nq} nu={model.nu} cameras={cameras}")
+        print(f"  warnings after 1 s of random control: {warnings}")
         if warnings or model.nu != 16 or not np.all(np.isfinite(data.qpos)):
             return 1
     return 0
