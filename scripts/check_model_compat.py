@@ -26,8 +26,8 @@ def main() -> int:
         module.ObjectSpec("green_cylinder", "cylinder", (0.02, 0.025), (0, 1, 0, 1)),
         module.ObjectSpec("purple_ball", "sphere", (0.022,), (1, 0, 1, 1)),
     ]
-    for with_pot in (True, False):
-        model = module.compile_bimanual_model(objects, wrist_cameras=True, with_pot=with_pot)
+    for with_pot, cloth in ((True, None), (False, None), (False, module.ClothSpec())):
+        model = module.compile_bimanual_model(objects, wrist_cameras=True, with_pot=with_pot, cloth=cloth)
         data = mujoco.MjData(model)
         mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
         rng = np.random.default_rng(0)
@@ -38,7 +38,10 @@ def main() -> int:
             mujoco.mj_step(model, data)
         warnings = sum(w.number for w in data.warning)
         cameras = [model.camera(i).name for i in range(model.ncam)]
-        print(f"mujoco {mujoco.__version__}: with_pot={with_pot} nq={model.nq} nu={model.nu} cameras={cameras}")
+        print(
+            f"mujoco {mujoco.__version__}: with_pot={with_pot} cloth={cloth is not None} nq={model.nq} nu={model.nu} "
+            f"cameras={cameras}"
+        )
         print(f"  warnings after 1 s of random control: {warnings}")
         if warnings or model.nu != 16 or not np.all(np.isfinite(data.qpos)):
             return 1
