@@ -18,12 +18,11 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
-from contextlib import nullcontext
 from pathlib import Path
 
 import torch
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -176,7 +175,7 @@ def run(args: argparse.Namespace) -> dict:
         rows.append(row)
         print(json.dumps(row, indent=2))
     return {
-        "command": "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+        "command": command_line(),
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
@@ -233,18 +232,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
-    with nullcontext():
-        report = run(args)
-    args.output_dir.mkdir(parents=True, exist_ok=True)
-    stem = args.output_dir / "cerebellum_latency"
-    for path, text in (
-        (stem.with_suffix(".json"), json.dumps(report, indent=2)),
-        (stem.with_suffix(".md"), to_markdown(report)),
-    ):
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    print(to_markdown(report))
+    report = run(args)
+    write_report(args.output_dir, "cerebellum_latency", report, to_markdown(report))
 
 
 if __name__ == "__main__":

@@ -14,9 +14,10 @@ import json
 import os
 import platform
 import subprocess
-import sys
 import time
 from pathlib import Path
+
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
 
 os.environ["LP_NUM_THREADS"] = "1"
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         for row in rows[:-1]:
             row["ratio_to_aloha"] = row["steps_per_s"] / aloha
     report = {
-        "command": "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+        "command": command_line(),
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "mujoco": mujoco.__version__},
         "one_core": "sched_setaffinity({0}), LP_NUM_THREADS=1",
         "steps": args.steps,
@@ -109,15 +110,7 @@ def main(argv: list[str] | None = None) -> None:
         target = f"≥ {row['target']}" if row["target"] else "–"
         lines.append(f"| {row['env']} | {row['view']} | {row['steps_per_s']:.1f} | {target} | {ratio} |")
     markdown = "\n".join(lines) + "\n"
-    args.output_dir.mkdir(parents=True, exist_ok=True)
-    for path, text in (
-        (args.output_dir / "env_speed.json", json.dumps(report, indent=2)),
-        (args.output_dir / "env_speed.md", markdown),
-    ):
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    print(markdown)
+    write_report(args.output_dir, "env_speed", report, markdown)
 
 
 if __name__ == "__main__":

@@ -9,13 +9,13 @@ Seeds are drawn from the generators' range (≥ 1 000 000), disjoint from evalua
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
         futures = [pool.submit(run_task, suite, task_id, args.seeds) for suite, task_id in jobs]
         rows = [future.result() for future in tqdm(futures, desc="tasks")]
     report = {
-        "command": "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+        "command": command_line(),
         "seeds": args.seeds,
         "wall_s": time.perf_counter() - start,
         "rows": rows,
@@ -121,15 +121,7 @@ def main(argv: list[str] | None = None) -> None:
             suite: statistics.mean(r["success_rate"] for r in rows if r["suite"] == suite) for suite in args.suites
         },
     }
-    args.output_dir.mkdir(parents=True, exist_ok=True)
-    for path, text in (
-        (args.output_dir / "expert_success.json", json.dumps(report, indent=2)),
-        (args.output_dir / "expert_success.md", to_markdown(report)),
-    ):
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    print(to_markdown(report))
+    write_report(args.output_dir, "expert_success", report, to_markdown(report))
 
 
 if __name__ == "__main__":
