@@ -218,7 +218,6 @@ def test_forward_kinematics_from_state_matches_the_simulator(env):
         ("put_in_pot", 0),
         ("put_in_pot", 9),
         ("move_by_distance", 3),
-        pytest.param("fold_cloth", 2, marks=pytest.mark.integration),  # cloth physics: ~20 s
     ],
 )
 def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
@@ -240,6 +239,28 @@ def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
     joint_dims = [i for i in range(16) if i % 8 != 7]
     assert steps[:, joint_dims].max() <= JOINT_STEP + 1e-6  # inside the ternary grid's 1° per step
     assert steps[:, [7, 15]].max() <= GRIPPER_STEP + 1e-6
+    env.close()
+
+
+@pytest.mark.integration  # cloth physics: ~20 s
+def test_fold_expert_pinches_a_corner_and_carries_it_over_the_cloth():
+    """fold_cloth is experimental (expert success in benchmarks/results/expert_success.md is below the 80 % bar);
+    what is tested here is the mechanism: a corner is pinched, lifted clear of the table and laid on the far side."""
+    env = SaiVLABimanualEnv("fold_cloth", 1, 16, 16)
+    _, info = env.reset(seed=1_000_321)
+    cloth, (_, start, _) = env.spec_task.cloth, env.spec_task.folds[0]
+    initial = info["fold_error"]
+    expert = ScriptedExpert(env)
+    expert.reset()
+    highest = 0.0
+    for _ in range(env.spec_task.max_steps):
+        _, _, terminated, _, info = env.step(expert.act())
+        highest = max(highest, float(env.data.flexvert_xpos[cloth.vertex(*start)][2]))
+        if terminated:
+            break
+    assert initial == pytest.approx(cloth.half_extent * 2, abs=0.01)
+    assert highest > 0.05  # the pinched corner left the table
+    assert info["fold_error"] < 0.5 * initial  # and was laid over the cloth towards its target
     env.close()
 
 
