@@ -255,6 +255,26 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     # LeRobot policy API.
 
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg=None,
+        dataset_meta=None,
+    ):
+        """Our model card (`hub_cards/saivla_model_card.md`) for `push_model_to_hub`; renders offline."""
+        from lerobot_saivla.hub import render_model_card
+
+        command = None
+        if cfg is not None:
+            command = (
+                f"lerobot-train --policy.type=saivla --dataset.repo_id={dataset_repo_id} "
+                f"--steps={cfg.steps} --batch_size={cfg.batch_size}"
+            )
+        return render_model_card(self.config, dataset_repo_id, license=license, tags=tags, training_command=command)
+
     def get_optim_params(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
 

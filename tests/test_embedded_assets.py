@@ -63,3 +63,4 @@ def test_wheel_ships_the_embedded_model(tmp_path):
     for file in embedded_cerebrum_dir().iterdir():
         assert f"lerobot_saivla/cerebrum/assets/tiny_qwen3_vl/{file.name}" in names
     assert {"lerobot_saivla/envs/assets/panda_arm.xml", "lerobot_saivla/envs/assets/scene.xml"} <= names
+    assert "lerobot_saivla/hub_cards/saivla_model_card.md" in names

@@ -14,6 +14,7 @@ from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES
 
 BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_make_env_builds_multi_task_vector_envs_and_act_steps_them():
@@ -74,12 +75,26 @@ def test_lerobot_eval_runs_a_saivla_checkpoint_on_the_sim(tmp_path):
     assert train.returncode == 0, train.stderr[-4000:]
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
     evaluation = subprocess.run(
-        [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=saivla_bimanual",
-         "--env.task=put_in_pot", "--env.task_ids=[0]", "--env.observation_height=32",
-         "--env.observation_width=32", "--env.episode_length=12", "--eval.n_episodes=1", "--eval.batch_size=1",
+        [str(BIN / "lerobot-eval"), f"--config_path={REPO / 'configs/env/saivla_bimanual_put_in_pot.json'}",
+         f"--policy.path={checkpoint}", "--env.task_ids=[0]", "--env.observation_height=32",
+         "--env.observation_width=32", "--env.episode_length=12", "--eval.n_episodes=1",
          "--policy.device=cpu", f"--output_dir={tmp_path / 'eval'}"],
         capture_output=True, text=True, timeout=900, env=env,
     )  # fmt: skip
     assert evaluation.returncode == 0, evaluation.stdout[-3000:] + evaluation.stderr[-4000:]
     results = json.loads(next((tmp_path / "eval").rglob("eval_info.json")).read_text())
     assert results["overall"]["n_episodes"] == 1
+
+
+@pytest.mark.parametrize("preset", sorted((REPO / "configs" / "env").glob("*.json")), ids=lambda p: p.stem)
+def test_env_presets_parse_as_eval_configs(preset):
+    import draccus
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    import lerobot_saivla  # noqa: F401  (registers saivla_bimanual)
+
+    with draccus.config_type("json"):
+        config = draccus.parse(EvalPipelineConfig, str(preset), args=[])
+    assert config.env.type == "saivla_bimanual"
+    assert config.env.suites == [json.loads(preset.read_text())["env"]["task"]]
+    assert config.env.features["pixels/main"].shape == (256, 256, 3)

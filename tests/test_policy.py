@@ -133,6 +133,12 @@ def test_save_and_load_give_identical_parameters_and_actions(policy, dataset, tm
         assert torch.equal(policy.select_action(observation), loaded.select_action(observation))
 
 
+def test_policy_renders_its_own_model_card_offline(policy):
+    card = policy.generate_model_card("local/saivla_tiny", "saivla", None, ["sim"])  # as push_model_to_hub calls it
+    assert "library_name: lerobot" in str(card) and "- saivla" in str(card) and "- sim" in str(card)
+    assert "K = 4 steps × D = 4 dims" in card.text
+
+
 def test_two_cameras_and_another_action_width(tmp_path):
     root = tmp_path / "two_cams"
     make_tiny_dataset(root, num_episodes=1, episode_length=12, cameras=("main", "wrist"))

@@ -1,0 +1,36 @@
+"""The `saivla` model card renders offline from the package data with valid Hub metadata."""
+
+import pytest
+import yaml
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_saivla import SaiVLAConfig
+from lerobot_saivla.hub import render_model_card
+
+
+@pytest.fixture
+def config():
+    config = SaiVLAConfig(device="cpu", cerebrum_model_id="embedded:tiny-qwen3-vl", cerebrum_hidden_size=64)
+    config.input_features = {"observation.images.main": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 256, 256))}
+    config.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(16,))}
+    return config
+
+
+def test_card_has_valid_metadata_and_the_architecture(config):
+    card = render_model_card(config, "local/saivla_bimanual", tags=["bimanual"], training_command="lerobot-train ...")
+    metadata = yaml.safe_load(str(card).split("---")[1])
+    assert metadata["library_name"] == "lerobot" and metadata["pipeline_tag"] == "robotics"
+    assert {"lerobot", "saivla", "robotics", "bimanual"} <= set(metadata["tags"])
+    assert metadata["datasets"] == "local/saivla_bimanual" and metadata["license"] == "apache-2.0"
+    text = card.text
+    assert "`embedded:tiny-qwen3-vl`" in text and "Nc = 24" in text and "K = 20 steps × D = 16 dims" in text
+    assert "random weights and no language understanding" in text  # honest about the embedded Cerebrum
+    assert "lerobot-train ..." in text and "@article{shi2026saivla0" in text
+    assert "## Evaluation" not in text
+
+
+def test_card_includes_an_evaluation_table_when_given(config):
+    rows = [{"task": "put_in_pot/0", "success": "0.80 ± 0.05", "jitter": "0.01", "jerk": "0.2", "latency": "40 / 12",
+             "sr_cn": "0.3"}]  # fmt: skip
+    card = render_model_card(config, "local/x", evaluation=rows)
+    assert "| put_in_pot/0 | 0.80 ± 0.05 | 0.01 | 0.2 | 40 / 12 | 0.3 |" in card.text
