@@ -9,6 +9,7 @@ Seeds are drawn from the generators' range (≥ 1 000 000), disjoint from evalua
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import time
@@ -80,16 +81,14 @@ def to_markdown(report: dict) -> str:
         f"{report['seeds']} seeds per task (from {EVAL_SEED_LIMIT}, the generators' range); wall time "
         f"{report['wall_s']:.0f} s.",
         "",
-        "| suite | task | instruction | success | mean steps | position error cm (median / max) "
+        "| suite | task | instruction | success | mean steps | position / fold error cm (median / max) "
         "| yaw error ° (median) |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in report["rows"]:
-        error = (
-            f"{row['position_error_cm_median']:.2f} / {row['position_error_cm_max']:.2f}"
-            if "position_error_cm_median" in row
-            else "–"
-        )
+        key = {"move_by_distance": "position_error", "fold_cloth": "fold_error"}.get(row["suite"])
+        errors = [100 * e[key] for e in row["episodes_detail"] if e.get(key) is not None] if key else []
+        error = f"{statistics.median(errors):.2f} / {max(errors):.2f}" if errors else "–"
         yaw = f"{row['orientation_error_deg_median']:.2f}" if "orientation_error_deg_median" in row else "–"
         lines.append(
             f"| {row['suite']} | {row['task_id']} | {row['instruction']} | {100 * row['success_rate']:.0f} % | "
@@ -106,7 +105,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--suites", nargs="*", default=list(TASKS))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument(
+        "--render-only", action="store_true", help="Rewrite the Markdown from the existing JSON, run nothing."
+    )
     args = parser.parse_args(argv)
+    if args.render_only:
+        report = json.loads((args.output_dir / "expert_success.json").read_text())
+        write_report(args.output_dir, "expert_success", report, to_markdown(report))
+        return
     jobs = [(suite, task.task_id) for suite in args.suites for task in TASKS[suite]]
     start = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
