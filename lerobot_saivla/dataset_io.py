@@ -14,6 +14,7 @@ import torch
 
 def load_episode_columns(root: str | Path, keys: Sequence[str]) -> dict[str, list[torch.Tensor]]:
     """{key: [episode tensor (T_i, width)]} for each requested column, episodes in index order."""
+    import pandas as pd
     import pyarrow.parquet as pq
 
     files = sorted(Path(root, "data").glob("**/*.parquet"))
@@ -30,8 +31,6 @@ def load_episode_columns(root: str | Path, keys: Sequence[str]) -> dict[str, lis
         if missing:
             raise KeyError(f"{file} lacks the columns {missing}; it has {table.column_names}.")
         tables.append(table.select(columns).to_pandas())
-    import pandas as pd
-
     frames = pd.concat(tables, ignore_index=True).sort_values(["episode_index", "frame_index"])
     episodes: dict[str, list[torch.Tensor]] = {key: [] for key in keys}
     for _, episode in frames.groupby("episode_index", sort=True):

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from lerobot_saivla.tokenizer import classes_to_labels, labels_to_classes
+
 
 @dataclass
 class ParaCATLossOutput:
@@ -54,7 +56,7 @@ def paracat_loss(
 
     log_p = torch.log_softmax(logits.float() / temperature, dim=-1)  # (B, K, D, 3)
     p = log_p.exp()
-    classes = (labels + 1).long()  # (B, K, D) in {0, 1, 2}
+    classes = labels_to_classes(labels)  # (B, K, D) in {0, 1, 2}
     target = torch.full_like(log_p, label_smoothing / 3.0)
     target.scatter_(-1, classes[..., None], 1.0 - label_smoothing + label_smoothing / 3.0)
     weight = class_weights.to(log_p)[torch.arange(dims, device=logits.device)[None, None, :], classes]  # (B, K, D)
@@ -90,14 +92,15 @@ def _decoding_stats(logits: Tensor, labels: Tensor, cell_mask: Tensor) -> dict[s
     log meters, available to callers): ``confusion_per_dim`` (D, 3, 3) counts [true class, predicted class],
     ``accuracy_per_dim`` (D,) and ``jitter_per_dim`` (D,).
     """
-    predicted = logits.argmax(-1) - 1  # (B, K, D)
+    predicted = classes_to_labels(logits.argmax(-1))  # (B, K, D)
     mask = cell_mask.bool()
     correct = (predicted == labels) & mask
     moving = (labels != 0) & mask
     resting = (labels == 0) & mask
     cells_per_dim = mask.sum((0, 1)).clamp_min(1)  # (D,)
-    classes_true, classes_pred = (labels + 1).long(), (predicted + 1).long()
-    pair_index = (classes_true * 3 + classes_pred).masked_fill(~mask, 9)  # (B, K, D); 9 = masked bin
+    pair_index = (labels_to_classes(labels) * 3 + labels_to_classes(predicted)).masked_fill(
+        ~mask, 9
+    )  # (B, K, D); 9 = masked bin
     confusion = torch.stack(
         [torch.bincount(pair_index[..., j].flatten(), minlength=10)[:9] for j in range(labels.shape[-1])]
     ).view(-1, 3, 3)  # (D, 3, 3)

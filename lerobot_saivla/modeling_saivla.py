@@ -211,7 +211,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     @property
     def text_encoder(self) -> CerebellumTextEncoder:
-        return self._frozen.get("text_encoder") or self.text_encoder_trainable
+        if "text_encoder" in self._frozen:
+            return self._frozen["text_encoder"]
+        return self.text_encoder_trainable
 
     @property
     def cerebrum(self) -> FrozenCerebrum:
@@ -370,13 +372,16 @@ class SaiVLAPolicy(PreTrainedPolicy):
         return self.pons(features.hidden_states, features.attention_mask.to(views.device))
 
     def _chunk_logits(self, batch: dict[str, Tensor], context: Tensor) -> Tensor:
-        size = self.config.image_size
+        size = tuple(self.config.image_size)
         views = torch.stack(
-            [nn.functional.interpolate(batch[k], size=size, mode="bilinear", antialias=True) for k in self.image_keys]
-            if any(tuple(batch[k].shape[-2:]) != tuple(size) for k in self.image_keys)
-            else [batch[k] for k in self.image_keys],
+            [
+                batch[key]
+                if tuple(batch[key].shape[-2:]) == size
+                else nn.functional.interpolate(batch[key], size=size, mode="bilinear", antialias=True)
+                for key in self.image_keys
+            ],
             dim=1,
-        )  # (B, V, 3, H, W)
+        )  # (B, V, 3, H, W): cameras of any size, resized to the ViT input
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
         return self.cerebellum(context, views, text, state)  # (B, K, D, 3)

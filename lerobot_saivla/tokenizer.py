@@ -321,9 +321,6 @@ class TernaryActionTokenizer:
         self._deadband = torch.tensor(calibration.deadband, dtype=torch.float64)  # (D,)
         self._speed_limit = torch.tensor(calibration.speed_limit, dtype=torch.float64)  # (D,)
 
-    labels_to_classes = staticmethod(labels_to_classes)
-    classes_to_labels = staticmethod(classes_to_labels)
-
     @property
     def action_dim(self) -> int:
         return self.calibration.action_dim

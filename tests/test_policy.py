@@ -53,6 +53,7 @@ def test_factory_resolves_policy_class_and_calibrates_from_the_dataset(policy):
     keys = policy.state_dict().keys()
     assert not any(k.startswith(("cerebrum", "_frozen", "text_encoder")) or ".vlm." in k for k in keys)
     assert "optimizer_step" in keys and "class_weights" in keys
+    assert policy.executor.config.temperature == policy.config.temperature_end  # inference uses the annealed τ
 
 
 def test_forward_returns_a_finite_loss_and_leaves_the_batch_unchanged(policy, dataset):
@@ -169,3 +170,15 @@ def test_bad_input_names_the_key_and_the_shapes(policy, dataset, mutate, message
     mutate(batch)
     with pytest.raises(ValueError, match=message):
         policy.forward(batch)
+
+
+def test_text_encoder_can_be_fine_tuned(dataset):
+    policy = _policy(dataset, freeze_text_encoder=False)
+    encoder_params = {id(p) for p in policy.text_encoder.encoder.parameters()}
+    assert encoder_params <= {id(p) for p in policy.get_optim_params()}
+    assert any(key.startswith("text_encoder_trainable.") for key in policy.state_dict())
+    batch = _batch(dataset, policy, indices=(0, 5))
+    policy.train()
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.text_encoder.encoder.parameters())

@@ -90,3 +90,33 @@ def test_frozen_text_encoder_is_frozen_and_memoised():
     assert torch.equal(tokens[0], tokens[2]) and not torch.equal(tokens[0], tokens[1])
     assert mask[1].sum() < mask.shape[1]  # short instruction is padded
     assert len(encoder._memo) == 2
+
+
+def test_rotary_positions_are_relative():
+    """RoPE: the attention score of a query at position i and a key at position j depends on i - j only."""
+    from lerobot_saivla.cerebellum import _rotate_half, rotary_tables
+
+    torch.manual_seed(0)
+    q, k = torch.randn(8), torch.randn(8)
+
+    def score(i, j):
+        cos, sin = rotary_tables(torch.tensor([[i, j]]), head_dim=8)  # (1, 1, 2, 8)
+        rq = q * cos[0, 0, 0] + _rotate_half(q) * sin[0, 0, 0]
+        rk = k * cos[0, 0, 1] + _rotate_half(k) * sin[0, 0, 1]
+        return float(rq @ rk)
+
+    assert score(3, 1) == pytest.approx(score(10, 8), abs=1e-5)
+    assert score(3, 1) == pytest.approx(score(22, 20), abs=1e-5)
+    assert score(3, 1) != pytest.approx(score(3, 2), abs=1e-3)
+
+
+def test_action_queries_are_positioned_by_their_time_step():
+    """The step index k is each action query's rotary position: the same query embedding placed at step 0 or at
+    step 2 gives different logits."""
+    cerebellum = _cerebellum(2, 1, chunk=3)
+    context, views = torch.randn(1, 4, 16), torch.rand(1, 1, 3, 32, 32)
+    base = cerebellum(context, views)
+    with torch.no_grad():
+        cerebellum.action_queries[[0, 2]] = cerebellum.action_queries[[2, 0]].clone()
+    swapped = cerebellum(context, views)
+    assert not torch.allclose(swapped[:, 0], base[:, 2], atol=1e-4)  # same query, different step position

@@ -47,14 +47,15 @@ class Phase:
     tolerance: float = 0.004  # m
 
 
-def _rotvec(rotation: np.ndarray) -> np.ndarray:
-    """Axis-angle vector of a rotation matrix."""
-    cos = np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)
-    angle = math.acos(cos)
-    if angle < 1e-9:
-        return np.zeros(3)
-    axis = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
-    return axis * (angle / (2.0 * math.sin(angle))) if angle < math.pi - 1e-6 else axis * 0.0
+def _rotation_error(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """World-frame axis-angle vector that turns ``current`` into ``goal`` (MuJoCo's quaternion maths, which
+    stays well defined near 180°)."""
+    import mujoco
+
+    quat, error = np.zeros(4), np.zeros(3)
+    mujoco.mju_mat2Quat(quat, (goal @ current.T).flatten())
+    mujoco.mju_quat2Vel(error, quat, 1.0)
+    return error
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -217,7 +218,7 @@ class ScriptedExpert:
         for _ in range(iterations):
             tcp = self._fk(controller.qpos_adr, controller.site, q)
             current = self.scratch.site_xmat[controller.site].reshape(3, 3)
-            error = np.concatenate([position - tcp, _rotvec(controller.rotation @ current.T)])  # (6,)
+            error = np.concatenate([position - tcp, _rotation_error(controller.rotation, current)])  # (6,)
             if np.linalg.norm(error[:3]) < 1e-4 and np.linalg.norm(error[3:]) < 1e-3:
                 break
             self._mujoco.mj_jacSite(model, self.scratch, jacp, jacr, controller.site)
