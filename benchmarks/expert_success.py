@@ -104,6 +104,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--suites", nargs="*", default=list(TASKS))
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--update",
+        action="store_true",
+        help="Rerun only --suites and keep the other suites' rows of the existing JSON (their command is kept too).",
+    )
     parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
     parser.add_argument(
         "--render-only", action="store_true", help="Rewrite the Markdown from the existing JSON, run nothing."
@@ -118,14 +123,21 @@ def main(argv: list[str] | None = None) -> None:
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         futures = [pool.submit(run_task, suite, task_id, args.seeds) for suite, task_id in jobs]
         rows = [future.result() for future in tqdm(futures, desc="tasks")]
-    report = {
-        "command": command_line(),
-        "seeds": args.seeds,
-        "wall_s": time.perf_counter() - start,
-        "rows": rows,
-        "suite_success": {
-            suite: statistics.mean(r["success_rate"] for r in rows if r["suite"] == suite) for suite in args.suites
-        },
+    report = {"command": command_line(), "seeds": args.seeds, "wall_s": time.perf_counter() - start, "rows": rows}
+    previous = args.output_dir / "expert_success.json"
+    if args.update and previous.exists():
+        old = json.loads(previous.read_text())
+        if old["seeds"] != args.seeds:
+            raise SystemExit(
+                f"--update needs the same --seeds as the existing report ({old['seeds']}), got {args.seeds}."
+            )
+        kept = [r for r in old["rows"] if r["suite"] not in args.suites]
+        report["rows"] = sorted(kept + rows, key=lambda r: (list(TASKS).index(r["suite"]), r["task_id"]))
+        report["command"] = f"{old['command']}; then {report['command']}"
+        report["wall_s"] += old["wall_s"]
+    suites = dict.fromkeys(r["suite"] for r in report["rows"])
+    report["suite_success"] = {
+        suite: statistics.mean(r["success_rate"] for r in report["rows"] if r["suite"] == suite) for suite in suites
     }
     write_report(args.output_dir, "expert_success", report, to_markdown(report))
 

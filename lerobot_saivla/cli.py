@@ -2,6 +2,7 @@
 
 Subcommands:
     cerebrum   run the frozen Cerebrum once on an image and an instruction and print per-layer feature shapes.
+    generate   write expert demonstrations of the bimanual sim as a LeRobotDataset v3 (fast, no real-time pacing).
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
@@ -69,12 +71,77 @@ def _run_cerebrum(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
+    from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
+
+    parser = subparsers.add_parser(
+        "generate",
+        help="Write scripted-expert demonstrations of the bimanual sim as a LeRobotDataset v3.",
+        description=(
+            "Fast generator: the sim's scripted experts, one demonstration per episode, in the format "
+            "lerobot-record --robot.type=saivla_sim writes (plus seeds and stratified splits in meta/saivla.json)."
+        ),
+    )
+    parser.add_argument("--root", required=True, type=Path, help="Dataset folder to create (or continue: --resume).")
+    parser.add_argument("--repo-id", default="local/saivla_bimanual", help="Dataset repo id (name in LeRobot).")
+    parser.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["put_in_pot:0"],
+        help="Suites and task ids, e.g. put_in_pot:0,1,2 move_by_distance (a bare suite: all its tasks).",
+    )
+    parser.add_argument("--episodes-per-task", type=int, default=50)
+    parser.add_argument("--image-size", type=int, nargs=2, default=(256, 256), metavar=("H", "W"))
+    parser.add_argument("--wrist-cameras", action="store_true", help="Also record both wrist cameras.")
+    parser.add_argument("--wrist-size", type=int, default=128)
+    parser.add_argument("--no-video", dest="video", action="store_false", help="Store frames as images, not video.")
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="Per-task fraction of episodes in 'val'.")
+    parser.add_argument("--seed-start", type=int, default=EVAL_SEED_LIMIT, help=f"First seed (≥ {EVAL_SEED_LIMIT}).")
+    parser.add_argument("--max-attempts-per-episode", type=int, default=5)
+    parser.add_argument("--keep-failures", action="store_true", help="Also write demonstrations that failed.")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="Simulation processes.")
+    parser.add_argument("--resume", action="store_true", help="Continue an interrupted or smaller dataset.")
+    parser.add_argument("--rerun", type=Path, default=None, help="Save a Rerun .rrd of the first episode written.")
+    parser.set_defaults(handler=_run_generate)
+
+
+def _run_generate(args: argparse.Namespace) -> int:
+    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
+
+    config = GeneratorConfig(
+        root=args.root,
+        repo_id=args.repo_id,
+        tasks=parse_task_list(args.tasks),
+        episodes_per_task=args.episodes_per_task,
+        image_size=tuple(args.image_size),
+        wrist_cameras=args.wrist_cameras,
+        wrist_size=args.wrist_size,
+        video=args.video,
+        val_fraction=args.val_fraction,
+        seed_start=args.seed_start,
+        max_attempts_per_episode=args.max_attempts_per_episode,
+        keep_failures=args.keep_failures,
+        workers=args.workers,
+        resume=args.resume,
+        rerun_path=args.rerun,
+    )
+    meta = generate_dataset(config, command=" ".join(["saivla", *sys.argv[1:]]))
+    generator = meta["generator"]
+    print(
+        f"Wrote {len(meta['episodes'])} episodes to {config.root} ({generator['attempts']} attempts, "
+        f"{generator['failures']} expert failures, {generator['wall_s']:.0f} s); splits: "
+        + ", ".join(f"{name} {len(indices)}" for name, indices in meta["splits"].items())
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="saivla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     subparsers = parser.add_subparsers(dest="command", required=True)
     _add_cerebrum_parser(subparsers)
+    _add_generate_parser(subparsers)
     return parser
 
 
@@ -83,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.handler(args)
-    except (OSError, ValueError) as err:
+    except KeyboardInterrupt:
+        print(f"saivla {args.command}: interrupted; finished work was kept (rerun with --resume).", file=sys.stderr)
+        return 130
+    except (OSError, ValueError, RuntimeError) as err:
         print(f"saivla {args.command}: error: {err}", file=sys.stderr)
         return 2
 

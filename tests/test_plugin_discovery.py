@@ -72,3 +72,30 @@ def test_lerobot_train_help_lists_the_policy_fields():
     ):
         assert flag in result.stdout, flag
     assert "Nc: context tokens pooled by the Pons (paper: 24)" in result.stdout
+
+
+def test_register_third_party_plugins_registers_the_sim_robot_and_teleoperators():
+    code = """
+import json
+from lerobot.robots.config import RobotConfig
+from lerobot.teleoperators.config import TeleoperatorConfig
+before = "saivla_sim" in RobotConfig.get_known_choices()
+from lerobot.utils.import_utils import register_third_party_plugins
+register_third_party_plugins()
+from lerobot.robots.utils import make_robot_from_config
+from lerobot.teleoperators.utils import make_teleoperator_from_config
+robot = make_robot_from_config(RobotConfig.get_choice_class("saivla_sim")())
+teleops = [make_teleoperator_from_config(TeleoperatorConfig.get_choice_class(name)())
+           for name in ("saivla_expert", "saivla_pose_stream")]
+print(json.dumps({"before": before, "robot": type(robot).__name__, "teleops": [type(t).__name__ for t in teleops],
+                  "state": sum(v is float for v in robot.observation_features.values()),
+                  "cameras": [k for k, v in robot.observation_features.items() if isinstance(v, tuple)]}))
+"""
+    report = json.loads(_run_python(code).strip().splitlines()[-1])
+    assert report == {
+        "before": False,
+        "robot": "SaiVLASim",
+        "teleops": ["SaiVLAExpert", "SaiVLAPoseStream"],
+        "state": 16,  # lerobot-record folds exactly the 16 joints into observation.state
+        "cameras": ["main"],
+    }

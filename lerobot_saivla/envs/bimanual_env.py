@@ -39,6 +39,7 @@ from lerobot_saivla.envs.model import (
     compile_bimanual_model,
 )
 from lerobot_saivla.envs.tasks import (
+    CLOTH_REST_SPEED,
     FOLD_TOLERANCE,
     MOVE_TOLERANCE,
     POT_INNER_RADIUS,
@@ -142,6 +143,7 @@ class SaiVLABimanualEnv(gym.Env):
         if task.cloth is not None:  # each cloth vertex is a body with x, y, z slide joints
             vertex_bodies = [self.model.body(f"cloth_{i}").id for i in range(task.cloth.count**2)]
             self._cloth_x_qpos = self.model.body_jntadr[vertex_bodies]  # first joint of each vertex: x
+            self._cloth_dofs = (self.model.body_dofadr[vertex_bodies][:, None] + np.arange(3)).ravel()  # (3 V,)
         self._pad_geoms = {self.model.geom(f"{arm}/{side}_pad").id for arm in ARMS for side in ("left", "right")}
         self._renderers: dict[tuple[int, int], object] = {}
 
@@ -326,8 +328,11 @@ class SaiVLABimanualEnv(gym.Env):
                 float(np.linalg.norm(vertices[task.cloth.vertex(*s)] - vertices[task.cloth.vertex(*g)]))
                 for _, s, g in task.folds
             ]
+            speed = float(np.abs(self.data.qvel[self._cloth_dofs]).max())  # fastest vertex axis, m/s
             info["fold_error"] = max(errors)
-            info["is_success"] = bool(max(errors) < FOLD_TOLERANCE and not self._touched_by_hand())
+            info["is_success"] = bool(
+                max(errors) < FOLD_TOLERANCE and not self._touched_by_hand() and speed < CLOTH_REST_SPEED
+            )
             return info
         position = self.data.xpos[self._object_body]
         speed = float(np.linalg.norm(self.data.qvel[self._object_qvel : self._object_qvel + 3]))

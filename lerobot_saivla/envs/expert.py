@@ -17,15 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lerobot_saivla.envs.model import (
-    ARM_JOINTS,
-    ARMS,
-    GRIPPER_CLOSED,
-    GRIPPER_OPEN,
-    HOME_ARM_QPOS,
-    JOINT_LOWER,
-    JOINT_UPPER,
-)
+from lerobot_saivla.envs.ik import ArmIK
+from lerobot_saivla.envs.model import ARMS, GRIPPER_CLOSED, GRIPPER_OPEN, JOINT_LOWER, JOINT_UPPER
 
 JOINT_STEP = math.radians(0.9)  # rad per control step
 GRIPPER_STEP = 0.0018  # m per control step
@@ -47,17 +40,6 @@ class Phase:
     tolerance: float = 0.004  # m
 
 
-def _rotation_error(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """World-frame axis-angle vector that turns ``current`` into ``goal`` (MuJoCo's quaternion maths, which
-    stays well defined near 180°)."""
-    import mujoco
-
-    quat, error = np.zeros(4), np.zeros(3)
-    mujoco.mju_mat2Quat(quat, (goal @ current.T).flatten())
-    mujoco.mju_quat2Vel(error, quat, 1.0)
-    return error
-
-
 def _rot_z(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -70,9 +52,7 @@ class _ArmController:
         model = expert.env.model
         self.expert, self.arm, self.phases, self.rotation = expert, arm, phases, rotation
         self.offset = ARMS.index(arm) * 8  # slice of this arm in the 16-D action
-        self.dofs = np.array([model.joint(f"{arm}/{j}").dofadr[0] for j in ARM_JOINTS])
-        self.qpos_adr = np.array([model.joint(f"{arm}/{j}").qposadr[0] for j in ARM_JOINTS])
-        self.site = model.site(f"{arm}/tcp").id
+        self.ik = ArmIK(model, expert.scratch, arm)
         self.phase_index, self.settle_left = 0, None
 
     @property
@@ -86,11 +66,11 @@ class _ArmController:
         phase = self.phases[self.phase_index]
         sl = slice(self.offset, self.offset + 7)
         q = command[sl].astype(np.float64)
-        tcp = self.expert._fk(self.qpos_adr, self.site, q)
+        tcp = self.expert._fk(self.ik, q)
         delta = phase.position - tcp
         distance = float(np.linalg.norm(delta))
         carrot = tcp + delta * min(1.0, CARTESIAN_STEP / max(distance, 1e-9))
-        q_goal = self.expert._ik(self, q, carrot)
+        q_goal = self.ik.solve(q, carrot, self.rotation)
         command[sl] = np.clip(q + np.clip(q_goal - q, -JOINT_STEP, JOINT_STEP), JOINT_LOWER, JOINT_UPPER)
         gripper = command[self.offset + 7]
         command[self.offset + 7] = gripper + np.clip(phase.gripper - gripper, -GRIPPER_STEP, GRIPPER_STEP)
@@ -180,10 +160,9 @@ class ScriptedExpert:
     def _home_rotation(self, arm: str, yaw: float) -> np.ndarray:
         """The home hand orientation (pointing down), turned by ``yaw`` about the world z axis."""
         offset = ARMS.index(arm) * 8
-        qpos_adr = np.array([self.env.model.joint(f"{arm}/{j}").qposadr[0] for j in ARM_JOINTS])
-        site = self.env.model.site(f"{arm}/tcp").id
-        self._fk(qpos_adr, site, self.env._target[offset : offset + 7].astype(np.float64))
-        return _rot_z(yaw) @ self.scratch.site_xmat[site].reshape(3, 3).copy()
+        ik = ArmIK(self.env.model, self.scratch, arm)
+        self._fk(ik, self.env._target[offset : offset + 7].astype(np.float64))
+        return _rot_z(yaw) @ self.scratch.site_xmat[ik.site].reshape(3, 3).copy()
 
     # Execution.
 
@@ -200,30 +179,7 @@ class ScriptedExpert:
 
     # Kinematics on the scratch data (the env's own model, so the expert's FK is the sim's FK).
 
-    def _fk(self, qpos_adr: np.ndarray, site: int, q: np.ndarray) -> np.ndarray:
-        """Position of ``site`` with the arm joints at ``qpos_adr`` set to ``q`` (the rest as measured)."""
-        scratch = self.scratch
-        scratch.qpos[:] = self.env.data.qpos
-        scratch.qpos[qpos_adr] = q
-        self._mujoco.mj_kinematics(self.env.model, scratch)
-        self._mujoco.mj_comPos(self.env.model, scratch)
-        return scratch.site_xpos[site].copy()
-
-    def _ik(self, controller: _ArmController, q: np.ndarray, position: np.ndarray, iterations: int = 8) -> np.ndarray:
-        """Damped least squares on position + orientation, with a null-space pull towards the home posture."""
-        model = self.env.model
-        jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-        home = np.array(HOME_ARM_QPOS)
-        q = q.copy()
-        for _ in range(iterations):
-            tcp = self._fk(controller.qpos_adr, controller.site, q)
-            current = self.scratch.site_xmat[controller.site].reshape(3, 3)
-            error = np.concatenate([position - tcp, _rotation_error(controller.rotation, current)])  # (6,)
-            if np.linalg.norm(error[:3]) < 1e-4 and np.linalg.norm(error[3:]) < 1e-3:
-                break
-            self._mujoco.mj_jacSite(model, self.scratch, jacp, jacr, controller.site)
-            jac = np.vstack([jacp[:, controller.dofs], jacr[:, controller.dofs]])  # (6, 7)
-            damped = jac.T @ np.linalg.inv(jac @ jac.T + 1e-4 * np.eye(6))  # (7, 6)
-            null = np.eye(7) - damped @ jac
-            q = np.clip(q + damped @ error + null @ (0.05 * (home - q)), JOINT_LOWER, JOINT_UPPER)
-        return q
+    def _fk(self, ik: ArmIK, q: np.ndarray) -> np.ndarray:
+        """Grasp-centre position of ``ik``'s arm at joint angles ``q``, the rest of the robot as measured."""
+        self.scratch.qpos[:] = self.env.data.qpos
+        return ik.forward(q)[0]

@@ -9,8 +9,8 @@ a success criterion and a max horizon. All randomness is drawn from the env's RN
 - ``move_by_distance``: 10 tasks "move the <object> <direction> by <d> cm". Success: the object rests, released,
   within 1 cm (xy) of its start position plus the commanded displacement. Position and yaw errors are reported.
 - ``fold_cloth`` (experimental: the flex cloth makes physics ~10x slower): 5 tasks, half folds with both arms
-  and diagonal folds with one arm. Success: every folded corner lies within 3 cm of its target corner and no hand
-  touches the cloth.
+  and diagonal folds with one arm. Success: every folded corner lies within 3 cm of its target corner, no hand
+  touches the cloth and the cloth has settled.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ POT_INNER_RADIUS = 0.065  # m, success radius of the object centre around the po
 POT_RIM_HEIGHT = 0.085  # m
 MOVE_TOLERANCE = 0.01  # m, success tolerance of move_by_distance (paper: precision tasks, ≤ 1 cm)
 FOLD_TOLERANCE = 0.03  # m, each folded corner must lie within this distance of its target corner
+CLOTH_REST_SPEED = 0.02  # m/s: a fold counts once every cloth vertex moves slower than this (the cloth has settled)
 
 
 @dataclass(frozen=True)

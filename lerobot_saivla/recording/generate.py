@@ -1,0 +1,292 @@
+"""Fast dataset generator: the scripted experts in the bimanual sim, written as a LeRobotDataset v3 without
+real-time pacing, in exactly the format `lerobot-record --robot.type=saivla_sim` writes (same features, names, fps,
+robot type and ``meta/saivla.json``), one demonstration per episode.
+
+- Seeds: task k of the run draws from ``seed_start + k * SEED_STRIDE + i`` (≥ 1 000 000, disjoint from evaluation
+  seeds); every episode's seed is stored in the meta; a seed already in the dataset is never written again.
+- Only successful demonstrations are kept (failures are counted and the next seed is tried), unless
+  ``keep_failures``.
+- Splits are stratified by task: the last ``val_fraction`` of each task's episodes form ``val``.
+- Interrupted runs keep every finished episode (LeRobot's writer is finalized on interrupt and the meta is written
+  atomically); ``resume=True`` continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
+
+logger = logging.getLogger(__name__)
+
+SEED_STRIDE = 100_000  # seeds per task in one run
+
+
+@dataclass
+class GeneratorConfig:
+    root: Path
+    repo_id: str = "local/saivla_bimanual"
+    tasks: dict[str, list[int]] = field(default_factory=lambda: {"put_in_pot": [0]})  # suite -> task ids
+    episodes_per_task: int = 50
+    image_size: tuple[int, int] = (256, 256)
+    wrist_cameras: bool = False
+    wrist_size: int = 128
+    video: bool = True
+    val_fraction: float = 0.1
+    seed_start: int = EVAL_SEED_LIMIT
+    max_attempts_per_episode: int = 5
+    keep_failures: bool = False
+    workers: int = 1
+    resume: bool = False
+    rerun_path: Path | None = None  # save a Rerun recording of the first episode written
+
+    def __post_init__(self) -> None:
+        from lerobot_saivla.envs.tasks import TASKS
+
+        self.root = Path(self.root)
+        if self.seed_start < EVAL_SEED_LIMIT:
+            raise ValueError(
+                f"seed_start must be ≥ {EVAL_SEED_LIMIT} (evaluation seeds lie below), got {self.seed_start}."
+            )
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be ≥ 1, got {self.episodes_per_task}.")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
+        for suite, ids in self.tasks.items():
+            if suite not in TASKS:
+                raise ValueError(f"Unknown suite {suite!r}; expected one of {list(TASKS)}.")
+            bad = [i for i in ids if not 0 <= i < len(TASKS[suite])]
+            if bad:
+                raise ValueError(f"Suite {suite!r} has task ids 0..{len(TASKS[suite]) - 1}; got {bad}.")
+        if self.root.exists() and not self.resume:
+            raise FileExistsError(
+                f"{self.root} already exists. Pass --resume to continue that dataset, or choose a new --root."
+            )
+
+
+def parse_task_list(specs: list[str]) -> dict[str, list[int]]:
+    """``["put_in_pot:0,1,2", "move_by_distance"]`` → {suite: task ids} (a bare suite means all its tasks)."""
+    from lerobot_saivla.envs.tasks import TASKS
+
+    tasks: dict[str, list[int]] = {}
+    for spec in specs:
+        suite, _, ids = spec.partition(":")
+        if suite not in TASKS:
+            raise ValueError(
+                f"Unknown suite {suite!r} in {spec!r}; expected one of {list(TASKS)} (e.g. put_in_pot:0,1)."
+            )
+        try:
+            tasks[suite] = [int(i) for i in ids.split(",")] if ids else list(range(len(TASKS[suite])))
+        except ValueError:
+            raise ValueError(f"Task ids in {spec!r} must be comma-separated integers, e.g. {suite}:0,1,2.") from None
+    return tasks
+
+
+def dataset_features(image_size, wrist_cameras: bool, wrist_size: int, video: bool) -> dict:
+    """The LeRobot features `lerobot-record` builds from `SaiVLASim` (same function, same order)."""
+    from lerobot.utils.feature_utils import hw_to_dataset_features
+
+    from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
+
+    observation = dict.fromkeys(MOTOR_NAMES, float)
+    observation["main"] = (*image_size, 3)
+    if wrist_cameras:
+        observation.update({f"{arm}_wrist": (wrist_size, wrist_size, 3) for arm in ("left", "right")})
+    return {
+        **hw_to_dataset_features(dict.fromkeys(MOTOR_NAMES, float), "action", video),
+        **hw_to_dataset_features(observation, "observation", video),
+    }
+
+
+def run_demonstration(job: tuple) -> dict:
+    """One expert episode in a fresh env (worker process): frames, success, seed."""
+    suite, task_id, seed, image_size, wrist_cameras, wrist_size = job
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+
+    env = SaiVLABimanualEnv(suite, task_id, *image_size, wrist_cameras=wrist_cameras, wrist_size=(wrist_size,) * 2)
+    observation, _ = env.reset(seed=seed)
+    expert = ScriptedExpert(env)
+    expert.reset()
+    states, actions, pixels, info = [], [], [], {}
+    for _ in range(env.spec_task.max_steps):
+        action = expert.act().astype(np.float32)
+        states.append(observation["agent_pos"].copy())
+        actions.append(action)
+        pixels.append(observation["pixels"])
+        observation, _, terminated, _, info = env.step(action)
+        if terminated:
+            break
+    result = {
+        "suite": suite,
+        "task_id": task_id,
+        "seed": seed,
+        "success": bool(info.get("is_success", False)),
+        "task": env.task_description,
+        "states": np.stack(states),
+        "actions": np.stack(actions),
+        "pixels": pixels,
+        "meta": _sim_meta(env),
+    }
+    env.close()
+    return result
+
+
+def _sim_meta(env) -> dict:
+    from lerobot_saivla.recording.meta import base_meta
+    from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
+
+    return base_meta(env, MOTOR_NAMES)
+
+
+def _stratified_splits(episodes: list[dict], val_fraction: float) -> dict[str, list[int]]:
+    splits: dict[str, list[int]] = {"train": [], "val": []}
+    by_task: dict[tuple, list[dict]] = {}
+    for episode in episodes:
+        by_task.setdefault((episode["suite"], episode["task_id"]), []).append(episode)
+    for group in by_task.values():
+        n_val = round(val_fraction * len(group)) if len(group) > 1 else 0
+        for position, episode in enumerate(group):
+            episode["split"] = "val" if position >= len(group) - n_val else "train"
+            splits[episode["split"]].append(episode["episode_index"])
+    return {name: sorted(indices) for name, indices in splits.items()}
+
+
+def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
+    """Write the dataset; returns the meta it wrote (with ``generator`` statistics)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    from lerobot_saivla.recording.meta import load_saivla_meta, write_saivla_meta
+
+    features = dataset_features(config.image_size, config.wrist_cameras, config.wrist_size, config.video)
+    meta = load_saivla_meta(config.root) if config.resume and config.root.exists() else None
+    if config.resume and config.root.exists():
+        dataset = LeRobotDataset.resume(config.repo_id, root=config.root)
+        if dataset.meta.features.keys() - {"timestamp", "frame_index", "episode_index", "index", "task_index"} != (
+            features.keys()
+        ):
+            raise ValueError(
+                f"{config.root} has features {sorted(dataset.meta.features)}, this run would write "
+                f"{sorted(features)}; resume with the same --image-size / --wrist-cameras / --video."
+            )
+    else:
+        dataset = LeRobotDataset.create(
+            config.repo_id, 20, features, root=config.root, robot_type="saivla_sim", use_videos=config.video
+        )
+    meta = meta or {"tasks": {}, "episodes": []}
+    episodes: list[dict] = meta["episodes"]
+    used = {(e["suite"], e["task_id"], e["seed"]) for e in episodes}
+    stats = {"attempts": 0, "failures": 0, "skipped_duplicate_seeds": 0}
+    todo = []  # (suite, task_id, candidate seeds)
+    for k, (suite, task_id) in enumerate((s, t) for s, ids in config.tasks.items() for t in ids):
+        have = sum(1 for e in episodes if (e["suite"], e["task_id"]) == (suite, task_id))
+        base = config.seed_start + k * SEED_STRIDE
+        candidates = []
+        for seed in range(base, base + SEED_STRIDE):
+            if len(candidates) >= (config.episodes_per_task - have) * config.max_attempts_per_episode:
+                break
+            if (suite, task_id, seed) in used:
+                stats["skipped_duplicate_seeds"] += 1
+                continue
+            candidates.append(seed)
+        if have < config.episodes_per_task:
+            todo.append((suite, task_id, config.episodes_per_task - have, candidates))
+    total = sum(need for *_, need, _ in todo)
+    start = time.perf_counter()
+    sim_meta = None
+    interrupted = False
+    progress = tqdm(total=total, desc="episodes", unit="ep")
+    try:
+        # Spawned workers (fork is unsafe in a process with threads, such as LeRobot's image writers); one
+        # worker runs in this process.
+        pool = (
+            ProcessPoolExecutor(max_workers=config.workers, mp_context=multiprocessing.get_context("spawn"))
+            if config.workers > 1
+            else None
+        )
+        mapper = pool.map if pool is not None else map
+        with pool or contextlib.nullcontext():
+            for suite, task_id, need, candidates in todo:
+                written, cursor = 0, 0
+                while written < need:
+                    if cursor >= len(candidates):
+                        raise RuntimeError(
+                            f"{suite} task {task_id}: the expert failed too often ({stats['failures']} failures); "
+                            f"raise --max-attempts-per-episode or check the task."
+                        )
+                    batch = candidates[cursor : cursor + max(1, min(2 * config.workers, need - written))]
+                    cursor += len(batch)
+                    jobs = [
+                        (suite, task_id, s, config.image_size, config.wrist_cameras, config.wrist_size) for s in batch
+                    ]
+                    for result in mapper(run_demonstration, jobs):
+                        stats["attempts"] += 1
+                        if written >= need:
+                            break
+                        if not result["success"]:
+                            stats["failures"] += 1
+                            if not config.keep_failures:
+                                continue
+                        _write_episode(dataset, result, episodes)
+                        sim_meta = result["meta"] if sim_meta is None else sim_meta
+                        meta["tasks"].update(result["meta"]["tasks"])
+                        if config.rerun_path is not None and len(episodes) == 1:
+                            from lerobot_saivla.recording.rerun_view import save_episode_recording
+
+                            save_episode_recording(config.rerun_path, result, result["meta"]["camera_calibration"])
+                        written += 1
+                        progress.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+        logger.warning("Interrupted: keeping the %d finished episodes; rerun with --resume to continue.", len(episodes))
+    finally:
+        progress.close()
+        dataset.finalize()
+        if sim_meta is not None or meta.get("camera_calibration"):
+            meta.update({k: v for k, v in (sim_meta or {}).items() if k != "tasks"})
+            meta["splits"] = _stratified_splits(episodes, config.val_fraction)
+            previous = meta.get("generator", {})
+            meta["generator"] = {
+                "command": command,
+                "wall_s": previous.get("wall_s", 0.0) + time.perf_counter() - start,
+                "attempts": previous.get("attempts", 0) + stats["attempts"],
+                "failures": previous.get("failures", 0) + stats["failures"],
+                "skipped_duplicate_seeds": stats["skipped_duplicate_seeds"],
+                "kept_failures": config.keep_failures,
+                "interrupted": interrupted,
+            }
+            meta["teleoperation"] = {"source": "scripted_expert (saivla generate)", "rate_hz": 20}
+            write_saivla_meta(config.root, meta)
+    if interrupted:
+        raise KeyboardInterrupt
+    return meta
+
+
+def _write_episode(dataset, result: dict, episodes: list[dict]) -> None:
+    states, actions, pixels = result["states"], result["actions"], result["pixels"]
+    for t in range(len(actions)):
+        frame = {"observation.state": states[t], "action": actions[t], "task": result["task"]}
+        frame.update({f"observation.images.{camera}": image for camera, image in pixels[t].items()})
+        dataset.add_frame(frame)
+    dataset.save_episode()
+    episodes.append(
+        {
+            "episode_index": dataset.meta.total_episodes - 1,
+            "suite": result["suite"],
+            "task_id": result["task_id"],
+            "seed": result["seed"],
+            "success": result["success"],
+            "length": len(actions),
+        }
+    )

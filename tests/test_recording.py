@@ -1,0 +1,238 @@
+"""Recording with LeRobot's own tools: the real `lerobot-record` with our sim robot and expert teleoperator, the
+fast generator (same format), training LeRobot's ACT on a generated dataset, and Rerun files."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
+from lerobot_saivla.envs.kinematics import ROBOT_MODEL_ID
+from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
+from lerobot_saivla.recording.meta import load_saivla_meta
+from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
+
+BIN = Path(sys.executable).parent
+TASK = "put the red cube into the pot"
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+
+
+def _record_command(root: Path, episodes: int, episode_s: float) -> list[str]:
+    return [
+        str(BIN / "lerobot-record"),
+        "--robot.type=saivla_sim",
+        "--robot.image_height=32",
+        "--robot.image_width=40",
+        f"--robot.dataset_root={root}",
+        "--teleop.type=saivla_expert",
+        "--dataset.repo_id=local/saivla_record",
+        f"--dataset.root={root}",
+        f"--dataset.single_task={TASK}",
+        f"--dataset.num_episodes={episodes}",
+        f"--dataset.episode_time_s={episode_s}",
+        "--dataset.reset_time_s=0",
+        "--dataset.fps=20",
+        "--dataset.video=false",
+        "--dataset.push_to_hub=false",
+        "--play_sounds=false",
+    ]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("record") / "dataset"
+    result = subprocess.run(_record_command(root, 2, 1.5), capture_output=True, text=True, timeout=600, env=ENV)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    return root
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    root = tmp_path_factory.mktemp("generate") / "dataset"
+    config = GeneratorConfig(
+        root=root,
+        repo_id="local/saivla_generated",
+        tasks=parse_task_list(["put_in_pot:0", "move_by_distance:4"]),
+        episodes_per_task=2,
+        image_size=(32, 40),
+        video=False,
+        val_fraction=0.5,
+        workers=2,
+        rerun_path=root.parent / "episode0.rrd",
+    )
+    meta = generate_dataset(config, command="test")
+    return root, meta
+
+
+@pytest.mark.integration
+def test_lerobot_record_with_the_expert_teleoperator_writes_a_loadable_dataset(recorded):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/saivla_record", root=recorded)
+    assert dataset.meta.total_episodes == 2
+    assert dataset.fps == 20 and dataset.meta.robot_type == "saivla_sim"
+    assert dataset.features["observation.state"]["names"] == MOTOR_NAMES  # 16-wide, calibration not folded in
+    assert dataset.features["action"]["shape"] == (16,)
+    assert dataset.features["observation.images.main"]["shape"] == (32, 40, 3)
+    assert list(dataset.meta.tasks.index) == [TASK]
+    frame = dataset[0]
+    assert frame["task"] == TASK and frame["observation.images.main"].shape == (3, 32, 40)
+    assert np.allclose(frame["observation.state"].numpy()[:7], [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], atol=1e-3)
+    # The expert drives the arm: the actions move away from home over the episode.
+    actions = np.stack([dataset[i]["action"].numpy() for i in range(dataset.meta.episodes["length"][0])])
+    assert np.abs(actions[-1] - actions[0]).max() > 0.01
+
+    meta = load_saivla_meta(recorded)
+    assert meta["robot_model_id"] == ROBOT_MODEL_ID and meta["state_names"] == MOTOR_NAMES
+    calibration = meta["camera_calibration"]["main"]
+    assert (calibration["width"], calibration["height"]) == (40, 32)
+    assert np.allclose(np.asarray(calibration["K"])[:2, 2], [20.0, 16.0])  # principal point at the image centre
+    assert np.allclose(np.asarray(calibration["R"]) @ np.asarray(calibration["R"]).T, np.eye(3), atol=1e-9)
+    assert meta["tasks"][TASK]["prompt_fields"]["goal"] == TASK
+    assert meta["recorder"]["scene_seeds"][0] == EVAL_SEED_LIMIT
+    assert meta["teleoperation"]["source"] == "scripted_expert" and meta["teleoperation"]["rate_hz"] == 20
+
+
+@pytest.mark.integration
+def test_interrupted_recording_leaves_a_loadable_dataset(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "dataset"
+    process = subprocess.Popen(
+        _record_command(root, 50, 1.0), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV
+    )
+    deadline = time.time() + 300
+    episodes_meta = root / "meta" / "episodes"
+    while time.time() < deadline and process.poll() is None and not any(episodes_meta.glob("**/*.parquet")):
+        time.sleep(0.5)
+    time.sleep(1.0)  # interrupt in the middle of a later episode
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=300)
+    dataset = LeRobotDataset("local/saivla_record", root=root)
+    assert 1 <= dataset.meta.total_episodes < 50, output[-3000:]
+    assert len(dataset) == sum(dataset.meta.episodes["length"])  # no half-written episode
+    assert dataset[len(dataset) - 1]["observation.state"].shape == (16,)
+    assert load_saivla_meta(root)["robot_model_id"] == ROBOT_MODEL_ID  # the meta was still written
+
+
+@pytest.mark.integration
+def test_generator_writes_the_lerobot_record_format_with_seeds_and_stratified_splits(generated, recorded):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root, meta = generated
+    dataset = LeRobotDataset("local/saivla_generated", root=root)
+    record_info = json.loads((recorded / "meta" / "info.json").read_text())
+    generated_info = json.loads((root / "meta" / "info.json").read_text())
+    assert generated_info["features"] == record_info["features"]  # the same format as lerobot-record
+    assert generated_info["robot_type"] == record_info["robot_type"] == "saivla_sim"
+    assert dataset.meta.total_episodes == 4
+    seeds = [e["seed"] for e in meta["episodes"]]
+    assert len(set(seeds)) == 4 and min(seeds) >= EVAL_SEED_LIMIT
+    assert all(e["success"] for e in meta["episodes"])  # only successful demonstrations are kept
+    # One demonstration per episode, ending in success: episode lengths match the expert runs.
+    assert list(dataset.meta.episodes["length"]) == [e["length"] for e in meta["episodes"]]
+    by_split = {name: sorted((meta["episodes"][i]["suite"], meta["episodes"][i]["task_id"]) for i in ids)
+                for name, ids in meta["splits"].items()}  # fmt: skip
+    assert by_split["train"] == by_split["val"] == [("move_by_distance", 4), ("put_in_pot", 0)]  # stratified
+    assert set(meta["tasks"]) == {"put the red cube into the pot", "move the blue cube left by 5 cm"}
+    assert meta["tasks"]["move the blue cube left by 5 cm"]["prompt_fields"]["constraints"]
+    assert set(dataset.meta.tasks.index) == set(meta["tasks"])
+
+
+@pytest.mark.integration
+def test_generator_resumes_without_repeating_seeds(tmp_path):
+    root = tmp_path / "dataset"
+    base = dict(root=root, tasks={"move_by_distance": [0]}, image_size=(16, 16), video=False, workers=1)
+    generate_dataset(GeneratorConfig(episodes_per_task=1, **base))
+    with pytest.raises(FileExistsError, match="--resume"):
+        GeneratorConfig(episodes_per_task=2, **base)
+    meta = generate_dataset(GeneratorConfig(episodes_per_task=2, resume=True, **base))
+    seeds = [e["seed"] for e in meta["episodes"]]
+    assert len(seeds) == 2 and len(set(seeds)) == 2
+    assert meta["generator"]["skipped_duplicate_seeds"] == 1
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    assert LeRobotDataset("local/saivla_bimanual", root=root).meta.total_episodes == 2
+
+
+def test_generator_rejects_bad_configurations(tmp_path):
+    with pytest.raises(ValueError, match="seed_start must be ≥ 1000000"):
+        GeneratorConfig(root=tmp_path / "a", seed_start=5)
+    with pytest.raises(ValueError, match="Unknown suite 'pick'"):
+        parse_task_list(["pick:0"])
+    with pytest.raises(ValueError, match=r"task ids 0\.\.9"):
+        GeneratorConfig(root=tmp_path / "b", tasks={"put_in_pot": [12]})
+    with pytest.raises(ValueError, match="comma-separated integers"):
+        parse_task_list(["put_in_pot:a,b"])
+
+
+@pytest.mark.integration
+def test_generated_dataset_trains_lerobot_act_and_opens_in_lerobot_dataset_viz(generated, tmp_path):
+    root, _ = generated
+    train = subprocess.run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=act",
+            "--policy.push_to_hub=false",
+            "--policy.pretrained_backbone_weights=null",
+            "--policy.dim_model=64",
+            "--policy.n_encoder_layers=1",
+            "--policy.n_decoder_layers=1",
+            "--policy.chunk_size=10",
+            "--policy.n_action_steps=10",
+            "--policy.device=cpu",
+            "--dataset.repo_id=local/saivla_generated",
+            f"--dataset.root={root}",
+            f"--output_dir={tmp_path / 'act'}",
+            "--wandb.enable=false",
+            "--steps=3",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--save_checkpoint=false",
+            "--log_freq=1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=ENV,
+    )
+    assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-4000:]
+    losses = re.findall(r"step:(\d+) .* loss:([0-9.]+)", train.stdout + train.stderr)
+    assert [int(step) for step, _ in losses] == [1, 2, 3] and all(np.isfinite(float(v)) for _, v in losses)
+
+    viz = subprocess.run(
+        [
+            str(BIN / "lerobot-dataset-viz"),
+            "--repo-id=local/saivla_generated",
+            f"--root={root}",
+            "--episode-index=0",
+            "--save=1",
+            f"--output-dir={tmp_path / 'viz'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=ENV,
+    )
+    assert viz.returncode == 0, viz.stdout[-2000:] + viz.stderr[-4000:]
+    recordings = list((tmp_path / "viz").glob("*.rrd"))
+    assert len(recordings) == 1 and recordings[0].stat().st_size > 10_000
+
+
+@pytest.mark.integration
+def test_generator_rerun_recording_draws_the_end_effectors_on_the_main_view(generated):
+    from rerun.experimental import RrdReader
+
+    root, _ = generated
+    path = root.parent / "episode0.rrd"
+    assert path.stat().st_size > 10_000
+    entities = set(RrdReader(str(path)).store().schema().entity_paths())
+    assert {"/cameras/main", "/cameras/main/end_effector/left", "/cameras/main/end_effector/right"} <= entities
+    assert "/state/left_joint_1" in entities and "/action/right_gripper" in entities
