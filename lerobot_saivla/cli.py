@@ -84,13 +84,22 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--root", required=True, type=Path, help="Dataset folder to create (or continue: --resume).")
     parser.add_argument("--repo-id", default="local/saivla_bimanual", help="Dataset repo id (name in LeRobot).")
-    parser.add_argument(
+    from lerobot_saivla.recording.generate import STANDARD_SETS
+
+    what = parser.add_mutually_exclusive_group()
+    what.add_argument(
         "--tasks",
         nargs="+",
         default=["put_in_pot:0"],
-        help="Suites and task ids, e.g. put_in_pot:0,1,2 move_by_distance (a bare suite: all its tasks).",
+        help="Suites and task ids, e.g. put_in_pot:0,1,2@50 move_by_distance (a bare suite: all its tasks; @N: "
+        "episodes per task for that suite).",
     )
-    parser.add_argument("--episodes-per-task", type=int, default=50)
+    what.add_argument(
+        "--set",
+        choices=sorted(STANDARD_SETS),
+        help="A named standard training set: " + "; ".join(f"{k} = {' '.join(v)}" for k, v in STANDARD_SETS.items()),
+    )
+    parser.add_argument("--episodes-per-task", type=int, default=50, help="Default episodes per task.")
     parser.add_argument("--image-size", type=int, nargs=2, default=(256, 256), metavar=("H", "W"))
     parser.add_argument("--wrist-cameras", action="store_true", help="Also record both wrist cameras.")
     parser.add_argument("--wrist-size", type=int, default=128)
@@ -106,13 +115,15 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_generate(args: argparse.Namespace) -> int:
-    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
+    from lerobot_saivla.recording.generate import STANDARD_SETS, GeneratorConfig, generate_dataset, parse_task_list
 
+    tasks, counts = parse_task_list(STANDARD_SETS[args.set] if args.set else args.tasks)
     config = GeneratorConfig(
         root=args.root,
         repo_id=args.repo_id,
-        tasks=parse_task_list(args.tasks),
+        tasks=tasks,
         episodes_per_task=args.episodes_per_task,
+        episodes_per_suite=counts,
         image_size=tuple(args.image_size),
         wrist_cameras=args.wrist_cameras,
         wrist_size=args.wrist_size,

@@ -52,3 +52,17 @@ def test_cerebrum_command_bad_input_exits_2_with_a_clear_message(args, message):
     result = _saivla("cerebrum", "--image-size", "64", "64", *args)
     assert result.returncode == 2
     assert message in result.stderr
+
+
+def test_generate_command_writes_a_dataset_and_reports_bad_input(tmp_path):
+    result = _saivla(
+        "generate", "--root", str(tmp_path / "d"), "--tasks", "move_by_distance:9@1", "--image-size", "16", "16",
+        "--no-video", "--workers", "1",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert re.search(r"Wrote 1 episodes to .*d \(1 attempts, 0 expert failures", result.stdout)
+    assert (tmp_path / "d" / "meta" / "saivla.json").exists()
+    again = _saivla("generate", "--root", str(tmp_path / "d"), "--tasks", "move_by_distance:9@1")
+    assert again.returncode == 2 and "already exists. Pass --resume" in again.stderr
+    bad = _saivla("generate", "--root", str(tmp_path / "e"), "--seed-start", "12")
+    assert bad.returncode == 2 and "seed_start must be ≥ 1000000" in bad.stderr

@@ -59,7 +59,7 @@ def generated(tmp_path_factory):
     config = GeneratorConfig(
         root=root,
         repo_id="local/saivla_generated",
-        tasks=parse_task_list(["put_in_pot:0", "move_by_distance:4"]),
+        tasks=parse_task_list(["put_in_pot:0", "move_by_distance:4"])[0],
         episodes_per_task=2,
         image_size=(32, 40),
         video=False,
@@ -171,6 +171,21 @@ def test_generator_rejects_bad_configurations(tmp_path):
         GeneratorConfig(root=tmp_path / "b", tasks={"put_in_pot": [12]})
     with pytest.raises(ValueError, match="comma-separated integers"):
         parse_task_list(["put_in_pot:a,b"])
+    with pytest.raises(ValueError, match="must be an integer"):
+        parse_task_list(["put_in_pot:0@many"])
+    with pytest.raises(ValueError, match="Episode counts must be ≥ 1"):
+        GeneratorConfig(root=tmp_path / "c", episodes_per_suite={"put_in_pot": 0})
+
+
+def test_task_lists_and_standard_sets_parse():
+    from lerobot_saivla.recording.generate import STANDARD_SETS
+
+    assert parse_task_list(["put_in_pot:0,2@7", "move_by_distance"]) == (
+        {"put_in_pot": [0, 2], "move_by_distance": list(range(10))},
+        {"put_in_pot": 7},
+    )
+    tasks, counts = parse_task_list(STANDARD_SETS["standard"])
+    assert tasks == {"put_in_pot": [0, 1, 2], "move_by_distance": [0, 1, 2]} and set(counts.values()) == {50}
 
 
 @pytest.mark.integration

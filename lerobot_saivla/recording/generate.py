@@ -30,6 +30,11 @@ logger = logging.getLogger(__name__)
 
 SEED_STRIDE = 100_000  # seeds per task in one run
 
+STANDARD_SETS: dict[str, list[str]] = {
+    # The training set of the demo's full run and of the benchmarks (README results): 3 tasks of each precise suite.
+    "standard": ["put_in_pot:0,1,2@50", "move_by_distance:0,1,2@50"],
+}
+
 
 @dataclass
 class GeneratorConfig:
@@ -37,6 +42,7 @@ class GeneratorConfig:
     repo_id: str = "local/saivla_bimanual"
     tasks: dict[str, list[int]] = field(default_factory=lambda: {"put_in_pot": [0]})  # suite -> task ids
     episodes_per_task: int = 50
+    episodes_per_suite: dict[str, int] = field(default_factory=dict)  # per-suite override of episodes_per_task
     image_size: tuple[int, int] = (256, 256)
     wrist_cameras: bool = False
     wrist_size: int = 128
@@ -57,8 +63,9 @@ class GeneratorConfig:
             raise ValueError(
                 f"seed_start must be ≥ {EVAL_SEED_LIMIT} (evaluation seeds lie below), got {self.seed_start}."
             )
-        if self.episodes_per_task < 1:
-            raise ValueError(f"episodes_per_task must be ≥ 1, got {self.episodes_per_task}.")
+        for name, count in {"episodes_per_task": self.episodes_per_task, **self.episodes_per_suite}.items():
+            if count < 1:
+                raise ValueError(f"Episode counts must be ≥ 1, got {count} for {name}.")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
         for suite, ids in self.tasks.items():
@@ -73,13 +80,21 @@ class GeneratorConfig:
             )
 
 
-def parse_task_list(specs: list[str]) -> dict[str, list[int]]:
-    """``["put_in_pot:0,1,2", "move_by_distance"]`` → {suite: task ids} (a bare suite means all its tasks)."""
+def parse_task_list(specs: list[str]) -> tuple[dict[str, list[int]], dict[str, int]]:
+    """``["put_in_pot:0,1,2@50", "move_by_distance"]`` → ({suite: task ids}, {suite: episodes per task}).
+
+    A bare suite means all its tasks; ``@N`` sets that suite's episodes per task (else the run's default)."""
     from lerobot_saivla.envs.tasks import TASKS
 
     tasks: dict[str, list[int]] = {}
+    counts: dict[str, int] = {}
     for spec in specs:
+        spec, _, count = spec.partition("@")
         suite, _, ids = spec.partition(":")
+        if count:
+            if not count.isdigit():
+                raise ValueError(f"Episode count in {spec}@{count} must be an integer, e.g. {suite}:0,1@50.")
+            counts[suite] = int(count)
         if suite not in TASKS:
             raise ValueError(
                 f"Unknown suite {suite!r} in {spec!r}; expected one of {list(TASKS)} (e.g. put_in_pot:0,1)."
@@ -88,7 +103,7 @@ def parse_task_list(specs: list[str]) -> dict[str, list[int]]:
             tasks[suite] = [int(i) for i in ids.split(",")] if ids else list(range(len(TASKS[suite])))
         except ValueError:
             raise ValueError(f"Task ids in {spec!r} must be comma-separated integers, e.g. {suite}:0,1,2.") from None
-    return tasks
+    return tasks, counts
 
 
 def dataset_features(image_size, wrist_cameras: bool, wrist_size: int, video: bool) -> dict:
@@ -191,17 +206,18 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
     todo = []  # (suite, task_id, candidate seeds)
     for k, (suite, task_id) in enumerate((s, t) for s, ids in config.tasks.items() for t in ids):
         have = sum(1 for e in episodes if (e["suite"], e["task_id"]) == (suite, task_id))
+        wanted = config.episodes_per_suite.get(suite, config.episodes_per_task)
         base = config.seed_start + k * SEED_STRIDE
         candidates = []
         for seed in range(base, base + SEED_STRIDE):
-            if len(candidates) >= (config.episodes_per_task - have) * config.max_attempts_per_episode:
+            if len(candidates) >= (wanted - have) * config.max_attempts_per_episode:
                 break
             if (suite, task_id, seed) in used:
                 stats["skipped_duplicate_seeds"] += 1
                 continue
             candidates.append(seed)
-        if have < config.episodes_per_task:
-            todo.append((suite, task_id, config.episodes_per_task - have, candidates))
+        if have < wanted:
+            todo.append((suite, task_id, wanted - have, candidates))
     total = sum(need for *_, need, _ in todo)
     start = time.perf_counter()
     sim_meta = None
