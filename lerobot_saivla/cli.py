@@ -3,6 +3,7 @@
 Subcommands:
     cerebrum   run the frozen Cerebrum once on an image and an instruction and print per-layer feature shapes.
     generate   write expert demonstrations of the bimanual sim as a LeRobotDataset v3 (fast, no real-time pacing).
+    cache      Stage-A Cerebrum feature cache: build, merge (shards), validate, view.
 """
 
 from __future__ import annotations
@@ -146,6 +147,129 @@ def _run_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _policy_config_from(path: Path | None, overrides: dict):
+    """A `SaiVLAConfig` from a whole train config or a policy config JSON (its "policy" section) and flags."""
+    import json
+
+    from lerobot_saivla.configuration_saivla import SaiVLAConfig
+
+    fields = {}
+    if path is not None:
+        data = json.loads(Path(path).read_text())
+        fields = dict(data.get("policy", data))
+        fields.pop("type", None)
+        known = set(SaiVLAConfig.__dataclass_fields__)
+        fields = {k: v for k, v in fields.items() if k in known}
+        for key in ("cerebrum_image_size", "image_size", "roi_size", "optimizer_betas"):
+            if isinstance(fields.get(key), list):
+                fields[key] = tuple(fields[key])
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    return SaiVLAConfig(**fields)
+
+
+def _add_cache_parser(subparsers: argparse._SubParsersAction) -> None:
+    cache = subparsers.add_parser(
+        "cache",
+        help="Stage-A Cerebrum feature cache: build, merge, validate, view.",
+        description="Stage A of the paper's two-stage training: cache the frozen Cerebrum's multi-layer features.",
+    )
+    commands = cache.add_subparsers(dest="cache_command", required=True)
+    build = commands.add_parser("build", help="Run the frozen Cerebrum over a dataset and cache its features.")
+    build.add_argument("--dataset-root", required=True, type=Path, help="LeRobotDataset v3 folder.")
+    build.add_argument("--repo-id", default=None, help="The dataset's repo id (default: local/<folder name>).")
+    build.add_argument("--output", required=True, type=Path, help="Cache folder (created; resumed if it exists).")
+    build.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="The policy's config: a whole train config (configs/policy/*.json) or a checkpoint's config.json.",
+    )
+    build.add_argument("--cerebrum-model-id", default=None, help="Overrides the config's cerebrum_model_id.")
+    build.add_argument("--cerebrum-revision", default=None)
+    build.add_argument("--cerebrum-image-size", type=int, nargs=2, default=None, metavar=("H", "W"))
+    build.add_argument("--prompt-template", default=None, choices=PROMPT_TEMPLATES)
+    build.add_argument("--every-frame", action="store_true", help="Cache every frame (ablations), not the cadence.")
+    build.add_argument("--variants", type=int, default=2, help="Augmented prompt variants per call (+ canonical).")
+    build.add_argument("--batch-size", type=int, default=8)
+    build.add_argument("--num-shards", type=int, default=1)
+    build.add_argument("--shard-index", type=int, default=0)
+    build.add_argument("--device", default="cpu")
+    build.set_defaults(handler=_run_cache_build)
+    merge = commands.add_parser("merge", help="Merge finished shard manifests into manifest.json.")
+    merge.add_argument("cache_dir", type=Path)
+    merge.set_defaults(handler=_run_cache_merge)
+    validate = commands.add_parser("validate", help="Check versions, hashes, checksums, shapes, dtypes, NaN/inf.")
+    validate.add_argument("cache_dir", type=Path)
+    validate.set_defaults(handler=_run_cache_validate)
+    view = commands.add_parser("view", help="PNG of random samples: token norms per layer and a PCA of tokens.")
+    view.add_argument("cache_dir", type=Path)
+    view.add_argument("--output", type=Path, default=None, help="PNG path (default: <cache_dir>/samples.png).")
+    view.add_argument("--samples", type=int, default=4)
+    view.add_argument("--seed", type=int, default=0)
+    view.set_defaults(handler=_run_cache_view)
+
+
+def _run_cache_build(args: argparse.Namespace) -> int:
+    from lerobot_saivla.cache.build import build_cache
+
+    overrides = {
+        "cerebrum_model_id": args.cerebrum_model_id,
+        "cerebrum_revision": args.cerebrum_revision,
+        "cerebrum_image_size": tuple(args.cerebrum_image_size) if args.cerebrum_image_size else None,
+        "prompt_template": args.prompt_template,
+    }
+    config = _policy_config_from(args.config, overrides)
+    manifest = build_cache(
+        config,
+        args.dataset_root,
+        args.output,
+        repo_id=args.repo_id,
+        every_frame=args.every_frame,
+        variants=args.variants,
+        batch_size=args.batch_size,
+        num_shards=args.num_shards,
+        shard_index=args.shard_index,
+        device=args.device,
+    )
+    state = "complete" if manifest["complete"] else "incomplete"
+    print(
+        f"Cache {args.output}: {len(manifest['episodes'])} episodes ({state}), version hash "
+        f"{manifest['version_hash'][:12]}, {manifest['big_brain_id']} layers {manifest['layers']}, d = {manifest['d']}"
+    )
+    if args.num_shards > 1:
+        print(f"Shard {args.shard_index + 1}/{args.num_shards} done; run `saivla cache merge {args.output}` after all.")
+    return 0
+
+
+def _run_cache_merge(args: argparse.Namespace) -> int:
+    from lerobot_saivla.cache.store import merge_shards
+
+    merged = merge_shards(args.cache_dir)
+    print(f"Merged {len(merged['merged_from'])} shards: {len(merged['episodes'])} episodes in {args.cache_dir}.")
+    return 0
+
+
+def _run_cache_validate(args: argparse.Namespace) -> int:
+    from lerobot_saivla.cache.validate import validate_cache
+
+    problems = validate_cache(args.cache_dir)
+    if problems:
+        print(f"{args.cache_dir}: {len(problems)} problem(s):", file=sys.stderr)
+        for problem in problems:
+            print(f"  {problem}", file=sys.stderr)
+        return 1
+    print(f"{args.cache_dir}: OK")
+    return 0
+
+
+def _run_cache_view(args: argparse.Namespace) -> int:
+    from lerobot_saivla.cache.view import view_cache
+
+    path = view_cache(args.cache_dir, args.output or args.cache_dir / "samples.png", args.samples, args.seed)
+    print(f"Wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="saivla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -153,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", required=True)
     _add_cerebrum_parser(subparsers)
     _add_generate_parser(subparsers)
+    _add_cache_parser(subparsers)
     return parser
 
 

@@ -49,6 +49,12 @@ class SaiVLAConfig(PreTrainedConfig):
         prompt_shuffle_prob: probability of shuffling the JSON field order, in training only (paper: 0.5).
         prompt_synonym_prob: per-word probability of synonym substitution, in training only.
         prompt_seed: seed of the prompt augmentation RNG.
+        prompt_fields: per-task JSON prompt fields {task: {goal, constraints, objects, failure_cases,
+            environment}}; filled from the dataset's ``meta/saivla.json`` when present and saved, so the Cerebrum
+            reads the same prompts at inference as in training (tasks not in it use their task string as goal).
+        cerebrum_cache: Stage-A cache folder (`saivla cache build`); training looks the Cerebrum features up by
+            the batch's frame ``index`` and never loads the VLM; refused if built for another configuration.
+        cerebrum_cache_max_episodes: cached episodes held in memory (LRU).
 
         pons_num_context_tokens: Nc, context tokens pooled by the Pons adapter (paper: 24).
         dim_model: d, the shared model width of Pons and Cerebellum (paper: 1024).
@@ -134,6 +140,13 @@ class SaiVLAConfig(PreTrainedConfig):
     prompt_shuffle_prob: float = 0.5  # JSON field-order shuffle probability, training only (paper: 0.5)
     prompt_synonym_prob: float = 0.2  # per-word synonym substitution probability, training only
     prompt_seed: int = 0  # seed of the prompt augmentation RNG
+    # Per-task JSON prompt fields (task string -> goal, constraints, objects, failure_cases, environment); filled
+    # from the dataset's meta/saivla.json when present, saved with the checkpoint so inference prompts match.
+    prompt_fields: dict[str, dict[str, Any]] | None = None
+
+    # Stage-A feature cache (Stage B trains on it and never loads the VLM).
+    cerebrum_cache: str | None = None  # folder written by `saivla cache build`; null: run the Cerebrum live
+    cerebrum_cache_max_episodes: int = 32  # cached episodes kept in memory (LRU)
 
     # Pons adapter.
     pons_num_context_tokens: int = 24  # Nc: context tokens pooled by the Pons (paper: 24)

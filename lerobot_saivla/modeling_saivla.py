@@ -23,6 +23,8 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_saivla.cache.build import prompt_fields_for
+from lerobot_saivla.cache.identity import cadence_frames
 from lerobot_saivla.cerebellum import Cerebellum, CerebellumTextEncoder
 from lerobot_saivla.cerebrum.model import FrozenCerebrum, resolve_model_path
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
@@ -40,6 +42,7 @@ from lerobot_saivla.validation import check_finite
 logger = logging.getLogger(__name__)
 
 TASK = "task"
+INDEX = "index"  # global frame index: LeRobot's preprocessor keeps it (it drops frame_index)
 ACTION_IS_PAD = "action_is_pad"
 _EPS = 1e-8  # LeRobot's normalizer epsilon, to undo its normalization exactly
 
@@ -104,6 +107,11 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))  # τ schedule, survives resume
         self._register_state_stats(dataset_stats)
 
+        if config.prompt_fields is None and getattr(dataset_meta, "root", None) is not None:
+            from lerobot_saivla.cache.build import load_prompt_table
+
+            config.prompt_fields = load_prompt_table(dataset_meta.root)
+        self._cache = self._open_cache() if config.cerebrum_cache else None
         if config.cerebrum_hidden_size is None:
             config.cerebrum_hidden_size = read_cerebrum_hidden_size(
                 config.cerebrum_model_id, config.cerebrum_revision, config.cerebrum_trust_remote_code
@@ -209,6 +217,27 @@ class SaiVLAPolicy(PreTrainedPolicy):
             delta_actions=config.delta_actions,
         )
 
+    def _open_cache(self):
+        """The Stage-A cache, after checking it was built for exactly this Cerebrum configuration."""
+        from lerobot_saivla.cache.identity import cache_identity, identity_differences
+        from lerobot_saivla.cache.store import CacheError, CacheReader
+
+        config = self.config
+        reader = CacheReader(config.cerebrum_cache, max_episodes=config.cerebrum_cache_max_episodes)
+        cached = reader.identity
+        expected = cache_identity(config, self.cerebrum_image_keys, every_frame=cached["cadence"]["every_frame"])
+        if cached["cadence"]["every_frame"]:  # an every-frame cache serves any cadence: staleness is re-applied
+            expected["cadence"] = cached["cadence"]
+        differences = identity_differences(cached, expected)
+        if differences:
+            raise CacheError(
+                f"The Stage-A cache {config.cerebrum_cache} was built for another Cerebrum configuration; rebuild it "
+                "with `saivla cache build` for this policy, or set the policy options to match:\n  "
+                + "\n  ".join(differences)
+            )
+        self._cache_interval = cadence_frames(config) if cached["cadence"]["every_frame"] else None
+        return reader
+
     @property
     def text_encoder(self) -> CerebellumTextEncoder:
         if "text_encoder" in self._frozen:
@@ -220,20 +249,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         """The frozen Cerebrum, built on first use (a cache-driven run never builds it)."""
         if "cerebrum" not in self._frozen:
             config = self.config
-            cerebrum = FrozenCerebrum(
-                config.cerebrum_model_id,
-                revision=config.cerebrum_revision,
-                layer_indices=config.cerebrum_layer_indices,
-                layer_fractions=None if config.cerebrum_layer_indices else config.cerebrum_layer_fractions,
-                image_size=config.cerebrum_image_size,
-                prompt_template=config.prompt_template,
-                prompt_shuffle_prob=config.prompt_shuffle_prob,
-                synonym_prob=config.prompt_synonym_prob,
-                prompt_seed=config.prompt_seed,
-                torch_dtype=config.cerebrum_torch_dtype,
-                feature_dtype=config.cerebrum_feature_dtype,
-                trust_remote_code=config.cerebrum_trust_remote_code,
-            )
+            cerebrum = FrozenCerebrum.from_policy_config(config)
             if cerebrum.hidden_size != config.cerebrum_hidden_size:
                 raise ValueError(
                     f"The Cerebrum {config.cerebrum_model_id!r} has hidden size {cerebrum.hidden_size}, but this "
@@ -365,9 +381,19 @@ class SaiVLAPolicy(PreTrainedPolicy):
     # Internals.
 
     def _context_tokens(self, batch: dict[str, Tensor]) -> Tensor:
-        """Cerebrum (frozen, float16 features) → Pons → C (B, Nc, d)."""
+        """Cerebrum (frozen, float16 features; or their Stage-A cache, looked up by frame index) → Pons → C
+        (B, Nc, d)."""
+        device = batch[self.image_keys[0]].device
+        if self._cache is not None and INDEX in batch:
+            indices = batch[INDEX].reshape(-1).cpu()
+            variants = None
+            if self.training:  # augmented prompt variants are sampled in training, canonical otherwise
+                variants = torch.randint(self._cache.num_variants(), (len(indices),)).tolist()
+            hidden_states, mask = self._cache.features(indices, variants, self._cache_interval)
+            return self.pons([h.to(device) for h in hidden_states], mask.to(device))
         views = torch.stack([batch[key] for key in self.cerebrum_image_keys], dim=1)  # (B, V_c, 3, H, W)
-        features = self.cerebrum(views, _tasks(batch, views.shape[0]))
+        tasks = [prompt_fields_for(task, self.config.prompt_fields) for task in _tasks(batch, views.shape[0])]
+        features = self.cerebrum(views, tasks)
         self.cerebrum_calls += 1
         return self.pons(features.hidden_states, features.attention_mask.to(views.device))
 

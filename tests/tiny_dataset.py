@@ -78,7 +78,8 @@ def make_sim_dataset(
     repo_id: str = "local/saivla_sim_tiny",
 ):
     """Record the scripted expert in the bimanual sim (main view only) as a LeRobotDataset v3, truncated to
-    ``episode_length`` frames per episode. Seeds start at the generators' range (disjoint from evaluation)."""
+    ``episode_length`` frames per episode, with the sim's ``meta/saivla.json`` (calibration, prompt fields).
+    Seeds start at the generators' range (disjoint from evaluation)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
@@ -114,5 +115,8 @@ def make_sim_dataset(
             observation, *_ = env.step(action)
         dataset.save_episode()
     dataset.finalize()
+    from lerobot_saivla.recording.meta import base_meta, write_saivla_meta
+
+    write_saivla_meta(root, base_meta(env, list(STATE_NAMES)))
     env.close()
     return dataset

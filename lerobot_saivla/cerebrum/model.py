@@ -174,6 +174,24 @@ class FrozenCerebrum(nn.Module):
         # Start with canonical prompts; a parent policy's .train() switches augmentation on.
         self.train(False)
 
+    @classmethod
+    def from_policy_config(cls, config) -> FrozenCerebrum:
+        """The Cerebrum a `SaiVLAConfig` describes (the policy's live path and Stage A build it the same way)."""
+        return cls(
+            config.cerebrum_model_id,
+            revision=config.cerebrum_revision,
+            layer_indices=config.cerebrum_layer_indices,
+            layer_fractions=None if config.cerebrum_layer_indices else config.cerebrum_layer_fractions,
+            image_size=tuple(config.cerebrum_image_size),
+            prompt_template=config.prompt_template,
+            prompt_shuffle_prob=config.prompt_shuffle_prob,
+            synonym_prob=config.prompt_synonym_prob,
+            prompt_seed=config.prompt_seed,
+            torch_dtype=config.cerebrum_torch_dtype,
+            feature_dtype=config.cerebrum_feature_dtype,
+            trust_remote_code=config.cerebrum_trust_remote_code,
+        )
+
     @staticmethod
     def _load(model_id, revision, torch_dtype, trust_remote_code, local_files_only):
         from transformers import AutoModelForImageTextToText, AutoProcessor
@@ -264,6 +282,7 @@ class FrozenCerebrum(nn.Module):
         self,
         images: Tensor | Sequence,
         tasks: Sequence[str | PromptFields],
+        prompts: Sequence[str] | None = None,
     ) -> CerebrumFeatures:
         """Hidden states of the selected layers for a batch of (image views, instruction).
 
@@ -271,11 +290,12 @@ class FrozenCerebrum(nn.Module):
             images: (B, C, H, W) or (B, V, C, H, W), float in [0, 1] or uint8, or a list of B tensors /
                 lists of (C, H, W) views. Every view is resized to ``image_size``.
             tasks: B instruction strings, or `PromptFields` when the dataset carries the JSON fields.
+            prompts: B already rendered prompts (Stage A renders seeded variants itself); ``tasks`` is then unused.
         """
         if isinstance(tasks, str):
             raise TypeError("Pass the instructions as a list of strings (one per sample), not a single str.")
         views = self._as_views(images, len(tasks))
-        prompts = self.render_prompts(tasks)
+        prompts = self.render_prompts(tasks) if prompts is None else list(prompts)
         texts = [
             self.processor.apply_chat_template(
                 [

@@ -20,8 +20,9 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -41,19 +42,25 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def atomic_write_json(path: Path, payload: dict) -> None:
-    """Write ``payload`` as JSON to ``path`` through a temp file in the same folder and a rename."""
+def atomic_write(path: Path, write: Callable[[IO], None], binary: bool = False) -> None:
+    """Call ``write(file)`` on a temp file in ``path``'s folder, fsync, then rename it to ``path``: readers see the
+    old file or the whole new one, never a partial write (also when the process is killed)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(handle, "w") as file:
-            json.dump(_jsonable(payload), file, indent=2)
+        with os.fdopen(handle, "wb" if binary else "w") as file:
+            write(file)
             file.flush()
             os.fsync(file.fileno())
         os.replace(temp, path)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_json(path: Path, payload: dict) -> None:
+    """Write ``payload`` as JSON to ``path`` atomically (`atomic_write`)."""
+    atomic_write(path, lambda file: json.dump(_jsonable(payload), file, indent=2))
 
 
 def write_saivla_meta(root: str | Path, meta: dict) -> Path:

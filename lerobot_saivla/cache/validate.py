@@ -1,0 +1,94 @@
+"""Integrity check of a Stage-A cache: versions, version hash, manifest checksum, timestamps, every episode
+file's presence, checksum, arrays, shapes, dtypes and NaN / inf. Every problem names its file."""
+
+from __future__ import annotations
+
+import zipfile
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_saivla.cache.identity import version_hash
+from lerobot_saivla.cache.store import (
+    CACHE_FORMAT_VERSION,
+    MANIFEST,
+    CacheError,
+    manifest_checksum,
+    read_manifest,
+    sha256_file,
+)
+
+
+def _timestamp_problem(value, what: str) -> str | None:
+    try:
+        moment = datetime.fromisoformat(value)
+    except (TypeError, ValueError):
+        return f"{what}: timestamp {value!r} is not ISO 8601"
+    if moment.tzinfo is None or moment > datetime.now(UTC):
+        return f"{what}: timestamp {value} is in the future or has no time zone"
+    return None
+
+
+def validate_cache(cache_dir: str | Path, manifest_name: str = MANIFEST) -> list[str]:
+    """All problems found (empty: the cache is sound)."""
+    cache_dir = Path(cache_dir)
+    path = cache_dir / manifest_name
+    try:
+        manifest = read_manifest(path)
+    except CacheError as error:
+        return [str(error)]
+    problems = []
+    name = path.name
+    if manifest.get("format_version") != CACHE_FORMAT_VERSION:
+        problems.append(f"{name}: format_version {manifest.get('format_version')!r} ≠ {CACHE_FORMAT_VERSION}")
+    if manifest.get("checksum") != manifest_checksum(manifest):
+        problems.append(f"{name}: manifest checksum mismatch (the manifest was edited or corrupted)")
+    identity = manifest.get("identity", {})
+    if manifest.get("version_hash") != version_hash(identity):
+        problems.append(f"{name}: version_hash does not match its identity fields")
+    if not manifest.get("complete"):
+        problems.append(f"{name}: the build has not finished (rerun `saivla cache build`, it resumes)")
+    if problem := _timestamp_problem(manifest.get("timestamp"), name):
+        problems.append(problem)
+    expected_episodes = manifest.get("dataset_fingerprint", {}).get("total_episodes")
+    if manifest.get("complete") and "shard" not in manifest and len(manifest["episodes"]) != expected_episodes:
+        problems.append(f"{name}: {len(manifest['episodes'])} episodes cached, the dataset has {expected_episodes}")
+    n_layers, d = len(identity.get("layers", [])), identity.get("d")
+    n_variants = 1 + int(manifest.get("variants", {}).get("count", 0))
+    for key, entry in manifest.get("episodes", {}).items():
+        file = cache_dir / entry["file"]
+        label = entry["file"]
+        if problem := _timestamp_problem(entry.get("timestamp"), label):
+            problems.append(problem)
+        if not file.exists():
+            problems.append(f"{label}: missing (episode {key})")
+            continue
+        if sha256_file(file) != entry["sha256"]:
+            problems.append(f"{label}: checksum mismatch (corrupted or replaced file)")
+        try:
+            with np.load(file) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+            problems.append(f"{label}: unreadable ({type(error).__name__}: {error}); truncated or corrupted")
+            continue
+        expected_keys = {f"layer_{i}" for i in range(n_layers)} | {"mask", "call_frames", "variant_seeds"}
+        if set(arrays) != expected_keys:
+            problems.append(f"{label}: arrays {sorted(arrays)}, expected {sorted(expected_keys)}")
+            continue
+        calls = len(entry["call_frames"])
+        if list(arrays["call_frames"]) != entry["call_frames"]:
+            problems.append(f"{label}: call_frames differ from the manifest")
+        mask = arrays["mask"]
+        if mask.dtype != np.bool_ or mask.ndim != 3 or mask.shape[:2] != (calls, n_variants):
+            problems.append(f"{label}: mask {mask.dtype} {mask.shape}, expected bool ({calls}, {n_variants}, T)")
+            continue
+        for i in range(n_layers):
+            layer = arrays[f"layer_{i}"]
+            if layer.dtype != np.float16:
+                problems.append(f"{label}: layer_{i} is {layer.dtype}, expected float16")
+            if layer.shape != (*mask.shape, d):
+                problems.append(f"{label}: layer_{i} shape {layer.shape}, expected {(*mask.shape, d)}")
+            elif not np.isfinite(layer[mask]).all():
+                problems.append(f"{label}: layer_{i} contains NaN or inf")
+    return problems

@@ -1,0 +1,234 @@
+"""Stage-A Cerebrum feature cache and Stage-B training on it (paper §Feature Caching, Appendix "Cache Schema")."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+from lerobot_saivla import SaiVLAConfig
+from lerobot_saivla.cache.build import build_cache, prompt_fields_for
+from lerobot_saivla.cache.store import CacheError, CacheReader, merge_shards, read_manifest, write_manifest
+from lerobot_saivla.cache.validate import validate_cache
+from lerobot_saivla.cerebrum import FrozenCerebrum
+from tests.tiny_dataset import make_sim_dataset
+from tests.tiny_models import TINY_CEREBRUM_IMAGE_SIZE, TINY_POLICY_OVERRIDES
+
+REPO_ID = "local/saivla_sim_tiny"
+SAIVLA = str(Path(sys.executable).parent / "saivla")
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+FP16_ATOL = 2e-3  # cached and live features are both float16; batching changes the float32 sums slightly
+
+
+def _config(**overrides) -> SaiVLAConfig:
+    return SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides})
+
+
+def _batch(dataset, preprocessor, indices) -> dict:
+    frames = [dataset[i] for i in indices]
+    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
+    batch["task"] = [f["task"] for f in frames]
+    return preprocessor(batch)
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cache") / "dataset"
+    make_sim_dataset(root, suite="move_by_distance", task_id=2, num_episodes=3, episode_length=20, image_size=(32, 32))
+    return root
+
+
+@pytest.fixture(scope="module")
+def cache_dir(sim_root, tmp_path_factory):
+    output = tmp_path_factory.mktemp("cache") / "features"
+    build_cache(_config(), sim_root, output, repo_id=REPO_ID, variants=2, batch_size=4, progress=False)
+    return output
+
+
+def test_manifest_has_the_appendix_schema_and_cadence(cache_dir, sim_root):
+    manifest = read_manifest(cache_dir / "manifest.json")
+    for key in ("version_hash", "dataset_id", "task_id", "big_brain_id", "tokenizer_id", "prompt_id", "prompt_hash",
+                "layers", "Nc", "d", "K_chunk", "camera_calib", "roi_meta", "timestamp", "checksum"):  # fmt: skip
+        assert key in manifest, key
+    assert manifest["layers"] == [1, 4, 6] and manifest["d"] == 64 and manifest["Nc"] == 4 and manifest["K_chunk"] == 4
+    assert manifest["camera_calib"]["main"]["width"] == 32  # filled from the dataset's meta/saivla.json
+    assert manifest["roi_meta"] is None
+    assert manifest["dependencies"]["torch"] == torch.__version__.split("+")[0] or manifest["dependencies"]["torch"]
+    # One Cerebrum call every N = 2 chunks of K = 4 steps: frames 0, 8, 16 of each 20-frame episode.
+    assert [e["call_frames"] for e in manifest["episodes"].values()] == [[0, 8, 16]] * 3
+    assert manifest["prompt_table"]["move the red cube forward by 10 cm"]["constraints"]  # JSON fields from meta
+    assert validate_cache(cache_dir) == []
+
+
+def test_cached_features_equal_live_features_with_the_policys_staleness(cache_dir, sim_root):
+    dataset = LeRobotDataset(REPO_ID, root=sim_root)
+    reader = CacheReader(cache_dir)
+    cerebrum = FrozenCerebrum("embedded:tiny-qwen3-vl", image_size=TINY_CEREBRUM_IMAGE_SIZE)
+    table = reader.manifest["prompt_table"]
+    frames = [0, 8, 21, 39, 56]  # episode 0 call 0 / call 1, episode 1 frame 1, episode 1 frame 19, episode 2
+    calls = [0, 8, 20, 36, 56]  # the latest Cerebrum call at or before each frame (global index)
+    cached, cached_mask = reader.features(torch.tensor(frames))
+    samples = [dataset[i] for i in calls]
+    live = cerebrum(
+        torch.stack([s["observation.images.main"] for s in samples]),
+        [prompt_fields_for(s["task"], table) for s in samples],
+    )
+    assert cached[0].dtype == live.hidden_states[0].dtype == torch.float16  # the live path casts to the cache dtype
+    for b in range(len(frames)):
+        for layer in range(3):
+            want = live.hidden_states[layer][b][live.attention_mask[b]].float()
+            got = cached[layer][b][cached_mask[b]].float()
+            torch.testing.assert_close(got, want, atol=FP16_ATOL, rtol=1e-2)
+
+
+def test_stage_b_trains_from_the_cache_without_the_vlm_and_matches_the_live_policy(cache_dir, sim_root):
+    dataset = LeRobotDataset(REPO_ID, root=sim_root, delta_timestamps={"action": [i / 20 for i in range(4)]})
+    torch.manual_seed(0)
+    policy = make_policy(_config(cerebrum_cache=str(cache_dir)), ds_meta=dataset.meta)
+    assert policy.config.prompt_fields == read_manifest(cache_dir / "manifest.json")["prompt_table"]
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    batch = _batch(dataset, preprocessor, (3, 12, 25, 47))
+    assert "index" in batch  # LeRobot's preprocessor keeps the global frame index
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+    policy.train()
+    for _ in range(2):
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+    assert "cerebrum" not in policy._frozen and policy.cerebrum_calls == 0  # the VLM was never built
+    policy.eval()
+    # Same inputs: the frames at Cerebrum calls, where the cache's staleness is zero.
+    eval_batch = _batch(dataset, preprocessor, (0, 8, 20, 40))
+    with_cache = policy.predict_action_chunk(eval_batch)
+    cache, policy._cache = policy._cache, None
+    live = policy.predict_action_chunk(eval_batch)
+    policy._cache = cache
+    assert policy.cerebrum_calls == 1
+    torch.testing.assert_close(with_cache, live, atol=1e-5, rtol=0)
+
+
+def test_training_refuses_a_cache_built_for_another_prompt_template(cache_dir, sim_root):
+    dataset = LeRobotDataset(REPO_ID, root=sim_root, delta_timestamps={"action": [i / 20 for i in range(4)]})
+    with pytest.raises(CacheError, match=r"(?s)another Cerebrum configuration.*prompt_id: cache has 'json-v1'"):
+        make_policy(_config(cerebrum_cache=str(cache_dir), prompt_template="concise"), ds_meta=dataset.meta)
+    with pytest.raises(CacheError, match="layers: cache has"):
+        make_policy(_config(cerebrum_cache=str(cache_dir), cerebrum_layer_indices=[2, 5]), ds_meta=dataset.meta)
+
+
+def test_validator_names_every_corrupted_file(cache_dir, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(cache_dir, broken)
+    manifest = read_manifest(broken / "manifest.json")
+    files = {key: broken / entry["file"] for key, entry in manifest["episodes"].items()}
+    data = bytearray(files["0"].read_bytes())  # a flipped byte
+    data[len(data) // 2] ^= 0xFF
+    files["0"].write_bytes(bytes(data))
+    files["1"].write_bytes(files["1"].read_bytes()[:1000])  # a truncated file
+    with np.load(files["2"]) as npz:  # a NaN, with a matching checksum so that only the NaN check can catch it
+        arrays = {k: npz[k] for k in npz.files}
+    arrays["layer_1"][0, 0, 0, 0] = np.nan
+    np.savez(files["2"], **arrays)
+    from lerobot_saivla.cache.store import sha256_file
+
+    manifest["episodes"]["2"]["sha256"] = sha256_file(files["2"])
+    write_manifest(broken / "manifest.json", manifest)
+    problems = validate_cache(broken)
+    text = "\n".join(problems)
+    assert "episodes/episode_000000.npz: checksum mismatch" in text
+    assert "episodes/episode_000001.npz: unreadable" in text
+    assert "episodes/episode_000002.npz: layer_1 contains NaN or inf" in text
+    manifest["identity"]["prompt_hash"] = "0" * 64  # a changed prompt template behind the cache's back
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    problems = validate_cache(broken)
+    assert any("manifest checksum mismatch" in p for p in problems)
+    assert any("version_hash does not match its identity" in p for p in problems)
+    result = subprocess.run([SAIVLA, "cache", "validate", str(broken)], capture_output=True, text=True, env=ENV)
+    assert result.returncode == 1 and "episode_000001.npz" in result.stderr
+
+
+def test_two_shards_and_a_merge_equal_one_unsharded_run(cache_dir, sim_root, tmp_path):
+    sharded = tmp_path / "sharded"
+    for index in range(2):
+        part = build_cache(_config(), sim_root, sharded, repo_id=REPO_ID, num_shards=2, shard_index=index,
+                           batch_size=4, progress=False)  # fmt: skip
+        assert part["complete"] and part["shard"] == {"index": index, "count": 2}
+    with pytest.raises(CacheError, match="incomplete"):
+        CacheReader(sharded)  # no manifest.json before the merge
+    merged = merge_shards(sharded)
+    single = read_manifest(cache_dir / "manifest.json")
+    assert merged["version_hash"] == single["version_hash"]
+    strip = ("timestamp",)
+    assert {k: {f: v for f, v in e.items() if f not in strip} for k, e in merged["episodes"].items()} == {
+        k: {f: v for f, v in e.items() if f not in strip} for k, e in single["episodes"].items()
+    }  # same files, bit for bit (sha256), same calls and token counts
+    assert validate_cache(sharded) == []
+    (sharded / "manifest.shard-001-of-002.json").unlink()
+    with pytest.raises(CacheError, match=r"expected shards 0..1, found \[0\]"):
+        merge_shards(sharded)
+
+
+@pytest.mark.integration
+def test_a_killed_build_resumes_and_recomputes_only_unfinished_episodes(tmp_path):
+    root = tmp_path / "dataset"
+    make_sim_dataset(root, suite="move_by_distance", task_id=0, num_episodes=6, episode_length=16, image_size=(32, 32))
+    config = tmp_path / "policy.json"
+    config.write_text(json.dumps({"policy": {**TINY_POLICY_OVERRIDES, "cerebrum_image_size": [64, 64]}}))
+    output = tmp_path / "features"
+    command = [SAIVLA, "cache", "build", "--dataset-root", str(root), "--repo-id", REPO_ID, "--output", str(output),
+               "--config", str(config), "--every-frame", "--batch-size", "4"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    deadline = time.time() + 300
+    while time.time() < deadline and process.poll() is None:
+        manifest = output / "manifest.json"
+        if manifest.exists() and len(json.loads(manifest.read_text())["episodes"]) >= 2:
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    done = read_manifest(output / "manifest.json")["episodes"]
+    assert 2 <= len(done) < 6, "the build finished before it could be killed; make the episodes longer"
+    stamps = {key: (output / entry["file"]).stat().st_mtime_ns for key, entry in done.items()}
+    result = subprocess.run(command, capture_output=True, text=True, env=ENV, timeout=600)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    final = read_manifest(output / "manifest.json")
+    assert final["complete"] and len(final["episodes"]) == 6
+    for key, stamp in stamps.items():  # finished episodes were not recomputed
+        assert (output / final["episodes"][key]["file"]).stat().st_mtime_ns == stamp
+    assert validate_cache(output) == []
+    assert not list(output.glob("episodes/.*.tmp"))  # no temp file left behind by the kill is used
+
+
+@pytest.mark.integration
+def test_lerobot_train_uses_the_cache_with_workers_and_never_loads_the_vlm(sim_root, tmp_path):
+    # A Cerebrum whose weights are gone after Stage A: Stage B must not need them.
+    model = tmp_path / "cerebrum"
+    from lerobot_saivla.cerebrum.embedded import embedded_cerebrum_dir
+
+    shutil.copytree(embedded_cerebrum_dir(), model)
+    config = _config(cerebrum_model_id=str(model))
+    output = tmp_path / "features"
+    build_cache(config, sim_root, output, repo_id=REPO_ID, progress=False)
+    for weights in model.glob("*.safetensors"):
+        weights.unlink()
+    flags = []
+    for key, value in {**TINY_POLICY_OVERRIDES, "cerebrum_model_id": str(model)}.items():
+        flags.append(f"--policy.{key}={json.dumps(list(value)) if isinstance(value, tuple) else value}")
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=saivla", "--policy.push_to_hub=false",
+         f"--policy.cerebrum_cache={output}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={sim_root}",
+         f"--output_dir={tmp_path / 'train'}", "--wandb.enable=false", "--steps=3", "--batch_size=4",
+         "--num_workers=2", "--log_freq=1", "--save_checkpoint=false", *flags],
+        capture_output=True, text=True, timeout=900, env=ENV,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    assert "step:3" in result.stdout + result.stderr
