@@ -175,8 +175,10 @@ def _add_cache_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     commands = cache.add_subparsers(dest="cache_command", required=True)
     build = commands.add_parser("build", help="Run the frozen Cerebrum over a dataset and cache its features.")
-    build.add_argument("--dataset-root", required=True, type=Path, help="LeRobotDataset v3 folder.")
-    build.add_argument("--repo-id", default=None, help="The dataset's repo id (default: local/<folder name>).")
+    build.add_argument("--dataset-root", type=Path, default=None, help="LeRobotDataset v3 folder (local dataset).")
+    build.add_argument(
+        "--repo-id", default=None, help="The dataset's repo id; without --dataset-root it is loaded from the Hub."
+    )
     build.add_argument("--output", required=True, type=Path, help="Cache folder (created; resumed if it exists).")
     build.add_argument(
         "--config",

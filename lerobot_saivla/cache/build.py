@@ -81,7 +81,7 @@ def resolve_cerebrum_image_keys(config, camera_keys: list[str]) -> list[str]:
 
 def build_cache(
     config,
-    dataset_root: str | Path,
+    dataset_root: str | Path | None,
     output: str | Path,
     *,
     repo_id: str | None = None,
@@ -93,8 +93,9 @@ def build_cache(
     device: str = "cpu",
     progress: bool = True,
 ) -> dict:
-    """Build (or resume) the cache of ``dataset_root`` for the Cerebrum of ``config`` (a `SaiVLAConfig`) in
-    ``output``; returns the (shard) manifest."""
+    """Build (or resume) the cache of a LeRobotDataset for the Cerebrum of ``config`` (a `SaiVLAConfig`) in
+    ``output``; returns the (shard) manifest. ``dataset_root`` is a local dataset folder; None loads ``repo_id``
+    from the Hugging Face Hub (or its local cache)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -104,9 +105,12 @@ def build_cache(
         raise ValueError(f"shard_index must be in 0..{num_shards - 1}, got {shard_index}.")
     if variants < 0 or batch_size < 1:
         raise ValueError(f"variants must be ≥ 0 and batch_size ≥ 1, got {variants} and {batch_size}.")
-    dataset_root, output = Path(dataset_root), Path(output)
-    repo_id = repo_id or f"local/{dataset_root.name}"
+    output = Path(output)
+    if dataset_root is None and repo_id is None:
+        raise ValueError("Give the dataset as a local folder (dataset_root) or a Hub repo id (repo_id).")
+    repo_id = repo_id or f"local/{Path(dataset_root).name}"
     dataset = LeRobotDataset(repo_id, root=dataset_root)
+    dataset_root = Path(dataset.root)
     if config.prompt_fields is None:
         config.prompt_fields = load_prompt_table(dataset_root)
     image_keys = resolve_cerebrum_image_keys(config, list(dataset.meta.camera_keys))
