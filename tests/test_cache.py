@@ -232,3 +232,20 @@ def test_lerobot_train_uses_the_cache_with_workers_and_never_loads_the_vlm(sim_r
     )  # fmt: skip
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
     assert "step:3" in result.stdout + result.stderr
+
+
+@pytest.mark.integration
+def test_stage_b_runs_under_accelerate_launch(cache_dir, sim_root, tmp_path):
+    flags = [
+        f"--policy.{k}={json.dumps(list(v)) if isinstance(v, tuple) else v}" for k, v in TINY_POLICY_OVERRIDES.items()
+    ]
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / "accelerate"), "launch", "--cpu", "--num_processes=1", "--num_machines=1",
+         "--mixed_precision=no", "--dynamo_backend=no", "-m", "lerobot.scripts.lerobot_train", "--policy.type=saivla",
+         "--policy.push_to_hub=false", f"--policy.cerebrum_cache={cache_dir}", f"--dataset.repo_id={REPO_ID}",
+         f"--dataset.root={sim_root}", f"--output_dir={tmp_path / 'train'}", "--wandb.enable=false", "--steps=2",
+         "--batch_size=2", "--num_workers=0", "--log_freq=1", "--save_checkpoint=false", *flags],
+        capture_output=True, text=True, timeout=900, env=ENV,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    assert "step:2" in result.stdout + result.stderr
