@@ -4,6 +4,7 @@ Subcommands:
     cerebrum   run the frozen Cerebrum once on an image and an instruction and print per-layer feature shapes.
     generate   write expert demonstrations of the bimanual sim as a LeRobotDataset v3 (fast, no real-time pacing).
     cache      Stage-A Cerebrum feature cache: build, merge (shards), validate, view.
+    eval       compute-aware evaluation of a checkpoint (any LeRobot policy) on the sim suites, resumable.
 """
 
 from __future__ import annotations
@@ -272,6 +273,56 @@ def _run_cache_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "eval",
+        help="Compute-aware evaluation of a checkpoint on the bimanual sim (success, jitter, jerk, FLOPs, SR_cn).",
+        description=(
+            "Evaluate a LeRobot checkpoint (saivla, ACT, diffusion, ...) over R randomized runs per task with "
+            "batched vector envs; resumable (finished episodes are kept in <output-dir>/episodes.jsonl); writes "
+            "results.json, results.md and PNG plots."
+        ),
+    )
+    parser.add_argument("--policy-path", required=True, help="Checkpoint folder (…/pretrained_model) or Hub id.")
+    parser.add_argument("--revision", default=None, help="Hub revision of --policy-path.")
+    parser.add_argument("--output-dir", required=True, type=Path)
+    parser.add_argument(
+        "--tasks", nargs="+", default=["put_in_pot:0"], help="Suites and task ids, e.g. put_in_pot:0,1 move_by_distance"
+    )
+    parser.add_argument("--runs", type=int, default=5, help="Randomized runs per task (paper: 5).")
+    parser.add_argument("--episodes", type=int, default=10, help="Episodes per task and run.")
+    parser.add_argument("--batch-size", type=int, default=2, help="Vector envs per task.")
+    parser.add_argument("--image-size", type=int, nargs=2, default=(256, 256), metavar=("H", "W"))
+    parser.add_argument("--episode-length", type=int, default=None, help="Horizon override in control steps.")
+    parser.add_argument("--seed", type=int, default=0, help="Base seed (seeds stay below 1 000 000).")
+    parser.add_argument("--device", default="cpu")
+    parser.set_defaults(handler=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from lerobot_saivla.eval.runner import EvalConfig, evaluate
+    from lerobot_saivla.recording.generate import parse_task_list
+
+    suites, _ = parse_task_list(args.tasks)
+    config = EvalConfig(
+        policy_path=args.policy_path,
+        output_dir=args.output_dir,
+        suites=suites,
+        runs=args.runs,
+        episodes=args.episodes,
+        batch_size=args.batch_size,
+        image_size=tuple(args.image_size),
+        seed=args.seed,
+        episode_length=args.episode_length,
+        revision=args.revision,
+        device=args.device,
+    )
+    results = evaluate(config)
+    print((Path(args.output_dir) / "results.md").read_text())
+    print(f"Reports in {args.output_dir}: results.json, results.md, success.png, jitter_hist.png, latency.png")
+    return 0 if results["tasks"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="saivla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -280,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cerebrum_parser(subparsers)
     _add_generate_parser(subparsers)
     _add_cache_parser(subparsers)
+    _add_eval_parser(subparsers)
     return parser
 
 

@@ -1,0 +1,395 @@
+"""Compute-aware evaluation of a LeRobot checkpoint (saivla, ACT, diffusion, ...) on the bimanual sim suites.
+
+R randomized runs per task (default 5; the paper averages 5 and reports no dispersion, we report mean ± std over
+runs), batched vector envs, resumable: every finished episode is appended to ``episodes.jsonl`` and a rerun skips
+it. Writes ``results.json``, ``results.md`` and PNG plots (success and SR_cn per task, jitter histogram, latency
+breakdown) to the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lerobot_saivla.eval.metrics import (
+    compute_budget,
+    compute_normalized_success,
+    intervention_rate,
+    jerk,
+    jitter_rate,
+    mean_std,
+    success_rate,
+)
+from lerobot_saivla.eval.probe import PolicyProbe
+
+logger = logging.getLogger(__name__)
+
+EPISODES_FILE = "episodes.jsonl"
+JITTER_DEADBAND = 1e-4  # rad: executed deltas below this count as "holding still" (float noise is not jitter)
+
+
+@dataclass
+class EvalConfig:
+    policy_path: str  # checkpoint folder (…/pretrained_model) or Hub id
+    output_dir: Path
+    suites: dict[str, list[int]] = field(default_factory=lambda: {"put_in_pot": [0]})
+    runs: int = 5
+    episodes: int = 10  # per task and run
+    batch_size: int = 2  # vector envs per task
+    image_size: tuple[int, int] = (256, 256)
+    seed: int = 0
+    episode_length: int | None = None  # horizon override (steps)
+    revision: str | None = None
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
+
+        self.output_dir = Path(self.output_dir)
+        if self.runs < 1 or self.episodes < 1 or self.batch_size < 1:
+            raise ValueError(f"runs, episodes and batch_size must be ≥ 1, got {self.runs}, {self.episodes}, "
+                             f"{self.batch_size}.")  # fmt: skip
+        if self.seed + 1000 * self.runs + self.episodes >= EVAL_SEED_LIMIT:
+            raise ValueError(f"Evaluation seeds must stay below {EVAL_SEED_LIMIT} (the generators' range).")
+
+    def episode_seed(self, run: int, episode: int) -> int:
+        return self.seed + 1000 * run + episode
+
+
+def load_policy(config: EvalConfig, env_config):
+    """Policy + its processors + the env processors, as lerobot-eval builds them."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    policy_config = PreTrainedConfig.from_pretrained(config.policy_path, revision=config.revision)
+    policy_config.pretrained_path = config.policy_path
+    policy_config.device = config.device
+    policy = make_policy(policy_config, env_cfg=env_config)
+    policy.eval()
+    preprocessor, postprocessor = make_pre_post_processors(
+        policy_cfg=policy_config,
+        pretrained_path=config.policy_path,
+        preprocessor_overrides={"device_processor": {"device": config.device}},
+    )
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_config, policy_cfg=policy_config)
+    return policy, preprocessor, postprocessor, env_pre, env_post
+
+
+def read_episodes(path: Path) -> list[dict]:
+    """The finished episodes, dropping a last line cut by a kill (that episode is evaluated again)."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            logger.warning("Ignoring a damaged line of %s (an interrupted write): %.60s", path, line)
+    return records
+
+
+def _repair(path: Path) -> list[dict]:
+    """Rewrite ``path`` with its whole records only, so that appends start on a fresh line."""
+    from lerobot_saivla.recording.meta import atomic_write
+
+    records = read_episodes(path)
+    if path.exists():
+        atomic_write(path, lambda file: file.write("".join(json.dumps(r) + "\n" for r in records)))
+    return records
+
+
+def _append(path: Path, records: list[dict]) -> None:
+    with open(path, "a") as file:
+        for record in records:
+            file.write(json.dumps(record) + "\n")
+        file.flush()
+        os.fsync(file.fileno())
+
+
+def rollout_batch(env, policy, processors, seeds: list[int], probe: PolicyProbe, joint_dims, fps: int) -> list[dict]:
+    """Run one batch of episodes to the end; per-episode metrics."""
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
+
+    preprocessor, postprocessor, env_pre, env_post = processors
+    policy.reset()
+    observation, info = env.reset(seed=seeds, options={NEW_ROLLOUT_OPTION: True})
+    n = env.num_envs
+    targets = [[np.asarray(observation["agent_pos"][b], dtype=np.float64)] for b in range(n)]
+    flags = [[] for _ in range(n)]
+    final = [None] * n
+    done = np.zeros(n, dtype=bool)
+    max_steps = env.call("_max_episode_steps")[0]
+    step = 0
+    while not done.all() and step < max_steps:
+        batch = preprocess_observation(observation)
+        batch["task"] = list(env.call("task_description"))
+        batch = preprocessor(env_pre(batch))
+        with torch.inference_mode():
+            action = policy.select_action(batch)
+        action = env_post({"action": postprocessor(action)})["action"]
+        action = action.to("cpu").numpy()
+        observation, _, terminated, truncated, info = env.step(action)
+        step += 1
+        for b in range(n):
+            if done[b]:
+                continue
+            targets[b].append(action[b].astype(np.float64))
+            flags[b].append(bool(info["action_clamped"][b] or info["workspace_violation"][b]
+                                 or info["action_rejected"][b]))  # fmt: skip
+            if terminated[b] or truncated[b]:
+                done[b] = True
+                final[b] = {k: _item(info[k][b]) for k in ("is_success", "position_error", "orientation_error",
+                                                           "fold_error", "physics_diverged") if k in info}  # fmt: skip
+                final[b]["steps"] = len(flags[b])
+    records = []
+    for b in range(n):
+        path = np.array(targets[b])
+        end = final[b] or {"is_success": False, "steps": len(flags[b])}
+        records.append(
+            {
+                "seed": seeds[b],
+                "success": bool(end.get("is_success", False)),
+                "steps": end["steps"],
+                "jitter": jitter_rate(path, JITTER_DEADBAND, joint_dims),
+                "jerk": jerk(path, 1.0 / fps, joint_dims),
+                "intervention_rate": intervention_rate(flags[b]),
+                **{k: end.get(k) for k in ("position_error", "orientation_error", "fold_error", "physics_diverged")},
+            }
+        )
+    return records
+
+
+def _item(value):
+    return value.item() if hasattr(value, "item") else value
+
+
+def evaluate(config: EvalConfig, progress: bool = True) -> dict:
+    """Run (or resume) the evaluation and write its reports; returns the results dict."""
+    from tqdm import tqdm
+
+    from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
+    from lerobot_saivla.envs.model import CONTROL_FPS, STATE_NAMES
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    config.output_dir.mkdir(parents=True, exist_ok=True)
+    episodes_path = config.output_dir / EPISODES_FILE
+    done = {(r["suite"], r["task_id"], r["run"], r["episode"]) for r in _repair(episodes_path)}
+    joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    env_config = SaiVLABimanualEnvConfig(
+        task=",".join(config.suites), observation_height=config.image_size[0],
+        observation_width=config.image_size[1], episode_length=config.episode_length,
+    )  # fmt: skip
+    policy, *processors = load_policy(config, env_config)
+    probe = PolicyProbe(policy)
+    jobs = [
+        (suite, task_id, run, list(range(first, min(first + config.batch_size, config.episodes))))
+        for suite, ids in config.suites.items()
+        for task_id in ids
+        for run in range(config.runs)
+        for first in range(0, config.episodes, config.batch_size)
+    ]
+    jobs = [(s, t, r, [e for e in eps if (s, t, r, e) not in done]) for s, t, r, eps in jobs]
+    jobs = [job for job in jobs if job[3]]
+    total = config.runs * config.episodes * sum(len(ids) for ids in config.suites.values())
+    bar = tqdm(total=total, initial=total - sum(len(j[3]) for j in jobs), desc="eval episodes", disable=not progress)
+    envs_cache = {}
+    timing = {"env_steps": 0, "wall_s": 0.0}
+    for suite, task_id, run, episodes in jobs:
+        key = (suite, task_id, len(episodes))
+        if key not in envs_cache:
+            from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig as Config
+
+            one = Config(task=suite, task_ids=[task_id], observation_height=config.image_size[0],
+                         observation_width=config.image_size[1], episode_length=config.episode_length)  # fmt: skip
+            envs_cache[key] = one.create_envs(len(episodes))[suite][task_id]
+        env = envs_cache[key]
+        seeds = [config.episode_seed(run, e) for e in episodes]
+        start = time.perf_counter()
+        records = rollout_batch(env, policy, processors, seeds, probe, joint_dims, CONTROL_FPS)
+        timing["wall_s"] += time.perf_counter() - start
+        timing["env_steps"] += sum(r["steps"] for r in records)
+        for record, episode in zip(records, episodes, strict=True):
+            record.update(suite=suite, task_id=task_id, run=run, episode=episode)
+        _append(episodes_path, records)
+        bar.update(len(records))
+    bar.close()
+    for env in envs_cache.values():
+        env.close()
+    results = aggregate(config, policy, probe, CONTROL_FPS)
+    results["probe_wall"] = timing
+    write_reports(config.output_dir, results)
+    return results
+
+
+def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int) -> dict:
+    """Per task and suite: mean ± std over runs of success, jitter, jerk, interventions, errors; latency, FLOPs,
+    f_fwd, f_eff, C and SR_cn."""
+    records = read_episodes(config.output_dir / EPISODES_FILE)
+    records = [r for r in records if r["suite"] in config.suites and r["task_id"] in config.suites[r["suite"]]]
+    policy_config = policy.config
+    steps_per_forward = int(getattr(policy_config, "n_action_steps", 1) or 1)
+    interval = int(policy_config.cerebrum_interval) if probe.is_saivla else None
+    f_fwd = fps / steps_per_forward
+    flops_brain = float(probe.flops_per_sample["cerebrum"] or 0.0)
+    flops_cere = float(probe.flops_per_sample["cerebellum"] or 0.0)
+    budget = compute_budget(f_fwd, interval, flops_brain, flops_cere, fps)
+    latency = {
+        role: {
+            "median_ms_per_call": 1000 * statistics.median(values) if values else None,
+            "calls": probe.calls[role],
+            "batch": statistics.median(probe.batch[role]) if probe.batch[role] else None,
+        }
+        for role, values in probe.latency_s.items()
+    }
+    compute = {
+        "f_fwd": f_fwd,
+        "f_eff": steps_per_forward * f_fwd,
+        "steps_per_forward": steps_per_forward,
+        "cerebrum_interval": interval,
+        "flops_brain_once": flops_brain,
+        "flops_cere_per_fwd": flops_cere,
+        **budget,
+        "latency": latency,
+    }
+    tasks = {}
+    for suite, ids in config.suites.items():
+        for task_id in ids:
+            mine = [r for r in records if r["suite"] == suite and r["task_id"] == task_id]
+            per_run = {}
+            for run in sorted({r["run"] for r in mine}):
+                episodes = [r for r in mine if r["run"] == run]
+                errors = [r["position_error"] for r in episodes if r.get("position_error") is not None]
+                per_run[run] = {
+                    "success": success_rate([r["success"] for r in episodes]),
+                    "jitter": statistics.mean(r["jitter"] for r in episodes),
+                    "jerk": statistics.mean(r["jerk"]["mean_abs"] for r in episodes),
+                    "intervention_rate": statistics.mean(r["intervention_rate"] for r in episodes),
+                    "position_error_median": statistics.median(errors) if errors else None,
+                    "episodes": len(episodes),
+                }
+            summary = {
+                metric: mean_std([run[metric] for run in per_run.values()])
+                for metric in ("success", "jitter", "jerk", "intervention_rate", "position_error_median")
+            }
+            sr_cn = [compute_normalized_success(run["success"], budget["C_flops_per_s"]) for run in per_run.values()]
+            summary["sr_cn"] = mean_std(sr_cn) if budget["C_flops_per_s"] > 0 else mean_std([])
+            tasks[f"{suite}/{task_id}"] = {"suite": suite, "task_id": task_id, "runs": per_run, "summary": summary}
+    return {
+        "policy": config.policy_path,
+        "policy_type": policy_config.type,
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        "compute": compute,
+        "tasks": tasks,
+        "jitter_per_episode": [r["jitter"] for r in records],
+    }
+
+
+def _fmt(stat: dict, scale: float = 1.0, digits: int = 2) -> str:
+    if not stat or stat.get("n", 0) == 0 or stat["mean"] != stat["mean"]:
+        return "–"
+    return f"{scale * stat['mean']:.{digits}f} ± {scale * stat['std']:.{digits}f}"
+
+
+def write_reports(output_dir: Path, results: dict) -> None:
+    from lerobot_saivla.recording.meta import atomic_write, atomic_write_json
+
+    atomic_write_json(output_dir / "results.json", results)
+    compute = results["compute"]
+    lines = [
+        f"# Evaluation of `{results['policy']}` ({results['policy_type']})",
+        "",
+        f"{results['config']['runs']} runs × {results['config']['episodes']} episodes per task, main view "
+        f"{results['config']['image_size'][0]}×{results['config']['image_size'][1]}; mean ± std over runs.",
+        "",
+        "| task | success % | jitter | jerk rad/s³ | interventions % | position error cm (median) "
+        "| SR_cn per TFLOP/s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, task in results["tasks"].items():
+        s = task["summary"]
+        lines.append(
+            f"| {name} | {_fmt(s['success'], 100, 1)} | {_fmt(s['jitter'], 1, 3)} | {_fmt(s['jerk'], 1, 1)} | "
+            f"{_fmt(s['intervention_rate'], 100, 1)} | {_fmt(s['position_error_median'], 100, 2)} | "
+            f"{_fmt(s['sr_cn'], 1, 3)} |"
+        )
+    latency = compute["latency"]
+
+    def ms(role):
+        value = latency[role]["median_ms_per_call"]
+        if value is None:
+            return "–"
+        return f"{value:.1f} ms (batch {latency[role]['batch']:.0f}, {latency[role]['calls']} calls)"
+
+    lines += [
+        "",
+        "| compute | value |",
+        "| --- | --- |",
+        f"| f_fwd (forwards / s of control) | {compute['f_fwd']:.2f} Hz |",
+        f"| f_eff ≈ K · f_fwd | {compute['f_eff']:.1f} Hz |",
+        f"| Cerebrum once-call latency | {ms('cerebrum')} |",
+        f"| Cerebellum per-forward latency | {ms('cerebellum')} |",
+        f"| FLOPs per Cerebrum call (per sample) | {compute['flops_brain_once'] / 1e9:.3f} GFLOP |",
+        f"| FLOPs per Cerebellum forward (per sample) | {compute['flops_cere_per_fwd'] / 1e9:.3f} GFLOP |",
+        f"| C = (f_fwd / N) · FLOPs_brain + f_fwd · FLOPs_cere | {compute['C_flops_per_s'] / 1e9:.3f} GFLOP/s |",
+        f"| paper's literal C = FLOPs_brain / N + f · FLOPs_cere_per_step | {compute['C_paper_literal'] / 1e9:.3f} "
+        "(GFLOP, mixed units) |",
+    ]
+    atomic_write(output_dir / "results.md", lambda file: file.write("\n".join(lines) + "\n"))
+    plot_results(output_dir, results)
+
+
+def plot_results(output_dir: Path, results: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results["tasks"])
+    summaries = [results["tasks"][n]["summary"] for n in names]
+    figure, axes = plt.subplots(1, 2, figsize=(max(6, 1.2 * len(names) + 4), 3.5))
+    x = np.arange(len(names))
+    axes[0].bar(x, [100 * s["success"]["mean"] for s in summaries], yerr=[100 * s["success"]["std"] for s in summaries])
+    axes[0].set(xticks=x, xticklabels=names, ylabel="success % (mean ± std over runs)", ylim=(0, 105))
+    axes[1].bar(x, [s["sr_cn"]["mean"] for s in summaries], yerr=[s["sr_cn"]["std"] for s in summaries], color="C2")
+    axes[1].set(xticks=x, xticklabels=names, ylabel="SR_cn (success per TFLOP/s)")
+    for axis in axes:
+        axis.tick_params(axis="x", rotation=30)
+    figure.tight_layout()
+    figure.savefig(output_dir / "success.png", dpi=80)
+    plt.close(figure)
+
+    figure, axis = plt.subplots(figsize=(5, 3.5))
+    axis.hist(results["jitter_per_episode"], bins=20, color="C1")
+    axis.set(xlabel="jitter rate (sign flips per step and joint)", ylabel="episodes")
+    figure.tight_layout()
+    figure.savefig(output_dir / "jitter_hist.png", dpi=80)
+    plt.close(figure)
+
+    compute = results["compute"]
+    latency = compute["latency"]
+    labels, per_call, per_step = [], [], []
+    for role, every in (("cerebrum", (compute["cerebrum_interval"] or 0) * compute["steps_per_forward"]),
+                        ("cerebellum", compute["steps_per_forward"])):  # fmt: skip
+        value = latency[role]["median_ms_per_call"]
+        if value is None:
+            continue
+        labels.append(role)
+        per_call.append(value)
+        per_step.append(value / every if every else 0.0)
+    figure, axes = plt.subplots(1, 2, figsize=(7, 3.2))
+    axes[0].bar(labels, per_call, color=["C4", "C0"][: len(labels)])
+    axes[0].set(ylabel="ms per call (batched envs)", title="latency per call")
+    axes[1].bar(labels, per_step, color=["C4", "C0"][: len(labels)])
+    axes[1].set(ylabel="ms per control step", title="amortized per control step")
+    figure.tight_layout()
+    figure.savefig(output_dir / "latency.png", dpi=80)
+    plt.close(figure)
