@@ -5,6 +5,7 @@ Subcommands:
     generate   write expert demonstrations of the bimanual sim as a LeRobotDataset v3 (fast, no real-time pacing).
     cache      Stage-A Cerebrum feature cache: build, merge (shards), validate, view.
     eval       compute-aware evaluation of a checkpoint (any LeRobot policy) on the sim suites, resumable.
+    ablate     one-factor-at-a-time ablation (N, stability, K, Nc, layers, roi) through the same evaluation.
 """
 
 from __future__ import annotations
@@ -296,7 +297,63 @@ def _add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--episode-length", type=int, default=None, help="Horizon override in control steps.")
     parser.add_argument("--seed", type=int, default=0, help="Base seed (seeds stay below 1 000 000).")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--rerun", type=Path, default=None, help="Save a Rerun .rrd of the first episode (main view, executed "
+        "deltas, chunk boundaries, Cerebrum calls, saivla's per-dimension probabilities).",
+    )  # fmt: skip
     parser.set_defaults(handler=_run_eval)
+
+
+def _add_ablate_parser(subparsers: argparse._SubParsersAction) -> None:
+    from lerobot_saivla.eval.ablation import FACTORS
+
+    parser = subparsers.add_parser(
+        "ablate",
+        help="One-factor-at-a-time ablation of the paper's grid, evaluated by `saivla eval`.",
+        description="Inference-time factors re-evaluate --policy-path with the factor overridden; training-time "
+        "factors train one checkpoint per value with lerobot-train (--train-args) and evaluate it. Grid: "
+        + "; ".join(f"{name} ({stage}): {', '.join(values)}" for name, (stage, values) in FACTORS.items()),
+    )
+    parser.add_argument("--factor", required=True, choices=sorted(FACTORS))
+    parser.add_argument("--values", nargs="*", default=None, help="Subset of the factor's grid values.")
+    parser.add_argument("--policy-path", default=None, help="Base checkpoint (inference-time factors).")
+    parser.add_argument("--train-args", default="", help="lerobot-train arguments shared by training-time points.")
+    parser.add_argument("--output-dir", required=True, type=Path)
+    parser.add_argument("--tasks", nargs="+", default=["put_in_pot:0"])
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--batch-size", type=int, default=2)
+    parser.add_argument("--image-size", type=int, nargs=2, default=(256, 256), metavar=("H", "W"))
+    parser.add_argument("--episode-length", type=int, default=None)
+    parser.set_defaults(handler=_run_ablate)
+
+
+def _run_ablate(args: argparse.Namespace) -> int:
+    import shlex
+
+    from lerobot_saivla.eval.ablation import AblationConfig, run_ablation
+    from lerobot_saivla.eval.runner import EvalConfig
+    from lerobot_saivla.recording.generate import parse_task_list
+
+    base = EvalConfig(
+        policy_path=args.policy_path or "",
+        output_dir=args.output_dir,
+        suites=parse_task_list(args.tasks)[0],
+        runs=args.runs,
+        episodes=args.episodes,
+        batch_size=args.batch_size,
+        image_size=tuple(args.image_size),
+        episode_length=args.episode_length,
+    )
+    config = AblationConfig(
+        factor=args.factor, base=base, output_dir=args.output_dir, values=args.values,
+        train_args=shlex.split(args.train_args),
+    )  # fmt: skip
+    if config.stage == "inference" and not args.policy_path:
+        raise ValueError(f"Factor {args.factor} is applied at inference: give the base checkpoint (--policy-path).")
+    run_ablation(config)
+    print((args.output_dir / f"ablation_{args.factor}.md").read_text())
+    return 0
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -316,6 +373,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         episode_length=args.episode_length,
         revision=args.revision,
         device=args.device,
+        rerun_path=args.rerun,
     )
     results = evaluate(config)
     print((Path(args.output_dir) / "results.md").read_text())
@@ -332,6 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_generate_parser(subparsers)
     _add_cache_parser(subparsers)
     _add_eval_parser(subparsers)
+    _add_ablate_parser(subparsers)
     return parser
 
 

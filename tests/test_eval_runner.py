@@ -92,3 +92,69 @@ def test_the_same_harness_evaluates_lerobot_act(dataset, tmp_path):
     assert compute["latency"]["cerebellum"]["calls"] == 2  # 12 steps / 6 per chunk
     assert compute["C_flops_per_s"] == pytest.approx(20 / 6 * compute["flops_cere_per_fwd"])
     assert results["tasks"]["put_in_pot/0"]["summary"]["success"]["n"] == 1
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(dataset, tmp_path_factory):
+    return _checkpoint(SaiVLAConfig(**TINY_POLICY_OVERRIDES), dataset, tmp_path_factory.mktemp("ck") / "saivla")
+
+
+def _base(checkpoint, output) -> EvalConfig:
+    return EvalConfig(policy_path=str(checkpoint), output_dir=output, suites={"put_in_pot": [1]}, runs=1,
+                      episodes=1, batch_size=1, image_size=(32, 32), episode_length=12)  # fmt: skip
+
+
+def test_two_point_ablation_of_the_cerebrum_interval_produces_its_table(tiny_checkpoint, tmp_path):
+    from lerobot_saivla.eval.ablation import AblationConfig, run_ablation
+
+    points = {"1": {"cerebrum_interval": 1}, "3": {"cerebrum_interval": 3}}
+    report = run_ablation(
+        AblationConfig(factor="N", base=_base(tiny_checkpoint, tmp_path), output_dir=tmp_path, points=points),
+        progress=False,
+    )
+    rows = {row["value"]: row for row in report["rows"]}
+    assert list(rows) == ["1", "3"] and report["stage"] == "inference"
+    assert rows["1"]["f_fwd"] == rows["3"]["f_fwd"] == pytest.approx(5.0)
+    assert rows["1"]["C_flops_per_s"] > rows["3"]["C_flops_per_s"]  # the Cerebrum amortizes over N chunks
+    calls = {v: json.loads((tmp_path / v / "eval" / "results.json").read_text())["compute"]["latency"]["cerebrum"]
+             for v in rows}  # fmt: skip
+    assert calls["1"]["calls"] == 3 and calls["3"]["calls"] == 1  # 12 steps = 3 chunks of K = 4
+    table = (tmp_path / "ablation_N.md").read_text()
+    assert table.count("\n| 1 |") == 1 and table.count("\n| 3 |") == 1 and "SR_cn" in table
+    assert (tmp_path / "ablation_N.png").stat().st_size > 0
+
+
+def test_training_time_ablation_trains_each_point_with_lerobot_train(dataset, tmp_path):
+    from lerobot_saivla.eval.ablation import AblationConfig, run_ablation
+
+    flags = [
+        f"--policy.{k}={json.dumps(list(v)) if isinstance(v, tuple) else v}" for k, v in TINY_POLICY_OVERRIDES.items()
+    ]
+    train_args = ["--policy.type=saivla", "--policy.push_to_hub=false", "--dataset.repo_id=local/saivla_sim_tiny",
+                  f"--dataset.root={dataset.root}", "--wandb.enable=false", "--steps=2", "--save_freq=2",
+                  "--batch_size=2", "--num_workers=0", *flags]  # fmt: skip
+    points = {"2": {"pons_num_context_tokens": 2}, "6": {"pons_num_context_tokens": 6}}
+    config = AblationConfig(factor="Nc", base=_base("", tmp_path), output_dir=tmp_path, points=points,
+                            train_args=train_args)  # fmt: skip
+    report = run_ablation(config, progress=False)
+    assert [row["value"] for row in report["rows"]] == ["2", "6"] and report["stage"] == "train"
+    for value in ("2", "6"):
+        saved = json.loads((tmp_path / value / "train/checkpoints/last/pretrained_model/config.json").read_text())
+        assert saved["pons_num_context_tokens"] == int(value)
+    assert (tmp_path / "ablation_Nc.md").exists()
+    with pytest.raises(ValueError, match="give the lerobot-train arguments"):
+        AblationConfig(factor="K", base=_base("", tmp_path), output_dir=tmp_path)
+
+
+def test_evaluation_logs_a_rerun_recording(tiny_checkpoint, tmp_path):
+    from rerun.experimental import RrdReader
+
+    config = _base(tiny_checkpoint, tmp_path / "eval")
+    config.rerun_path = tmp_path / "rollout.rrd"
+    evaluate(config, progress=False)
+    entities = set(RrdReader(str(config.rerun_path)).store().schema().entity_paths())
+    prefix = "/episodes/put_in_pot_1_run0_seed0"
+    assert f"{prefix}/main" in entities
+    assert f"{prefix}/executed_delta/left_joint_1" in entities
+    assert f"{prefix}/probabilities/right_gripper/plus" in entities
+    assert {f"{prefix}/events/cerebrum", f"{prefix}/events/cerebellum"} <= entities

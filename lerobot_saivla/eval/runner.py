@@ -49,6 +49,9 @@ class EvalConfig:
     episode_length: int | None = None  # horizon override (steps)
     revision: str | None = None
     device: str = "cpu"
+    policy_overrides: dict = field(default_factory=dict)  # config fields changed before the policy is built
+    rerun_path: Path | None = None  # save a Rerun recording of the first ``rerun_episodes`` episodes (env 0)
+    rerun_episodes: int = 1
 
     def __post_init__(self) -> None:
         from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
@@ -73,6 +76,10 @@ def load_policy(config: EvalConfig, env_config):
     policy_config = PreTrainedConfig.from_pretrained(config.policy_path, revision=config.revision)
     policy_config.pretrained_path = config.policy_path
     policy_config.device = config.device
+    for name, value in config.policy_overrides.items():
+        if not hasattr(policy_config, name):
+            raise ValueError(f"{type(policy_config).__name__} has no field {name!r} to override.")
+        setattr(policy_config, name, tuple(value) if isinstance(getattr(policy_config, name), tuple) else value)
     policy = make_policy(policy_config, env_cfg=env_config)
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
@@ -115,8 +122,10 @@ def _append(path: Path, records: list[dict]) -> None:
         os.fsync(file.fileno())
 
 
-def rollout_batch(env, policy, processors, seeds: list[int], probe: PolicyProbe, joint_dims, fps: int) -> list[dict]:
-    """Run one batch of episodes to the end; per-episode metrics."""
+def rollout_batch(
+    env, policy, processors, seeds: list[int], probe: PolicyProbe, joint_dims, fps: int, rerun=None
+) -> list[dict]:
+    """Run one batch of episodes to the end; per-episode metrics. ``rerun`` (a `RolloutLogger`) logs env 0."""
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
 
     preprocessor, postprocessor, env_pre, env_post = processors
@@ -137,6 +146,9 @@ def rollout_batch(env, policy, processors, seeds: list[int], probe: PolicyProbe,
             action = policy.select_action(batch)
         action = env_post({"action": postprocessor(action)})["action"]
         action = action.to("cpu").numpy()
+        if rerun is not None and rerun.active and not done[0]:
+            image = np.asarray(observation["pixels"]["main"][0])
+            rerun.log_step(step, image, action[0] - targets[0][-1], probe, policy)
         observation, _, terminated, truncated, info = env.step(action)
         step += 1
         for b in range(n):
@@ -203,6 +215,11 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     bar = tqdm(total=total, initial=total - sum(len(j[3]) for j in jobs), desc="eval episodes", disable=not progress)
     envs_cache = {}
     timing = {"env_steps": 0, "wall_s": 0.0}
+    rerun = None
+    if config.rerun_path is not None:
+        from lerobot_saivla.eval.rerun_log import RolloutLogger
+
+        rerun = RolloutLogger(config.rerun_path, config.rerun_episodes)
     for suite, task_id, run, episodes in jobs:
         key = (suite, task_id, len(episodes))
         if key not in envs_cache:
@@ -214,7 +231,9 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         env = envs_cache[key]
         seeds = [config.episode_seed(run, e) for e in episodes]
         start = time.perf_counter()
-        records = rollout_batch(env, policy, processors, seeds, probe, joint_dims, CONTROL_FPS)
+        if rerun is not None:
+            rerun.start_episode(f"{suite}_{task_id}_run{run}_seed{seeds[0]}")
+        records = rollout_batch(env, policy, processors, seeds, probe, joint_dims, CONTROL_FPS, rerun)
         timing["wall_s"] += time.perf_counter() - start
         timing["env_steps"] += sum(r["steps"] for r in records)
         for record, episode in zip(records, episodes, strict=True):
@@ -222,6 +241,8 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         _append(episodes_path, records)
         bar.update(len(records))
     bar.close()
+    if rerun is not None:
+        rerun.close()
     for env in envs_cache.values():
         env.close()
     results = aggregate(config, policy, probe, CONTROL_FPS)
@@ -287,6 +308,7 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int) -> dict:
         "policy": config.policy_path,
         "policy_type": policy_config.type,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        "policy_overrides": config.policy_overrides,
         "compute": compute,
         "tasks": tasks,
         "jitter_per_episode": [r["jitter"] for r in records],
