@@ -251,6 +251,28 @@ class Cerebellum(nn.Module):
             logits (B, K, D, 3).
         """
         batch, device = context.shape[0], context.device
+        prefix, prefix_positions, prefix_mask = self.observation_prefix(context, views, text, state)
+        queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
+        query_steps = torch.arange(self.chunk_size, device=device).repeat_interleave(self.action_dim)[None]
+        x = torch.cat([prefix, queries[None].expand(batch, -1, -1)], dim=1)  # (B, T, d)
+        positions = torch.cat([prefix_positions, query_steps.expand(batch, -1)], dim=1)
+        rotary = rotary_tables(positions, x.shape[-1] // self.n_heads)
+        key_padding = ~torch.cat([prefix_mask, torch.ones(batch, queries.shape[0], dtype=torch.bool, device=device)], 1)
+        for block in self.blocks:
+            x = block(x, key_padding, rotary)
+        z = self.norm(x[:, -queries.shape[0] :])  # (B, K * D, d)
+        return self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
+
+    def observation_prefix(
+        self,
+        context: Tensor,
+        views: Tensor,
+        text: tuple[Tensor, Tensor] | None = None,
+        state: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The observation tokens every head sees before its action tokens: Pons context, ViT patches of every
+        view, instruction, state — (B, T_p, d) tokens, (B, T_p) rotary positions, (B, T_p) bool mask."""
+        batch, device = context.shape[0], context.device
         if views.shape[1] != self.num_views:
             raise ValueError(f"The Cerebellum was built for {self.num_views} views, got {views.shape[1]}.")
         segments: list[Tensor] = []
@@ -278,15 +300,4 @@ class Cerebellum(nn.Module):
 
         if state is not None and self.state_projection is not None:
             add(self.state_projection(state)[:, None] + self._modality("state"), torch.zeros(1, 1, device=device))
-
-        queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
-        query_steps = torch.arange(self.chunk_size, device=device).repeat_interleave(self.action_dim)[None]
-        add(queries[None].expand(batch, -1, -1), query_steps)
-
-        x = torch.cat(segments, dim=1)  # (B, T, d)
-        rotary = rotary_tables(torch.cat(positions, dim=1), x.shape[-1] // self.n_heads)
-        key_padding = ~torch.cat(masks, dim=1)  # (B, T)
-        for block in self.blocks:
-            x = block(x, key_padding, rotary)
-        z = self.norm(x[:, -queries.shape[0] :])  # (B, K * D, d)
-        return self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
+        return torch.cat(segments, dim=1), torch.cat(positions, dim=1), torch.cat(masks, dim=1)
