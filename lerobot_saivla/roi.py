@@ -1,0 +1,115 @@
+"""Geometry-tied wrist ROIs (paper contribution 1, §ROI / Multi-View Integration): project each end-effector into
+the main view through K, R, t, crop a box centred on it whose size follows the hand's projected extent, resize it
+to the ROI size, and score how trustworthy the crop is.
+
+Shapes: states (B, 16) (per arm 7 joints + 1 hand, left first); images (B, 3, H, W) in [0, 1]; boxes (B, 2, 4)
+as (u_centre, v_centre, half_width, half_height) in pixels of the full-resolution main view (u right, v down,
+pixel centres at half-integers).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from lerobot_saivla.envs.model import ARMS
+
+HAND_RADIUS_M = 0.09  # m: the sphere around the grasp centre that a wrist ROI must contain (fingers + palm)
+MIN_DEPTH_M = 0.05  # m: closer than this to the camera (or behind it) is not a valid projection
+
+
+@dataclass
+class ROIGeometry:
+    """Boxes and the per-ROI geometric quantities the confidence is made of."""
+
+    boxes: np.ndarray  # (B, 2, 4) u, v, half width, half height (px)
+    depth: np.ndarray  # (B, 2) m along the optical axis
+    in_frame: np.ndarray  # (B, 2) fraction of the box area inside the image, 0..1
+    depth_valid: np.ndarray  # (B, 2) bool
+
+
+def roi_geometry(
+    states: np.ndarray, calibration: dict, hand_radius: float = HAND_RADIUS_M, min_half_size: float = 4.0
+) -> ROIGeometry:
+    """Project both grasp centres of ``states`` into the camera of ``calibration`` (K, R, t, width, height).
+
+    The half size of each square box is the projected hand radius f · r / depth (so it shrinks as the hand
+    moves away), at least ``min_half_size`` pixels."""
+    from lerobot_saivla.envs.bimanual_env import project_points
+    from lerobot_saivla.envs.kinematics import forward_kinematics
+
+    states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+    poses = forward_kinematics(states)
+    focal = float(np.asarray(calibration["K"])[0, 0])
+    width, height = int(calibration["width"]), int(calibration["height"])
+    batch = states.shape[0]
+    boxes = np.zeros((batch, len(ARMS), 4))
+    depth = np.zeros((batch, len(ARMS)))
+    for index, arm in enumerate(ARMS):
+        uv, z = project_points(poses[arm]["position"].reshape(batch, 3), calibration)
+        depth[:, index] = z
+        valid = z > MIN_DEPTH_M
+        half = np.where(valid, focal * hand_radius / np.maximum(z, MIN_DEPTH_M), 0.0)
+        half = np.maximum(half, min_half_size)
+        boxes[:, index] = np.stack([np.where(valid, uv[:, 0], -1e6), np.where(valid, uv[:, 1], -1e6), half, half], 1)
+    u0, u1 = boxes[..., 0] - boxes[..., 2], boxes[..., 0] + boxes[..., 2]
+    v0, v1 = boxes[..., 1] - boxes[..., 3], boxes[..., 1] + boxes[..., 3]
+    inside_u = np.clip(np.minimum(u1, width) - np.maximum(u0, 0.0), 0.0, None)
+    inside_v = np.clip(np.minimum(v1, height) - np.maximum(v0, 0.0), 0.0, None)
+    in_frame = inside_u * inside_v / np.maximum((u1 - u0) * (v1 - v0), 1e-9)
+    depth_valid = depth > MIN_DEPTH_M
+    return ROIGeometry(boxes=boxes, depth=depth, in_frame=np.where(depth_valid, in_frame, 0.0), depth_valid=depth_valid)
+
+
+def crop_rois(images: Tensor, boxes: Tensor | np.ndarray, size: tuple[int, int]) -> Tensor:
+    """Crop every box from the full-resolution images and resize it to ``size`` (bilinear); parts outside the
+    image are zero-padded. images (B, C, H, W), boxes (B, R, 4) → crops (B, R, C, h, w)."""
+    boxes = torch.as_tensor(boxes, dtype=images.dtype, device=images.device)
+    batch, rois = boxes.shape[:2]
+    height, width = images.shape[-2:]
+    out_h, out_w = size
+    # Output pixel centres in [-1, 1] of the box, then in normalised image coordinates (align_corners=False).
+    ys = (torch.arange(out_h, device=images.device, dtype=images.dtype) + 0.5) / out_h * 2 - 1
+    xs = (torch.arange(out_w, device=images.device, dtype=images.dtype) + 0.5) / out_w * 2 - 1
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")  # (h, w)
+    u = boxes[..., 0, None, None] + grid_x * boxes[..., 2, None, None]  # (B, R, h, w) pixels
+    v = boxes[..., 1, None, None] + grid_y * boxes[..., 3, None, None]
+    grid = torch.stack([u / width * 2 - 1, v / height * 2 - 1], dim=-1)  # (B, R, h, w, 2)
+    source = images[:, None].expand(-1, rois, -1, -1, -1).flatten(0, 1)  # (B·R, C, H, W)
+    crops = F.grid_sample(source, grid.flatten(0, 1), mode="bilinear", padding_mode="zeros", align_corners=False)
+    return crops.unflatten(0, (batch, rois))  # (B, R, C, h, w)
+
+
+def occlusion_free(depth_buffer: np.ndarray, geometry: ROIGeometry, margin: float = 0.03) -> np.ndarray:
+    """(B, 2) fraction of 3×3 probe pixels around each projected grasp centre where the rendered depth is not in
+    front of the hand by more than ``margin`` m (1 = unoccluded). depth_buffer: (B, H, W) metres along the axis."""
+    batch, height, width = depth_buffer.shape
+    result = np.zeros(geometry.depth.shape)
+    offsets = np.array([-1, 0, 1]) * 0.25
+    for b in range(batch):
+        for r in range(geometry.depth.shape[1]):
+            if not geometry.depth_valid[b, r]:
+                continue
+            u, v, half, _ = geometry.boxes[b, r]
+            hits, total = 0, 0
+            for du in offsets:
+                for dv in offsets:
+                    col, row = int(u + du * half), int(v + dv * half)
+                    if 0 <= col < width and 0 <= row < height:
+                        total += 1
+                        hits += depth_buffer[b, row, col] >= geometry.depth[b, r] - margin
+            result[b, r] = hits / total if total else 0.0
+    return result
+
+
+def roi_confidence(geometry: ROIGeometry, calibrated: bool = True, unoccluded: np.ndarray | None = None) -> np.ndarray:
+    """(B, 2) confidence in [0, 1]: in-frame fraction × depth validity × (unoccluded fraction when a depth buffer
+    is available) × calibration presence."""
+    confidence = geometry.in_frame * geometry.depth_valid
+    if unoccluded is not None:
+        confidence = confidence * unoccluded
+    return confidence * float(calibrated)

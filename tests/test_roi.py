@@ -1,0 +1,106 @@
+"""Geometry-tied wrist ROIs: crops centred on the rendered hands, box size from depth, padding, confidence."""
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+from lerobot_saivla.envs.model import ARMS, HOME_STATE, build_bimanual_spec
+from lerobot_saivla.envs.tasks import OBJECTS
+from lerobot_saivla.roi import crop_rois, occlusion_free, roi_confidence, roi_geometry
+
+ROI = (64, 64)
+
+
+def _marker_masks(env) -> np.ndarray:
+    """(2, H, W) masks of a small marker sphere at each grasp centre, rendered by MuJoCo (nothing occludes it)."""
+    spec = build_bimanual_spec([OBJECTS["red cube"]], wrist_cameras=False)
+    for arm in ARMS:
+        spec.body(f"{arm}/hand").add_geom(
+            name=f"{arm}/marker", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.012, 0, 0],
+            pos=list(env.model.site_pos[env.index.tcp_sites[arm]]), contype=0, conaffinity=0, rgba=[0, 1, 0, 1],
+            group=5,
+        )  # fmt: skip
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    data.qpos[:] = env.data.qpos
+    data.mocap_pos[:] = env.data.mocap_pos
+    mujoco.mj_forward(model, data)
+    height, width = env.image_size
+    with mujoco.Renderer(model, height, width) as renderer:
+        renderer.enable_segmentation_rendering()
+        option = mujoco.MjvOption()
+        option.geomgroup[:] = 0
+        option.geomgroup[5] = 1
+        renderer.update_scene(data, "main", scene_option=option)
+        segmentation = renderer.render()
+    return np.stack([segmentation[..., 0] == model.geom(f"{arm}/marker").id for arm in ARMS]).astype(np.float32)
+
+
+def test_crops_keep_the_rendered_hands_centred_while_the_arms_move():
+    env = SaiVLABimanualEnv("put_in_pot", 0, 240, 320)
+    observation, _ = env.reset(seed=0)
+    calibration = env.camera_calibration("main")
+    sweep = np.radians(np.linspace(-25, 25, 5))
+    offsets, sizes = [], []
+    for angle in sweep:  # swing both arms across the image (joint 1) and reach (joint 4)
+        target = HOME_STATE.copy()
+        target[[0, 8]] += [angle, -angle]
+        target[[3, 11]] += abs(angle) * 0.5
+        for _ in range(40):
+            observation, *_ = env.step(target)
+        geometry = roi_geometry(observation["agent_pos"], calibration)
+        masks = torch.from_numpy(_marker_masks(env))[:, None]  # (2, 1, H, W)
+        for index in range(len(ARMS)):
+            crop = crop_rois(masks[index : index + 1], geometry.boxes[:, index : index + 1], ROI)[0, 0, 0]
+            rows, cols = torch.nonzero(crop > 0.5, as_tuple=True)
+            assert len(rows) > 3, "the hand left its ROI"
+            centre = np.array([cols.float().mean() + 0.5, rows.float().mean() + 0.5])
+            offsets.append(np.abs(centre - np.array(ROI[::-1]) / 2).max())
+            sizes.append(geometry.boxes[0, index, 2])
+        assert geometry.in_frame.min() > 0.99 and geometry.depth_valid.all()
+    assert max(offsets) < 2.0, offsets  # within 2 ROI pixels of the centre (a 64-px crop of a ~45-px box)
+    assert max(sizes) > min(sizes)  # boxes follow the hands' depth
+    env.close()
+
+
+def _camera(principal=(32.0, 32.0), t=(0.0, 0.0, 0.0)) -> dict:
+    """A pinhole looking along world +z from the origin (R = I), 64×64 pixels, focal 100 px."""
+    K = np.array([[100.0, 0.0, principal[0]], [0.0, 100.0, principal[1]], [0.0, 0.0, 1.0]])
+    return {"K": K, "R": np.eye(3), "t": np.asarray(t), "width": 64, "height": 64}
+
+
+def test_box_size_is_the_projected_hand_radius_and_scales_with_depth():
+    near = roi_geometry(HOME_STATE, _camera(t=(0.0, 0.0, 0.0)))
+    far = roi_geometry(HOME_STATE, _camera(t=(0.0, 0.0, 0.5)))  # the camera 0.5 m further back
+    np.testing.assert_allclose(near.boxes[0, :, 2], 100 * 0.09 / near.depth[0])
+    np.testing.assert_allclose(far.depth, near.depth + 0.5)
+    assert (far.boxes[0, :, 2] < near.boxes[0, :, 2]).all()
+
+
+def test_boxes_partly_outside_are_padded_and_hands_behind_the_camera_get_zero_confidence():
+    camera = _camera(t=(0.0, 0.0, 0.5))
+    centred = roi_geometry(HOME_STATE, camera)
+    u, v = centred.boxes[0, 0, :2]
+    edge = _camera(principal=(32.0 - u, 64.0 - v), t=(0.0, 0.0, 0.5))  # left hand centred on the left image edge
+    geometry = roi_geometry(HOME_STATE, edge)
+    assert geometry.boxes[0, 0, 0] == pytest.approx(0.0, abs=1e-9)
+    assert geometry.in_frame[0, 0] == pytest.approx(0.5, abs=1e-6)
+    image = torch.ones(1, 3, 64, 64)
+    crop = crop_rois(image, geometry.boxes[:, :1], (16, 16))[0, 0]  # (3, 16, 16)
+    assert crop[:, :, :7].max() == 0 and crop[:, :, 9:].min() == pytest.approx(1.0)  # left half padded with zeros
+    behind = roi_geometry(HOME_STATE, _camera(t=(0.0, 0.0, -2.0)))
+    assert not behind.depth_valid.any() and (roi_confidence(behind) == 0).all()
+    assert crop_rois(image, behind.boxes, (8, 8)).abs().max() == 0
+    assert (roi_confidence(centred, calibrated=False) == 0).all()
+
+
+def test_an_occluding_surface_in_the_depth_buffer_lowers_confidence():
+    geometry = roi_geometry(HOME_STATE, _camera(t=(0.0, 0.0, 0.5)))
+    clear = np.full((1, 64, 64), 10.0)
+    assert np.allclose(occlusion_free(clear, geometry), 1.0)
+    blocked = clear.copy()
+    blocked[0] = geometry.depth[0, 0] - 0.2  # something 20 cm in front of the hands everywhere
+    confidence = roi_confidence(geometry, unoccluded=occlusion_free(blocked, geometry))
+    assert (confidence == 0).all() and (roi_confidence(geometry) > 0).all()
