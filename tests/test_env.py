@@ -24,6 +24,7 @@ from lerobot_saivla.envs.model import (
     compile_bimanual_model,
 )
 from lerobot_saivla.envs.tasks import OBJECTS, TASKS
+from tests.markers import marker_scene, render_marker_segmentation
 
 SIZE = 48
 
@@ -161,25 +162,8 @@ def test_projection_of_the_end_effectors_matches_the_rendered_marker_within_one_
         env.step(target)
     calibration = env.camera_calibration("main")
     # The same robot with a small visual-only marker sphere at each end-effector site, in the env's state.
-    spec = build_bimanual_spec([OBJECTS["red cube"]], wrist_cameras=False)
-    for arm in ARMS:
-        spec.body(f"{arm}/hand").add_geom(
-            name=f"{arm}/marker", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.03, 0, 0],
-            pos=list(env.model.site_pos[env.index.tcp_sites[arm]]), contype=0, conaffinity=0, rgba=[0, 1, 0, 1],
-            group=5,
-        )  # fmt: skip
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    data.qpos[:] = env.data.qpos
-    data.mocap_pos[:] = env.data.mocap_pos
-    mujoco.mj_forward(model, data)
-    renderer = mujoco.Renderer(model, 240, 320)
-    renderer.enable_segmentation_rendering()
-    only_markers = mujoco.MjvOption()
-    only_markers.geomgroup[:] = 0
-    only_markers.geomgroup[5] = 1  # nothing occludes the markers
-    renderer.update_scene(data, "main", scene_option=only_markers)
-    segmentation = renderer.render()  # (H, W, 2): object id, object type
+    model, data = marker_scene(env, radius=0.03)
+    segmentation = render_marker_segmentation(model, data, 240, 320)  # (H, W, 2): object id, object type
     for arm in ARMS:
         marker = model.geom(f"{arm}/marker").id
         mask = (segmentation[..., 0] == marker) & (segmentation[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
@@ -191,7 +175,6 @@ def test_projection_of_the_end_effectors_matches_the_rendered_marker_within_one_
         (projected,), (depth,) = project_points(position[None], calibration)
         assert depth > 0
         assert np.abs(projected - rendered).max() < 1.0, (arm, projected, rendered)
-    renderer.close()
     env.close()
 
 

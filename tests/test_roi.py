@@ -1,40 +1,21 @@
 """Geometry-tied wrist ROIs: crops centred on the rendered hands, box size from depth, padding, confidence."""
 
-import mujoco
 import numpy as np
 import pytest
 import torch
 
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-from lerobot_saivla.envs.model import ARMS, HOME_STATE, build_bimanual_spec
-from lerobot_saivla.envs.tasks import OBJECTS
+from lerobot_saivla.envs.model import ARMS, HOME_STATE
 from lerobot_saivla.roi import crop_rois, occlusion_free, roi_confidence, roi_geometry
+from tests.markers import marker_scene, render_marker_segmentation
 
 ROI = (64, 64)
 
 
 def _marker_masks(env) -> np.ndarray:
     """(2, H, W) masks of a small marker sphere at each grasp centre, rendered by MuJoCo (nothing occludes it)."""
-    spec = build_bimanual_spec([OBJECTS["red cube"]], wrist_cameras=False)
-    for arm in ARMS:
-        spec.body(f"{arm}/hand").add_geom(
-            name=f"{arm}/marker", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.012, 0, 0],
-            pos=list(env.model.site_pos[env.index.tcp_sites[arm]]), contype=0, conaffinity=0, rgba=[0, 1, 0, 1],
-            group=5,
-        )  # fmt: skip
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    data.qpos[:] = env.data.qpos
-    data.mocap_pos[:] = env.data.mocap_pos
-    mujoco.mj_forward(model, data)
-    height, width = env.image_size
-    with mujoco.Renderer(model, height, width) as renderer:
-        renderer.enable_segmentation_rendering()
-        option = mujoco.MjvOption()
-        option.geomgroup[:] = 0
-        option.geomgroup[5] = 1
-        renderer.update_scene(data, "main", scene_option=option)
-        segmentation = renderer.render()
+    model, data = marker_scene(env, radius=0.012)
+    segmentation = render_marker_segmentation(model, data, *env.image_size)
     return np.stack([segmentation[..., 0] == model.geom(f"{arm}/marker").id for arm in ARMS]).astype(np.float32)
 
 
