@@ -66,6 +66,9 @@ class SaiVLAConfig(PreTrainedConfig):
         patch_size: ViT patch size (paper: 16).
         use_roi: use the two geometry-tied wrist ROIs when calibration is available (ablation A2 turns it off).
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
+        roi_confidence_threshold: a sample whose lowest ROI confidence is below this decodes conservatively
+            (`SaiVLAPolicy.set_roi_confidence`) with conservative_temperature, conservative_hysteresis (θ↑ = θ↓)
+            and conservative_ema_alpha, and returns to the normal settings when its confidence recovers.
 
         joint_step_deg: δθ, the ternary step of joint-angle dimensions, in degrees (paper: 1°).
         cartesian_step_mm: δp, the ternary step of Cartesian position dimensions, in millimetres (paper: 5 mm).
@@ -170,6 +173,10 @@ class SaiVLAConfig(PreTrainedConfig):
     text_max_length: int = 32  # instruction tokens fed to the Cerebellum
     use_roi: bool = True  # two geometry-tied wrist ROIs when calibration exists (ablation A2: off)
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
+    roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
+    conservative_temperature: float = 1.0  # τ under low ROI confidence (flatter: more holds via the entropy cap)
+    conservative_hysteresis: float = 0.35  # θ↑ = θ↓ under low ROI confidence (paper default 0.2)
+    conservative_ema_alpha: float = 0.9  # EMA α under low ROI confidence (paper default 0.8)
 
     # Ternary control grid.
     joint_step_deg: float = 1.0  # δθ: ternary step of joint dims in degrees (paper: 1)
@@ -237,6 +244,10 @@ class SaiVLAConfig(PreTrainedConfig):
             )
         if self.dim_model % self.n_heads != 0:
             raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")
+        if not 0.0 <= self.roi_confidence_threshold <= 1.0:
+            raise ValueError(
+                f"`roi_confidence_threshold` is a confidence in [0, 1]; got {self.roi_confidence_threshold=}"
+            )
         for name in ("image_size", "roi_size", "cerebrum_image_size"):
             size = getattr(self, name)
             if len(size) != 2 or min(size) <= 0:

@@ -99,7 +99,7 @@ class TernaryExecutor:
         config: the execution settings.
     """
 
-    def __init__(self, step: Tensor, config: ExecutorConfig) -> None:
+    def __init__(self, step: Tensor, config: ExecutorConfig, conservative: ExecutorConfig | None = None) -> None:
         step = check_shape("step", step, "(D,)", (None,), "Pass the tokenizer's per-dimension step δ.")
         check_finite("step", step)
         if step.numel() == 0 or not bool((step > 0).all()):
@@ -107,8 +107,32 @@ class TernaryExecutor:
         if not isinstance(config, ExecutorConfig):
             raise TypeError(f"`config` must be an ExecutorConfig; got {type(config).__name__}.")
         self.config = config
+        # Low ROI confidence (paper §ROI): these settings (higher τ, stronger hysteresis / EMA) replace `config`
+        # for the batch elements flagged by `set_conservative`.
+        self.conservative_config = conservative
         self._step = step.detach().to(torch.float32).clone()  # (D,)
+        self.conservative: Tensor | None = None  # (B,) bool, set by set_conservative; None: all normal
         self.reset()
+
+    def set_conservative(self, mask: Tensor | None) -> None:
+        """(B,) bool: decode these batch elements with the conservative settings from now on (None: none).
+        The temperature applies from the next chunk; hysteresis and EMA from the next step."""
+        if mask is not None and self.conservative_config is None:
+            raise ValueError("This executor has no conservative settings; pass `conservative=` at construction.")
+        self.conservative = None if mask is None else torch.as_tensor(mask, dtype=torch.bool).reshape(-1)
+
+    def _per_sample(self, name: str, batch: int, device, dtype) -> Tensor | float:
+        """A setting as a (B, 1) tensor mixing normal and conservative values, or the plain float."""
+        normal = getattr(self.config, name)
+        if self.conservative is None or not bool(self.conservative.any()):
+            return normal
+        if self.conservative.numel() != batch:
+            raise ValueError(f"set_conservative got {self.conservative.numel()} flags for a batch of {batch}.")
+        strict = getattr(self.conservative_config, name)
+        mask = self.conservative.to(device)[:, None]
+        return torch.where(
+            mask, torch.tensor(strict, dtype=dtype, device=device), torch.tensor(normal, dtype=dtype, device=device)
+        )
 
     @property
     def action_dim(self) -> int:
@@ -142,7 +166,12 @@ class TernaryExecutor:
                 f"`logits` must have shape (..., 3) for the classes -1 / 0 / +1; got shape {tuple(logits.shape)}."
             )
         logits = logits.to(torch.promote_types(logits.dtype, torch.float32))
-        return torch.softmax(logits / self.config.temperature, dim=-1)
+        temperature = self.config.temperature
+        if logits.ndim == 4:  # a chunk (B, K, D, 3): per-sample temperature under low ROI confidence
+            temperature = self._per_sample("temperature", logits.shape[0], logits.device, logits.dtype)
+            if isinstance(temperature, Tensor):
+                temperature = temperature[:, :, None, None]  # (B, 1, 1, 1)
+        return torch.softmax(logits / temperature, dim=-1)
 
     def decide(self, probs: Tensor, prev: Tensor) -> Tensor:
         """One step of decisions from the class probabilities. (B, D, 3), (B, D) → (B, D) in {-1, 0, +1}.
@@ -163,11 +192,14 @@ class TernaryExecutor:
             "Pass Δ̂ of the last step.",
         )
         config = self.config
+        batch, device, dtype = probs.shape[0], probs.device, probs.dtype
+        up = self._per_sample("hysteresis_up", batch, device, dtype)
+        down = self._per_sample("hysteresis_down", batch, device, dtype)
         p_neg, p_zero, p_pos = probs.unbind(-1)  # each (B, D)
         decision = torch.where(
-            p_pos - p_zero > config.hysteresis_up,
+            p_pos - p_zero > up,
             1.0,
-            torch.where(p_neg - p_zero > config.hysteresis_down, -1.0, prev.to(probs.dtype)),
+            torch.where(p_neg - p_zero > down, -1.0, prev.to(probs.dtype)),
         )  # (B, D)
         if config.return_to_zero_margin is not None:
             decision = torch.where(p_zero - torch.maximum(p_pos, p_neg) > config.return_to_zero_margin, 0.0, decision)
@@ -247,7 +279,7 @@ class TernaryExecutor:
             )
         probs = self._probs[:, self._index]  # (B, D, 3)
         decision = self.decide(probs, self._decision)  # (B, D)
-        alpha = self.config.ema_alpha
+        alpha = self._per_sample("ema_alpha", probs.shape[0], probs.device, probs.dtype)
         self._ema = alpha * self._ema + (1.0 - alpha) * decision * self._chunk_step  # (B, D)
         self._decision = decision
         self._index += 1

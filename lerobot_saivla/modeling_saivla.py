@@ -150,7 +150,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
             self._frozen["text_encoder"] = text_encoder
         else:
             self.text_encoder_trainable = text_encoder
-        self.executor = TernaryExecutor(self.tokenizer.step, self._executor_config())
+        self.executor = TernaryExecutor(
+            self.tokenizer.step, self._executor_config(), conservative=self._executor_config(conservative=True)
+        )
         self.cerebrum_calls = 0
         self.reset()
 
@@ -204,14 +206,16 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.register_buffer("state_shift", shift)
         self.register_buffer("state_scale", scale)
 
-    def _executor_config(self) -> ExecutorConfig:
+    def _executor_config(self, conservative: bool = False) -> ExecutorConfig:
+        """The inference settings; ``conservative``: the low-ROI-confidence fallback (higher τ, stronger
+        hysteresis and EMA; paper §ROI)."""
         config = self.config
         return ExecutorConfig(
-            temperature=config.temperature_end,
-            hysteresis_up=config.hysteresis_up,
-            hysteresis_down=config.hysteresis_down,
+            temperature=config.conservative_temperature if conservative else config.temperature_end,
+            hysteresis_up=config.conservative_hysteresis if conservative else config.hysteresis_up,
+            hysteresis_down=config.conservative_hysteresis if conservative else config.hysteresis_down,
             return_to_zero_margin=config.return_to_zero_margin,
-            ema_alpha=config.ema_alpha,
+            ema_alpha=config.conservative_ema_alpha if conservative else config.ema_alpha,
             entropy_cap=config.entropy_cap,
             reanchor_tolerance=config.reanchor_tolerance,
             delta_actions=config.delta_actions,
@@ -301,6 +305,17 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.executor.reset()
         self._context: Tensor | None = None
         self._chunks_since_cerebrum = 0
+
+    def set_roi_confidence(self, confidence: Tensor) -> Tensor:
+        """(B, R) confidences of the wrist ROIs for the current frame (`lerobot_saivla.roi.roi_confidence`).
+        Samples whose lowest ROI confidence is below `roi_confidence_threshold` fall back to conservative
+        decoding until their confidence returns (paper §ROI). Returns the (B,) conservative mask."""
+        confidence = torch.as_tensor(confidence, dtype=torch.float32)
+        if confidence.ndim != 2:
+            raise ValueError(f"ROI confidence must be (B, R) in [0, 1], got shape {tuple(confidence.shape)}.")
+        mask = confidence.min(dim=1).values < self.config.roi_confidence_threshold  # (B,)
+        self.executor.set_conservative(mask)
+        return mask
 
     def update(self) -> None:
         """Called by lerobot-train after each optimizer step: advances the temperature schedule."""

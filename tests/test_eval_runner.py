@@ -158,3 +158,12 @@ def test_evaluation_logs_a_rerun_recording(tiny_checkpoint, tmp_path):
     assert f"{prefix}/executed_delta/left_joint_1" in entities
     assert f"{prefix}/probabilities/right_gripper/plus" in entities
     assert {f"{prefix}/events/cerebrum", f"{prefix}/events/cerebellum"} <= entities
+
+
+def test_the_stability_off_point_builds_a_valid_executor(tiny_checkpoint, tmp_path):
+    from lerobot_saivla.eval.ablation import STABILITY_OFF
+
+    config = _base(tiny_checkpoint, tmp_path)
+    config.policy_overrides = STABILITY_OFF
+    results = evaluate(config, progress=False)
+    assert results["policy_overrides"] == STABILITY_OFF and results["tasks"]["put_in_pot/1"]["runs"]

@@ -85,3 +85,33 @@ def test_an_occluding_surface_in_the_depth_buffer_lowers_confidence():
     blocked[0] = geometry.depth[0, 0] - 0.2  # something 20 cm in front of the hands everywhere
     confidence = roi_confidence(geometry, unoccluded=occlusion_free(blocked, geometry))
     assert (confidence == 0).all() and (roi_confidence(geometry) > 0).all()
+
+
+def test_low_roi_confidence_switches_the_policy_to_conservative_decoding_and_back(tmp_path):
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_saivla import SaiVLAConfig
+    from tests.tiny_dataset import make_tiny_dataset
+    from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+    dataset = make_tiny_dataset(tmp_path / "dataset", num_episodes=1, episode_length=12)
+    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta)
+    executor = policy.executor
+    assert executor.conservative is None
+    in_view = roi_confidence(roi_geometry(np.stack([HOME_STATE] * 2), _camera(t=(0.0, 0.0, 0.5))))
+    out_of_view = roi_confidence(roi_geometry(np.stack([HOME_STATE] * 2), _camera(principal=(500.0, 32.0))))
+    assert (in_view > 0.5).all() and (out_of_view < 0.5).all()
+    mixed = np.stack([in_view[0], out_of_view[1]])  # sample 0 sees both hands, sample 1 lost them
+    assert policy.set_roi_confidence(mixed).tolist() == [False, True]
+    assert executor.conservative.tolist() == [False, True]
+    # The flagged sample decodes with the conservative settings: stronger hysteresis keeps its previous decision
+    # where the normal one would switch, and its temperature flattens the chunk.
+    probs = torch.tensor([[0.1, 0.3, 0.6]]).repeat(2, 4, 1)  # p(+1) - p(0) = 0.3: above 0.2, below 0.35
+    decision = executor.decide(probs, torch.zeros(2, 4))
+    assert decision[0].tolist() == [1.0] * 4 and decision[1].tolist() == [0.0] * 4
+    logits = torch.tensor([0.0, 0.0, 2.0]).repeat(2, 1, 4, 1)  # (B, K, D, 3)
+    tempered = executor.probabilities(logits)
+    assert tempered[1, 0, 0, 2] < tempered[0, 0, 0, 2]  # τ 1.0 vs 0.7
+    policy.set_roi_confidence(np.stack([in_view[0], in_view[1]]))  # confidence returns
+    assert executor.conservative.tolist() == [False, False]
+    assert executor.decide(probs, torch.zeros(2, 4)).tolist() == [[1.0] * 4] * 2

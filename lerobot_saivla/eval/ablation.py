@@ -18,8 +18,10 @@ from pathlib import Path
 
 from lerobot_saivla.eval.runner import EvalConfig, evaluate
 
-STABILITY_OFF = {"hysteresis_up": 0.0, "hysteresis_down": 0.0, "ema_alpha": 0.0, "entropy_cap": math.log(3) + 0.01,
-                 "return_to_zero_margin": 0.0}  # fmt: skip
+# Stability controls off: no hysteresis memory, no EMA, no entropy cap (the entropy of 3 classes never exceeds
+# ln 3), and no return-to-zero margin (None: the paper's literal hysteresis).
+STABILITY_OFF = {"hysteresis_up": 0.0, "hysteresis_down": 0.0, "ema_alpha": 0.0, "entropy_cap": math.log(3),
+                 "return_to_zero_margin": None}  # fmt: skip
 
 # factor -> (stage, {value label: policy overrides}); the paper's grid.
 FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
