@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 from lerobot.configs.types import NormalizationMode
@@ -111,7 +112,11 @@ class SaiVLAPolicy(PreTrainedPolicy):
             from lerobot_saivla.cache.build import load_prompt_table
 
             config.prompt_fields = load_prompt_table(dataset_meta.root)
-        self._cache = self._open_cache() if config.cerebrum_cache else None
+        # A checkpoint trained on a cache is evaluated elsewhere, where the cache folder may not exist: it is then
+        # only needed (and its absence an error) when a batch carries dataset frame indices, i.e. in training.
+        self._cache = None
+        if config.cerebrum_cache and Path(config.cerebrum_cache).exists():
+            self._cache = self._open_cache()
         if config.cerebrum_hidden_size is None:
             config.cerebrum_hidden_size = read_cerebrum_hidden_size(
                 config.cerebrum_model_id, config.cerebrum_revision, config.cerebrum_trust_remote_code
@@ -399,6 +404,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
         """Cerebrum (frozen, float16 features; or their Stage-A cache, looked up by frame index) → Pons → C
         (B, Nc, d)."""
         device = batch[self.image_keys[0]].device
+        if self._cache is None and self.config.cerebrum_cache and INDEX in batch and self.training:
+            self._cache = self._open_cache()  # raises a clear CacheError when the folder is missing
         if self._cache is not None and INDEX in batch:
             indices = batch[INDEX].reshape(-1).cpu()
             variants = None

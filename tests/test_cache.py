@@ -249,3 +249,22 @@ def test_stage_b_runs_under_accelerate_launch(cache_dir, sim_root, tmp_path):
     )  # fmt: skip
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
     assert "step:2" in result.stdout + result.stderr
+
+
+def test_a_checkpoint_trained_on_a_cache_evaluates_where_the_cache_is_absent(cache_dir, sim_root, tmp_path):
+    dataset = LeRobotDataset(REPO_ID, root=sim_root, delta_timestamps={"action": [i / 20 for i in range(4)]})
+    moved = tmp_path / "features"
+    shutil.copytree(cache_dir, moved)
+    policy = make_policy(_config(cerebrum_cache=str(moved)), ds_meta=dataset.meta)
+    policy.save_pretrained(tmp_path / "checkpoint")
+    shutil.rmtree(moved)  # another machine: the cache is not there
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+
+    loaded = SaiVLAPolicy.from_pretrained(tmp_path / "checkpoint")
+    preprocessor, _ = make_pre_post_processors(loaded.config, dataset_stats=dataset.meta.stats)
+    batch = _batch(dataset, preprocessor, (0, 8))
+    loaded.eval()
+    assert loaded.predict_action_chunk(batch).shape == (2, 4, 16)  # the live Cerebrum serves evaluation
+    loaded.train()
+    with pytest.raises(CacheError, match="No cache manifest"):  # training on frames needs the cache
+        loaded.forward(batch)
