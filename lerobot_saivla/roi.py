@@ -113,3 +113,37 @@ def roi_confidence(geometry: ROIGeometry, calibrated: bool = True, unoccluded: n
     if unoccluded is not None:
         confidence = confidence * unoccluded
     return confidence * float(calibrated)
+
+
+class ROIFusion(torch.nn.Module):
+    """Main-view tokens attend to the wrist-ROI tokens (paper §ROI / Multi-View Integration).
+
+    ROI tokens (from the Cerebellum's shared ViT) get their own modality embedding and a per-ROI (left / right)
+    embedding; the main-view tokens are updated by a pre-norm cross-attention to them with a residual. An ROI whose
+    confidence is 0 is masked out; a sample with no usable ROI keeps its main-view tokens unchanged (the fallback
+    to the main view). The ROI tokens are also returned, to be placed among the visual tokens of the sequence.
+    """
+
+    def __init__(self, dim: int, n_heads: int, num_rois: int = 2, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.query_norm = torch.nn.LayerNorm(dim)
+        self.key_norm = torch.nn.LayerNorm(dim)
+        self.attention = torch.nn.MultiheadAttention(dim, n_heads, dropout=dropout, batch_first=True)
+        self.modality_embedding = torch.nn.Parameter(torch.randn(dim) * 0.02)
+        self.roi_embeddings = torch.nn.Parameter(torch.zeros(num_rois, dim))
+
+    def forward(self, main: Tensor, rois: Tensor, confidence: Tensor) -> tuple[Tensor, Tensor]:
+        """main (B, T_m, d), rois (B, R, T_r, d), confidence (B, R) in [0, 1] → fused main (B, T_m, d) and ROI
+        tokens (B, R·T_r, d)."""
+        tokens = rois.shape[2]
+        roi_tokens = (rois + self.roi_embeddings[None, :, None] + self.modality_embedding).flatten(1, 2)
+        usable = confidence > 0  # (B, R)
+        any_usable = usable.any(dim=1)  # (B,)
+        # Fully masked rows would give NaN: let such samples attend to everything, then drop their update.
+        padding = ~(usable | ~any_usable[:, None]).repeat_interleave(tokens, dim=1)  # (B, R·T_r) True = ignore
+        attended, _ = self.attention(
+            self.query_norm(main), self.key_norm(roi_tokens), self.key_norm(roi_tokens),
+            key_padding_mask=padding, need_weights=False,
+        )  # fmt: skip
+        fused = main + attended * any_usable[:, None, None].to(main.dtype)
+        return fused, roi_tokens

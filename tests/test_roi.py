@@ -115,3 +115,22 @@ def test_low_roi_confidence_switches_the_policy_to_conservative_decoding_and_bac
     policy.set_roi_confidence(np.stack([in_view[0], in_view[1]]))  # confidence returns
     assert executor.conservative.tolist() == [False, False]
     assert executor.decide(probs, torch.zeros(2, 4)).tolist() == [[1.0] * 4] * 2
+
+
+def test_roi_fusion_lets_main_tokens_attend_to_confident_rois_and_falls_back_without_them():
+    from lerobot_saivla.roi import ROIFusion
+
+    torch.manual_seed(0)
+    fusion = ROIFusion(dim=16, n_heads=2).eval()
+    main, rois = torch.randn(2, 5, 16), torch.randn(2, 2, 3, 16)
+    fused, roi_tokens = fusion(main, rois, torch.tensor([[1.0, 0.8], [0.0, 0.0]]))
+    assert fused.shape == main.shape and roi_tokens.shape == (2, 6, 16)
+    assert not torch.allclose(fused[0], main[0])  # confident ROIs change the main-view tokens
+    torch.testing.assert_close(fused[1], main[1])  # no usable ROI: the main view alone
+    # A masked ROI has no influence: changing the right ROI of a sample whose right confidence is 0.
+    only_left = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    changed = rois.clone()
+    changed[:, 1] += 5.0
+    torch.testing.assert_close(fusion(main, rois, only_left)[0], fusion(main, changed, only_left)[0])
+    fused.sum().backward()
+    assert fusion.attention.in_proj_weight.grad is not None and torch.isfinite(fusion.roi_embeddings.grad).all()
