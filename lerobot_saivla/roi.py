@@ -14,6 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
+from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
 from lerobot_saivla.envs.model import ARMS
@@ -147,3 +150,63 @@ class ROIFusion(torch.nn.Module):
         )  # fmt: skip
         fused = main + attended * any_usable[:, None, None].to(main.dtype)
         return fused, roi_tokens
+
+
+ROI_KEYS = ("observation.images.left_roi", "observation.images.right_roi")
+ROI_CONFIDENCE_KEY = "observation.roi_confidence"
+
+
+@ProcessorStepRegistry.register(name="saivla_roi")
+@dataclass
+class SaiVLAROIStep(ObservationProcessorStep):
+    """Crops the two wrist ROIs from the full-resolution main view (paper §ROI), as a processor step saved with the
+    checkpoint so that training, Stage-A caching and inference crop identically.
+
+    Runs on the raw (unnormalized) ``observation.state``. Adds ``observation.images.{left,right}_roi``
+    (B, 3, h, w) and ``observation.roi_confidence`` (B, 2); without calibration it adds nothing (ROIs off). The
+    calibration's K is rescaled when the main view arrives at another size than it was calibrated for.
+    """
+
+    calibration: dict | None = None  # K, R, t (nested lists), width, height of the main camera
+    image_key: str = "observation.images.main"
+    roi_size: tuple[int, int] = (256, 256)
+    hand_radius: float = HAND_RADIUS_M
+
+    def __post_init__(self) -> None:
+        if self.calibration is not None:
+            missing = {"K", "R", "t", "width", "height"} - set(self.calibration)
+            if missing:
+                raise ValueError(f"ROI calibration needs K, R, t, width and height; missing {sorted(missing)}.")
+            self.calibration = {k: (np.asarray(v).tolist() if k in ("K", "R", "t") else v)
+                                for k, v in self.calibration.items() if v is not None}  # fmt: skip
+        self.roi_size = tuple(self.roi_size)
+
+    def observation(self, observation: dict) -> dict:
+        if self.calibration is None or self.image_key not in observation or OBS_STATE not in observation:
+            return observation
+        images, state = observation[self.image_key], observation[OBS_STATE]
+        if images.ndim == 3:
+            images, state = images[None], state.reshape(1, -1)
+        height, width = images.shape[-2:]
+        calibration = dict(self.calibration)
+        scale = np.diag([width / calibration["width"], height / calibration["height"], 1.0])
+        calibration.update(K=scale @ np.asarray(calibration["K"]), width=width, height=height)
+        geometry = roi_geometry(state.detach().cpu().numpy(), calibration, self.hand_radius)
+        crops = crop_rois(images, torch.from_numpy(geometry.boxes), self.roi_size)  # (B, 2, 3, h, w)
+        for index, key in enumerate(ROI_KEYS):
+            observation[key] = crops[:, index]
+        confidence = torch.as_tensor(roi_confidence(geometry), dtype=torch.float32, device=images.device)
+        observation[ROI_CONFIDENCE_KEY] = confidence  # (B, 2)
+        return observation
+
+    def get_config(self) -> dict:
+        return {"calibration": self.calibration, "image_key": self.image_key, "roi_size": list(self.roi_size),
+                "hand_radius": self.hand_radius}  # fmt: skip
+
+    def transform_features(self, features):
+        if self.calibration is None:
+            return features
+        observation = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        for key in ROI_KEYS:
+            observation[key] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, *self.roi_size))
+        return {**features, PipelineFeatureType.OBSERVATION: observation}

@@ -134,3 +134,41 @@ def test_roi_fusion_lets_main_tokens_attend_to_confident_rois_and_falls_back_wit
     torch.testing.assert_close(fusion(main, rois, only_left)[0], fusion(main, changed, only_left)[0])
     fused.sum().backward()
     assert fusion.attention.in_proj_weight.grad is not None and torch.isfinite(fusion.roi_embeddings.grad).all()
+
+
+def test_roi_processor_step_crops_like_the_geometry_and_round_trips_through_save_and_load(tmp_path):
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor.converters import batch_to_transition, transition_to_batch
+
+    from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS, SaiVLAROIStep
+
+    env = SaiVLABimanualEnv("put_in_pot", 0, 96, 128)
+    observation, _ = env.reset(seed=0)
+    calibration = env.camera_calibration("main")
+    env.close()
+    step = SaiVLAROIStep(calibration=calibration, roi_size=(32, 32))
+    pipeline = PolicyProcessorPipeline(steps=[step], name="roi_test", to_transition=batch_to_transition,
+                                       to_output=transition_to_batch)  # fmt: skip
+    image = torch.from_numpy(observation["pixels"]["main"]).permute(2, 0, 1).float()[None] / 255  # (1, 3, 96, 128)
+    state = torch.from_numpy(observation["agent_pos"])[None]
+    out = pipeline({"observation.images.main": image, "observation.state": state})
+    geometry = roi_geometry(observation["agent_pos"], calibration)
+    expected = crop_rois(image, geometry.boxes, (32, 32))
+    for index, key in enumerate(ROI_KEYS):
+        torch.testing.assert_close(out[key], expected[:, index])
+    assert out[ROI_CONFIDENCE_KEY].shape == (1, 2) and (out[ROI_CONFIDENCE_KEY] > 0.9).all()
+    # The main view at twice the calibrated size: K is rescaled, so the boxes scale with the image.
+    big = torch.nn.functional.interpolate(image, scale_factor=2, mode="bilinear")
+    doubled = pipeline({"observation.images.main": big, "observation.state": state})
+    assert (doubled[ROI_KEYS[0]] - out[ROI_KEYS[0]]).abs().mean() < 0.02  # same content, resampled
+    pipeline.save_pretrained(tmp_path)
+    loaded = PolicyProcessorPipeline.from_pretrained(
+        tmp_path, config_filename="roi_test.json", to_transition=batch_to_transition, to_output=transition_to_batch
+    )
+    assert loaded.steps[0].get_config() == step.get_config()
+    torch.testing.assert_close(loaded({"observation.images.main": image, "observation.state": state})[ROI_KEYS[1]],
+                               out[ROI_KEYS[1]])  # fmt: skip
+    unc = SaiVLAROIStep(calibration=None)({"observation": {"observation.state": state}})  # no calibration: ROIs off
+    assert ROI_KEYS[0] not in unc["observation"]
+    with pytest.raises(ValueError, match=r"missing \['R', 't'\]"):
+        SaiVLAROIStep(calibration={"K": np.eye(3), "width": 4, "height": 4})
