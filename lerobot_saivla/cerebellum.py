@@ -214,6 +214,7 @@ class Cerebellum(nn.Module):
         vision_layers: int,
         vision_heads: int,
         text_dim: int,
+        num_rois: int = 0,
     ) -> None:
         super().__init__()
         self.action_dim, self.chunk_size, self.num_views = action_dim, chunk_size, num_views
@@ -230,6 +231,11 @@ class Cerebellum(nn.Module):
         )
         self.norm = nn.LayerNorm(dim_model)
         self.head = ParaCATHead(dim_model)
+        self.roi_fusion = None
+        if num_rois:  # wrist ROIs (paper §ROI): shared ViT, own modality, main-view tokens cross-attend to them
+            from lerobot_saivla.roi import ROIFusion
+
+            self.roi_fusion = ROIFusion(dim_model, n_heads, num_rois, dropout)
 
     def _modality(self, name: str) -> Tensor:
         return self.modality_embeddings[MODALITIES.index(name)]
@@ -240,18 +246,23 @@ class Cerebellum(nn.Module):
         views: Tensor,
         text: tuple[Tensor, Tensor] | None = None,
         state: Tensor | None = None,
+        rois: Tensor | None = None,
+        roi_confidence: Tensor | None = None,
     ) -> Tensor:
         """Args:
             context: C (B, Nc, d) from the Pons.
-            views: (B, V, 3, H, W) images in [0, 1] (main view first, then extra cameras / ROIs).
+            views: (B, V, 3, H, W) images in [0, 1] (main view first, then extra cameras).
             text: text tokens (B, T_W, d_text) and their mask (B, T_W), or None.
             state: (B, S) normalized robot state, or None.
+            rois: (B, R, 3, H, W) wrist-ROI crops and roi_confidence (B, R), when the Cerebellum has ROIs.
 
         Returns:
             logits (B, K, D, 3).
         """
         batch, device = context.shape[0], context.device
-        prefix, prefix_positions, prefix_mask = self.observation_prefix(context, views, text, state)
+        prefix, prefix_positions, prefix_mask = self.observation_prefix(
+            context, views, text, state, rois, roi_confidence
+        )
         queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
         query_steps = torch.arange(self.chunk_size, device=device).repeat_interleave(self.action_dim)[None]
         x = torch.cat([prefix, queries[None].expand(batch, -1, -1)], dim=1)  # (B, T, d)
@@ -269,9 +280,12 @@ class Cerebellum(nn.Module):
         views: Tensor,
         text: tuple[Tensor, Tensor] | None = None,
         state: Tensor | None = None,
+        rois: Tensor | None = None,
+        roi_confidence: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """The observation tokens every head sees before its action tokens: Pons context, ViT patches of every
-        view, instruction, state — (B, T_p, d) tokens, (B, T_p) rotary positions, (B, T_p) bool mask."""
+        view (the main view fused with the wrist ROIs by cross-attention, then the ROI tokens), instruction,
+        state — (B, T_p, d) tokens, (B, T_p) rotary positions, (B, T_p) bool mask."""
         batch, device = context.shape[0], context.device
         if views.shape[1] != self.num_views:
             raise ValueError(f"The Cerebellum was built for {self.num_views} views, got {views.shape[1]}.")
@@ -291,7 +305,19 @@ class Cerebellum(nn.Module):
         vision = self.vision_projection(self.vit(flat_views)).unflatten(0, (batch, self.num_views))  # (B, V, T_V, d)
         vision = vision + self.view_embeddings[None, :, None] + self._modality("image")
         patch_positions = torch.arange(vision.shape[2], device=device)[None].repeat(1, self.num_views)
+        roi_tokens = None
+        if self.roi_fusion is not None:
+            if rois is None or roi_confidence is None:
+                raise ValueError(
+                    "This Cerebellum was built with wrist ROIs: pass rois (B, R, 3, H, W) and roi_confidence."
+                )
+            roi_vision = self.vision_projection(self.vit(rois.flatten(0, 1))).unflatten(0, rois.shape[:2])
+            fused, roi_tokens = self.roi_fusion(vision[:, 0], roi_vision, roi_confidence)  # main view ← ROIs
+            vision = torch.cat([fused[:, None], vision[:, 1:]], dim=1)
         add(vision.flatten(1, 2), patch_positions)  # (B, V * T_V, d)
+        if roi_tokens is not None:  # among the visual tokens; an unusable ROI is masked out
+            usable = (roi_confidence > 0).repeat_interleave(roi_vision.shape[2], dim=1)
+            add(roi_tokens, torch.arange(roi_vision.shape[2], device=device)[None].repeat(1, rois.shape[1]), usable)
 
         if text is not None and self.text_projection is not None:
             text_tokens, text_mask = text

@@ -66,6 +66,9 @@ class SaiVLAConfig(PreTrainedConfig):
         patch_size: ViT patch size (paper: 16).
         use_roi: use the two geometry-tied wrist ROIs when calibration is available (ablation A2 turns it off).
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
+        roi_calibration: the main camera's calibration (K, R, t, width, height) the wrist ROIs are projected
+            with; filled from the dataset's ``meta/saivla.json`` when ``use_roi`` and saved. Without it (datasets
+            with no calibration, or a state that is not the bimanual sim's 16-D one) ROIs are off.
         roi_confidence_threshold: a sample whose lowest ROI confidence is below this decodes conservatively
             (`SaiVLAPolicy.set_roi_confidence`) with conservative_temperature, conservative_hysteresis (θ↑ = θ↓)
             and conservative_ema_alpha, and returns to the normal settings when its confidence recovers.
@@ -173,6 +176,7 @@ class SaiVLAConfig(PreTrainedConfig):
     text_max_length: int = 32  # instruction tokens fed to the Cerebellum
     use_roi: bool = True  # two geometry-tied wrist ROIs when calibration exists (ablation A2: off)
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
+    roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved
     roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
     conservative_temperature: float = 1.0  # τ under low ROI confidence (flatter: more holds via the entropy cap)
     conservative_hysteresis: float = 0.35  # θ↑ = θ↓ under low ROI confidence (paper default 0.2)

@@ -114,6 +114,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             config.prompt_fields = load_prompt_table(dataset_meta.root)
         # A checkpoint trained on a cache is evaluated elsewhere, where the cache folder may not exist: it is then
         # only needed (and its absence an error) when a batch carries dataset frame indices, i.e. in training.
+        self.use_roi = self._resolve_roi(dataset_meta)
         self._cache = None
         if config.cerebrum_cache and Path(config.cerebrum_cache).exists():
             self._cache = self._open_cache()
@@ -148,6 +149,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             vision_layers=config.vision_layers,
             vision_heads=config.vision_heads,
             text_dim=text_encoder.hidden_size,
+            num_rois=2 if self.use_roi else 0,
         )
         # Frozen helpers live outside the module tree (not in state_dict); see `_apply` and `train`.
         self._frozen: dict[str, nn.Module] = {}
@@ -225,6 +227,28 @@ class SaiVLAPolicy(PreTrainedPolicy):
             reanchor_tolerance=config.reanchor_tolerance,
             delta_actions=config.delta_actions,
         )
+
+    def _resolve_roi(self, dataset_meta) -> bool:
+        """Wrist ROIs are on when asked for, the state is the bimanual sim's 16-D one (forward kinematics) and the
+        main camera is calibrated (from the config, else the dataset's meta/saivla.json); otherwise off, logged."""
+        config = self.config
+        if not config.use_roi:
+            return False
+        if config.roi_calibration is None and getattr(dataset_meta, "root", None) is not None:
+            from lerobot_saivla.recording.meta import load_saivla_meta
+
+            meta = load_saivla_meta(dataset_meta.root) or {}
+            camera = self.image_keys[0].removeprefix("observation.images.")
+            calibration = (meta.get("camera_calibration") or {}).get(camera)
+            if calibration is not None and calibration.get("R") is not None:
+                config.roi_calibration = calibration
+        if config.roi_calibration is None or self.state_dim != 16:
+            logger.info(
+                "SaiVLA: wrist ROIs are off (no main-camera calibration in the dataset meta, or a state other than "
+                "the bimanual sim's 16-D one); the policy uses the main view only."
+            )
+            return False
+        return True
 
     def _open_cache(self):
         """The Stage-A cache, after checking it was built for exactly this Cerebrum configuration."""
@@ -392,6 +416,10 @@ class SaiVLAPolicy(PreTrainedPolicy):
             if self._context is None or self._chunks_since_cerebrum >= self.config.cerebrum_interval:
                 self._context = self._context_tokens(batch)
                 self._chunks_since_cerebrum = 0
+            if self.use_roi:  # low-confidence ROIs: conservative decoding for this chunk (paper §ROI)
+                from lerobot_saivla.roi import ROI_CONFIDENCE_KEY
+
+                self.set_roi_confidence(batch[ROI_CONFIDENCE_KEY])
             logits = self._chunk_logits(batch, self._context)
             self._chunks_since_cerebrum += 1
             measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
@@ -432,7 +460,27 @@ class SaiVLAPolicy(PreTrainedPolicy):
         )  # (B, V, 3, H, W): cameras of any size, resized to the ViT input
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
-        return self.cerebellum(context, views, text, state)  # (B, K, D, 3)
+        rois, confidence = self._rois(batch, size)
+        return self.cerebellum(context, views, text, state, rois, confidence)  # (B, K, D, 3)
+
+    def _rois(self, batch: dict[str, Tensor], size: tuple[int, int]) -> tuple[Tensor | None, Tensor | None]:
+        """(B, 2, 3, H, W) wrist-ROI crops resized to the ViT input and (B, 2) confidences, from the ROI step."""
+        if not self.use_roi:
+            return None, None
+        from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
+
+        missing = [key for key in (*ROI_KEYS, ROI_CONFIDENCE_KEY) if key not in batch]
+        if missing:
+            raise ValueError(
+                f"This policy uses wrist ROIs but the batch lacks {missing}: run it with its own preprocessor "
+                "(make_pre_post_processors with the checkpoint, which holds the 'saivla_roi' step)."
+            )
+        crops = [
+            batch[key] if tuple(batch[key].shape[-2:]) == size
+            else nn.functional.interpolate(batch[key], size=size, mode="bilinear", antialias=True)
+            for key in ROI_KEYS
+        ]  # fmt: skip
+        return torch.stack(crops, dim=1), batch[ROI_CONFIDENCE_KEY]
 
     def _raw_state(self, normalized: Tensor) -> Tensor:
         return normalized * self.state_scale + self.state_shift  # (B, S) physical units

@@ -1,9 +1,10 @@
 """Pre- and post-processing pipelines of the `saivla` policy (LeRobot resolves `processor_<type>` by name).
 
-Preprocessing: rename → batch → device → normalize (state MEAN_STD; images and actions IDENTITY, because the
-ternary tokenizer and the executor work in physical units). Postprocessing: unnormalize (identity for actions)
-→ CPU. The tokenizer calibration (steps, deadbands, class weights) is part of the policy config, so it is saved
-and restored with every checkpoint next to these pipelines.
+Preprocessing: rename → batch → device → wrist ROIs (`saivla_roi`, when calibrated) → normalize (state MEAN_STD;
+images and actions IDENTITY, because the ternary tokenizer and the executor work in physical units).
+Postprocessing: unnormalize (identity for actions) → CPU. The tokenizer calibration (steps, deadbands, class
+weights) and the ROI calibration are part of the policy config, so they are saved and restored with every
+checkpoint next to these pipelines.
 """
 
 from __future__ import annotations
@@ -23,5 +24,19 @@ def make_saivla_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """Build the SaiVLA processor pair from the policy config and the dataset statistics."""
-    return make_default_pre_post_processors(config, dataset_stats, normalizer_device=config.device)
+    """Build the SaiVLA processor pair from the policy config and the dataset statistics. With wrist ROIs (a
+    calibrated main camera), the `saivla_roi` step crops them from the raw state, before normalization."""
+    preprocessor, postprocessor = make_default_pre_post_processors(
+        config, dataset_stats, normalizer_device=config.device
+    )
+    if config.use_roi and config.roi_calibration is not None and config.image_features:
+        from lerobot.processor import NormalizerProcessorStep
+
+        from lerobot_saivla.roi import SaiVLAROIStep
+
+        step = SaiVLAROIStep(
+            calibration=config.roi_calibration, image_key=next(iter(config.image_features)), roi_size=config.roi_size
+        )
+        position = next(i for i, s in enumerate(preprocessor.steps) if isinstance(s, NormalizerProcessorStep))
+        preprocessor.steps.insert(position, step)
+    return preprocessor, postprocessor

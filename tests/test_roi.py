@@ -172,3 +172,76 @@ def test_roi_processor_step_crops_like_the_geometry_and_round_trips_through_save
     assert ROI_KEYS[0] not in unc["observation"]
     with pytest.raises(ValueError, match=r"missing \['R', 't'\]"):
         SaiVLAROIStep(calibration={"K": np.eye(3), "width": 4, "height": 4})
+
+
+@pytest.fixture(scope="module")
+def calibrated_dataset(tmp_path_factory):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from tests.tiny_dataset import make_sim_dataset
+
+    root = tmp_path_factory.mktemp("roi") / "dataset"
+    make_sim_dataset(root, num_episodes=1, episode_length=16, image_size=(32, 32))
+    return LeRobotDataset("local/saivla_sim_tiny", root=root, delta_timestamps={"action": [i / 20 for i in range(4)]})
+
+
+def test_a_calibrated_dataset_turns_wrist_rois_on_and_they_reach_the_cerebellum(calibrated_dataset):
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS, SaiVLAROIStep
+    from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+    torch.manual_seed(0)
+    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=calibrated_dataset.meta)
+    assert policy.use_roi and policy.config.roi_calibration["width"] == 32
+    assert any(k.startswith("cerebellum.roi_fusion.") for k in policy.state_dict())
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=calibrated_dataset.meta.stats)
+    assert any(isinstance(step, SaiVLAROIStep) for step in preprocessor.steps)
+    frames = [calibrated_dataset[i] for i in (0, 9)]
+    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
+    batch["task"] = [f["task"] for f in frames]
+    batch = preprocessor(batch)
+    assert batch[ROI_KEYS[0]].shape == (2, 3, 32, 32) and batch[ROI_CONFIDENCE_KEY].shape == (2, 2)
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert policy.cerebellum.roi_fusion.attention.in_proj_weight.grad.abs().sum() > 0  # ROIs feed the loss
+    policy.eval()
+    policy.reset()
+    policy.select_action(batch)
+    assert policy.executor.conservative is not None  # the ROI confidence reached the executor
+    without = {k: v for k, v in batch.items() if k not in ROI_KEYS}
+    with pytest.raises(ValueError, match="lacks"):
+        policy.predict_action_chunk(without)
+    off = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES, use_roi=False), ds_meta=calibrated_dataset.meta)
+    assert not off.use_roi and not any("roi_fusion" in k for k in off.state_dict())
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("use_roi", [True, False])
+def test_policies_with_and_without_rois_train_through_lerobot_train(calibrated_dataset, tmp_path, use_roi):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+    flags = [
+        f"--policy.{k}={json.dumps(list(v)) if isinstance(v, tuple) else v}" for k, v in TINY_POLICY_OVERRIDES.items()
+    ]
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=saivla", "--policy.push_to_hub=false",
+         f"--policy.use_roi={str(use_roi).lower()}", "--dataset.repo_id=local/saivla_sim_tiny",
+         f"--dataset.root={calibrated_dataset.root}", f"--output_dir={tmp_path / 'train'}", "--wandb.enable=false",
+         "--steps=2", "--save_freq=2", "--batch_size=2", "--num_workers=0", *flags],
+        capture_output=True, text=True, timeout=900,
+        env={**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert (config["roi_calibration"] is not None) == use_roi
+    preprocessor = (checkpoint / "policy_preprocessor.json").read_text()
+    assert ("saivla_roi" in preprocessor) == use_roi

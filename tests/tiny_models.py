@@ -22,6 +22,7 @@ TINY_POLICY_OVERRIDES = {
     "dim_feedforward": 64,
     "dropout": 0.0,
     "image_size": (32, 32),
+    "roi_size": (32, 32),
     "patch_size": 16,
     "vision_dim": 16,
     "vision_layers": 1,
