@@ -52,6 +52,10 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
     task = results["tasks"]["move_by_distance/1"]
     assert sorted(task["runs"]) == ["0", "1"] and all(run["episodes"] == 2 for run in task["runs"].values())
     assert set(task["summary"]["success"]) == {"mean", "std", "n"} and task["summary"]["success"]["n"] == 2
+    distribution = task["summary"]["error_distribution"]  # precision task: error distributions over episodes
+    assert distribution["position_error"]["n"] == 4 and distribution["orientation_error"]["n"] == 4
+    p = distribution["position_error"]
+    assert p["p10"] <= p["p50"] <= p["p90"] <= p["max"] and task["summary"]["orientation_error_median"]["n"] == 2
     compute = results["compute"]
     assert compute["f_fwd"] == pytest.approx(20 / 4) and compute["f_eff"] == pytest.approx(20.0)
     assert compute["flops_brain_once"] > 0 and compute["flops_cere_per_fwd"] > 0

@@ -289,18 +289,22 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int) -> dict:
             for run in sorted({r["run"] for r in mine}):
                 episodes = [r for r in mine if r["run"] == run]
                 errors = [r["position_error"] for r in episodes if r.get("position_error") is not None]
+                turns = [r["orientation_error"] for r in episodes if r.get("orientation_error") is not None]
                 per_run[run] = {
                     "success": success_rate([r["success"] for r in episodes]),
                     "jitter": statistics.mean(r["jitter"] for r in episodes),
                     "jerk": statistics.mean(r["jerk"]["mean_abs"] for r in episodes),
                     "intervention_rate": statistics.mean(r["intervention_rate"] for r in episodes),
                     "position_error_median": statistics.median(errors) if errors else None,
+                    "orientation_error_median": statistics.median(turns) if turns else None,
                     "episodes": len(episodes),
                 }
             summary = {
                 metric: mean_std([run[metric] for run in per_run.values()])
-                for metric in ("success", "jitter", "jerk", "intervention_rate", "position_error_median")
-            }
+                for metric in ("success", "jitter", "jerk", "intervention_rate", "position_error_median",
+                               "orientation_error_median")
+            }  # fmt: skip
+            summary["error_distribution"] = _error_distribution(mine)
             sr_cn = [compute_normalized_success(run["success"], budget["C_flops_per_s"]) for run in per_run.values()]
             summary["sr_cn"] = mean_std(sr_cn) if budget["C_flops_per_s"] > 0 else mean_std([])
             tasks[f"{suite}/{task_id}"] = {"suite": suite, "task_id": task_id, "runs": per_run, "summary": summary}
@@ -313,6 +317,17 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int) -> dict:
         "tasks": tasks,
         "jitter_per_episode": [r["jitter"] for r in records],
     }
+
+
+def _error_distribution(episodes: list[dict]) -> dict:
+    """Position (m) and orientation (rad) errors of all episodes of a precision task: p10 / p50 / p90 / max."""
+    distribution = {}
+    for key in ("position_error", "orientation_error"):
+        values = np.array([r[key] for r in episodes if r.get(key) is not None], dtype=float)
+        if len(values):
+            p10, p50, p90 = np.percentile(values, [10, 50, 90])
+            distribution[key] = {"p10": p10, "p50": p50, "p90": p90, "max": float(values.max()), "n": len(values)}
+    return distribution
 
 
 def _fmt(stat: dict, scale: float = 1.0, digits: int = 2) -> str:
@@ -333,15 +348,15 @@ def write_reports(output_dir: Path, results: dict) -> None:
         f"{results['config']['image_size'][0]}×{results['config']['image_size'][1]}; mean ± std over runs.",
         "",
         "| task | success % | jitter | jerk rad/s³ | interventions % | position error cm (median) "
-        "| SR_cn per TFLOP/s |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| yaw error ° (median) | SR_cn per TFLOP/s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, task in results["tasks"].items():
         s = task["summary"]
         lines.append(
             f"| {name} | {_fmt(s['success'], 100, 1)} | {_fmt(s['jitter'], 1, 3)} | {_fmt(s['jerk'], 1, 1)} | "
             f"{_fmt(s['intervention_rate'], 100, 1)} | {_fmt(s['position_error_median'], 100, 2)} | "
-            f"{_fmt(s['sr_cn'], 1, 3)} |"
+            f"{_fmt(s['orientation_error_median'], 57.29578, 2)} | {_fmt(s['sr_cn'], 1, 3)} |"
         )
     latency = compute["latency"]
 
