@@ -259,20 +259,25 @@ class Cerebellum(nn.Module):
         Returns:
             logits (B, K, D, 3).
         """
-        batch, device = context.shape[0], context.device
-        prefix, prefix_positions, prefix_mask = self.observation_prefix(
-            context, views, text, state, rois, roi_confidence
-        )
+        batch = context.shape[0]
+        prefix = self.observation_prefix(context, views, text, state, rois, roi_confidence)
         queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
-        query_steps = torch.arange(self.chunk_size, device=device).repeat_interleave(self.action_dim)[None]
-        x = torch.cat([prefix, queries[None].expand(batch, -1, -1)], dim=1)  # (B, T, d)
-        positions = torch.cat([prefix_positions, query_steps.expand(batch, -1)], dim=1)
+        query_steps = torch.arange(self.chunk_size, device=context.device).repeat_interleave(self.action_dim)
+        z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), query_steps)  # (B, K * D, d)
+        return self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
+
+    def decode_queries(self, prefix: tuple[Tensor, Tensor, Tensor], queries: Tensor, query_positions: Tensor) -> Tensor:
+        """Run the blocks over the observation prefix (`observation_prefix`) followed by ``queries`` (B, Q, d) at
+        rotary positions ``query_positions`` (Q,); returns the normed query tokens (B, Q, d)."""
+        tokens, positions, mask = prefix
+        batch, count = queries.shape[:2]
+        x = torch.cat([tokens, queries], dim=1)  # (B, T, d)
+        positions = torch.cat([positions, query_positions[None].expand(batch, -1)], dim=1)
         rotary = rotary_tables(positions, x.shape[-1] // self.n_heads)
-        key_padding = ~torch.cat([prefix_mask, torch.ones(batch, queries.shape[0], dtype=torch.bool, device=device)], 1)
+        key_padding = ~torch.cat([mask, torch.ones(batch, count, dtype=torch.bool, device=queries.device)], dim=1)
         for block in self.blocks:
             x = block(x, key_padding, rotary)
-        z = self.norm(x[:, -queries.shape[0] :])  # (B, K * D, d)
-        return self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
+        return self.norm(x[:, -count:])
 
     def observation_prefix(
         self,

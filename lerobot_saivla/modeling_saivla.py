@@ -27,11 +27,12 @@ from torch import Tensor, nn
 from lerobot_saivla.cache.build import prompt_fields_for
 from lerobot_saivla.cache.identity import cadence_frames
 from lerobot_saivla.cerebellum import Cerebellum, CerebellumTextEncoder
-from lerobot_saivla.cerebrum.model import FrozenCerebrum, resolve_model_path
+from lerobot_saivla.cerebrum.model import FrozenCerebrum, read_cerebrum_text_config
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
 from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.pons import PonsAdapter
+from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
 from lerobot_saivla.tokenizer import (
     TernaryActionTokenizer,
     TernaryCalibration,
@@ -50,19 +51,7 @@ _EPS = 1e-8  # LeRobot's normalizer epsilon, to undo its normalization exactly
 
 def read_cerebrum_hidden_size(model_id: str, revision: str | None, trust_remote_code: bool) -> int:
     """Width of the VLM's hidden states from its config file alone (no weights are loaded)."""
-    from transformers import AutoConfig
-
-    try:
-        config = AutoConfig.from_pretrained(
-            resolve_model_path(model_id), revision=revision, trust_remote_code=trust_remote_code
-        )
-    except OSError as err:
-        raise OSError(
-            f"Could not read the config of the Cerebrum {model_id!r}: {err}\nOffline, point "
-            "--policy.cerebrum_model_id at a local copy, or set --policy.cerebrum_hidden_size when training on a "
-            "feature cache."
-        ) from err
-    return int(config.get_text_config().hidden_size)
+    return int(read_cerebrum_text_config(model_id, revision, trust_remote_code).hidden_size)
 
 
 class SaiVLAPolicy(PreTrainedPolicy):
@@ -235,12 +224,14 @@ class SaiVLAPolicy(PreTrainedPolicy):
         if not config.use_roi:
             return False
         if config.roi_calibration is None and getattr(dataset_meta, "root", None) is not None:
+            from lerobot_saivla.envs.kinematics import ROBOT_MODEL_ID
             from lerobot_saivla.recording.meta import load_saivla_meta
 
             meta = load_saivla_meta(dataset_meta.root) or {}
             camera = self.image_keys[0].removeprefix("observation.images.")
             calibration = (meta.get("camera_calibration") or {}).get(camera)
-            if calibration is not None and calibration.get("R") is not None:
+            same_robot = meta.get("robot_model_id") == ROBOT_MODEL_ID  # our forward kinematics fits its state
+            if same_robot and calibration is not None and calibration.get("R") is not None:
                 config.roi_calibration = calibration
         if config.roi_calibration is None or self.state_dim != 16:
             logger.info(
@@ -417,8 +408,6 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 self._context = self._context_tokens(batch)
                 self._chunks_since_cerebrum = 0
             if self.use_roi:  # low-confidence ROIs: conservative decoding for this chunk (paper §ROI)
-                from lerobot_saivla.roi import ROI_CONFIDENCE_KEY
-
                 self.set_roi_confidence(batch[ROI_CONFIDENCE_KEY])
             logits = self._chunk_logits(batch, self._context)
             self._chunks_since_cerebrum += 1
@@ -467,8 +456,6 @@ class SaiVLAPolicy(PreTrainedPolicy):
         """(B, 2, 3, H, W) wrist-ROI crops resized to the ViT input and (B, 2) confidences, from the ROI step."""
         if not self.use_roi:
             return None, None
-        from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
-
         missing = [key for key in (*ROI_KEYS, ROI_CONFIDENCE_KEY) if key not in batch]
         if missing:
             raise ValueError(

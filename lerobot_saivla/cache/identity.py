@@ -11,16 +11,6 @@ IMAGE_PREPROCESSING = {"version": 1, "resize": "bilinear+antialias", "range": "u
 """How frames become Cerebrum pixels (`FrozenCerebrum._prepare_view`); bump the version when that changes."""
 
 
-def _text_config(model_id: str, revision: str | None, trust_remote_code: bool):
-    from transformers import AutoConfig
-
-    from lerobot_saivla.cerebrum.model import resolve_model_path
-
-    return AutoConfig.from_pretrained(
-        resolve_model_path(model_id), revision=revision, trust_remote_code=trust_remote_code
-    ).get_text_config()
-
-
 def prompt_table_hash(prompt_table: dict | None) -> str | None:
     """SHA-256 of the per-task JSON prompt fields the Cerebrum reads (None: fields derived from task strings)."""
     if not prompt_table:
@@ -31,13 +21,15 @@ def prompt_table_hash(prompt_table: dict | None) -> str | None:
 def cache_identity(config, image_keys: list[str], *, every_frame: bool = False) -> dict:
     """Everything that changes the cached features, from a `SaiVLAConfig` and the Cerebrum's cameras."""
     from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID, EMBEDDED_CEREBRUM_REVISION
-    from lerobot_saivla.cerebrum.model import resolve_layer_indices
+    from lerobot_saivla.cerebrum.model import read_cerebrum_text_config, resolve_layer_indices
     from lerobot_saivla.cerebrum.prompts import PromptBuilder
 
     revision = config.cerebrum_revision
     if config.cerebrum_model_id == EMBEDDED_CEREBRUM_ID:
         revision = EMBEDDED_CEREBRUM_REVISION
-    text = _text_config(config.cerebrum_model_id, config.cerebrum_revision, config.cerebrum_trust_remote_code)
+    text = read_cerebrum_text_config(
+        config.cerebrum_model_id, config.cerebrum_revision, config.cerebrum_trust_remote_code
+    )
     layers = resolve_layer_indices(
         int(text.num_hidden_layers),
         config.cerebrum_layer_indices,

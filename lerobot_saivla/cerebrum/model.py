@@ -11,6 +11,7 @@ the paper applies in training only.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -101,6 +102,24 @@ def resolve_model_path(model_id: str) -> str:
     if model_id == EMBEDDED_CEREBRUM_ID:
         return str(embedded_cerebrum_dir())
     return model_id
+
+
+@functools.lru_cache(maxsize=8)
+def read_cerebrum_text_config(model_id: str, revision: str | None, trust_remote_code: bool = False):
+    """The VLM's text config (layers, hidden size) from its config file alone, no weights; read once per id."""
+    from transformers import AutoConfig
+
+    try:
+        config = AutoConfig.from_pretrained(
+            resolve_model_path(model_id), revision=revision, trust_remote_code=trust_remote_code
+        )
+    except OSError as err:
+        raise OSError(
+            f"Could not read the config of the Cerebrum {model_id!r}: {err}\nOffline, point "
+            "--policy.cerebrum_model_id at a local copy, or set --policy.cerebrum_hidden_size when training on a "
+            "feature cache."
+        ) from err
+    return config.get_text_config()
 
 
 def _looks_like_local_path(model_id: str) -> bool:

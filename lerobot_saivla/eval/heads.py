@@ -72,10 +72,6 @@ class IterativeActionHead(nn.Module):
         tokens = self.action_in(noisy) + self._time_embedding(t, self.action_in.out_features)[:, None]
         return tokens + self.trunk._modality("action")  # (B, K, d)
 
-    def _prefix(self, context, views, text, state):
-        prefix, positions, mask = self.trunk.observation_prefix(context, views, text, state)
-        return prefix, positions, mask
-
     def predict(self, prefix_parts, noisy: Tensor, t: Tensor, cache=None) -> Tensor:
         """The network output (velocity for flow, noise for DDIM) for K action tokens: (B, K, D)."""
         prefix, positions, mask = prefix_parts
@@ -111,7 +107,7 @@ class IterativeActionHead(nn.Module):
     @torch.no_grad()
     def sample(self, context, views, text=None, state=None, cached: bool = True, generator=None) -> Tensor:
         """(B, K, D) action chunk after `steps` integration / denoising steps."""
-        parts = self._prefix(context, views, text, state)
+        parts = self.trunk.observation_prefix(context, views, text, state)
         batch = context.shape[0]
         cache = self.encode_prefix(parts) if cached else None
         x = torch.randn(batch, self.trunk.chunk_size, self.trunk.action_dim, generator=generator)
@@ -132,7 +128,7 @@ class IterativeActionHead(nn.Module):
 
     def training_loss(self, context, views, actions: Tensor, text=None, state=None) -> Tensor:
         """One training step's loss: a single trunk pass at a random time (flow: velocity, DDIM: noise)."""
-        parts = self._prefix(context, views, text, state)
+        parts = self.trunk.observation_prefix(context, views, text, state)
         batch = actions.shape[0]
         noise = torch.randn_like(actions)
         if self.kind == "flow":
@@ -156,13 +152,8 @@ class PerStepParaCAT(nn.Module):
         self.head = nn.Linear(dim, trunk.action_dim * 3)
 
     def forward(self, context, views, text=None, state=None) -> Tensor:
-        trunk = self.trunk
-        prefix, positions, mask = trunk.observation_prefix(context, views, text, state)
-        batch, chunk = prefix.shape[0], trunk.chunk_size
-        x = torch.cat([prefix, (self.queries + trunk._modality("action"))[None].expand(batch, -1, -1)], dim=1)
-        steps = torch.arange(chunk, device=prefix.device)[None].expand(batch, -1)
-        rotary = rotary_tables(torch.cat([positions, steps], dim=1), x.shape[-1] // trunk.n_heads)
-        padding = ~torch.cat([mask, torch.ones(batch, chunk, dtype=torch.bool, device=prefix.device)], dim=1)
-        for block in trunk.blocks:
-            x = block(x, padding, rotary)
-        return self.head(trunk.norm(x[:, -chunk:])).view(batch, chunk, trunk.action_dim, 3)  # (B, K, D, 3)
+        trunk, batch = self.trunk, context.shape[0]
+        queries = (self.queries + trunk._modality("action"))[None].expand(batch, -1, -1)  # (B, K, d)
+        steps = torch.arange(trunk.chunk_size, device=context.device)
+        z = trunk.decode_queries(trunk.observation_prefix(context, views, text, state), queries, steps)
+        return self.head(z).view(batch, trunk.chunk_size, trunk.action_dim, 3)  # (B, K, D, 3)

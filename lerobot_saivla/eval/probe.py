@@ -19,7 +19,7 @@ class PolicyProbe:
         self.calls = {"cerebrum": 0, "cerebellum": 0}
         self.latency_s = {"cerebrum": [], "cerebellum": []}
         self.batch = {"cerebrum": [], "cerebellum": []}
-        self.flops_per_sample = {"cerebrum": 0.0, "cerebellum": None}
+        self.flops_per_sample: dict[str, float | None] = {"cerebrum": None, "cerebellum": None}  # None: not seen
         self._count = count_flops_once
         if self.is_saivla:
             self._wrap("_context_tokens", "cerebrum")
@@ -33,8 +33,7 @@ class PolicyProbe:
         @functools.wraps(original)
         def timed(batch, *args, **kwargs):
             size = _batch_size(batch)
-            if self._count and ((role == "cerebellum" and self.flops_per_sample["cerebellum"] is None)
-                                or (role == "cerebrum" and not self.flops_per_sample["cerebrum"])):  # fmt: skip
+            if self._count and self.flops_per_sample[role] is None:
                 flops, _ = count_flops(original, batch, *args, **kwargs)
                 self.flops_per_sample[role] = flops / max(size, 1)
             start = time.perf_counter()

@@ -223,9 +223,7 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     for suite, task_id, run, episodes in jobs:
         key = (suite, task_id, len(episodes))
         if key not in envs_cache:
-            from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig as Config
-
-            one = Config(task=suite, task_ids=[task_id], observation_height=config.image_size[0],
+            one = SaiVLABimanualEnvConfig(task=suite, task_ids=[task_id], observation_height=config.image_size[0],
                          observation_width=config.image_size[1], episode_length=config.episode_length)  # fmt: skip
             envs_cache[key] = one.create_envs(len(episodes))[suite][task_id]
         env = envs_cache[key]
