@@ -268,3 +268,13 @@ def test_a_checkpoint_trained_on_a_cache_evaluates_where_the_cache_is_absent(cac
     loaded.train()
     with pytest.raises(CacheError, match="No cache manifest"):  # training on frames needs the cache
         loaded.forward(batch)
+
+
+def test_cache_viewer_writes_a_png_of_random_samples(cache_dir, tmp_path):
+    result = subprocess.run(
+        [SAIVLA, "cache", "view", str(cache_dir), "--output", str(tmp_path / "samples.png"), "--samples", "2"],
+        capture_output=True, text=True, timeout=300, env=ENV,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    png = (tmp_path / "samples.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
