@@ -127,7 +127,7 @@ class CerebellumTextEncoder(nn.Module):
         path = resolve_text_encoder_path(model_id)
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(path, revision=revision)
-            self.encoder = AutoModel.from_pretrained(path, revision=revision)
+            self.encoder = AutoModel.from_pretrained(path, revision=revision, use_safetensors=True)  # never unpickles
         except OSError as err:
             raise OSError(
                 f"Could not load the Cerebellum text encoder {model_id!r}: {err}\nOffline, use the packaged "

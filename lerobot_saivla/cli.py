@@ -6,6 +6,7 @@ Subcommands:
     cache      Stage-A Cerebrum feature cache: build, merge (shards), validate, view.
     eval       compute-aware evaluation of a checkpoint (any LeRobot policy) on the sim suites, resumable.
     ablate     one-factor-at-a-time ablation (N, stability, K, Nc, layers, roi) through the same evaluation.
+    publish    push a checkpoint folder (weights, config, processors, our model card, an evaluation) to the Hub.
 """
 
 from __future__ import annotations
@@ -391,7 +392,56 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cache_parser(subparsers)
     _add_eval_parser(subparsers)
     _add_ablate_parser(subparsers)
+    _add_publish_parser(subparsers)
     return parser
+
+
+def _add_publish_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "publish",
+        help="Push a saivla checkpoint folder to the Hugging Face Hub with our model card and an evaluation.",
+        description=(
+            "Publish a checkpoint folder (the pretrained_model folder lerobot-train writes) as a Hub model repo in "
+            "one commit: config.json, model.safetensors, both processors with their state, train_config.json, the "
+            "evaluation (`saivla eval` results.json, as eval_results.json and a table in the card) and README.md "
+            "(our model card). Safetensors only: a folder with pickled files is refused. Log in first "
+            "(`huggingface-cli login`) or set HF_TOKEN."
+        ),
+    )
+    parser.add_argument("checkpoint", type=Path, help="Checkpoint folder (…/checkpoints/<step>/pretrained_model).")
+    parser.add_argument("--repo-id", required=True, help="Hub repo id <user or org>/<name>.")
+    parser.add_argument("--eval-json", type=Path, default=None, help="`saivla eval` results.json to attach.")
+    parser.add_argument("--branch", default=None, help="Push to this branch (created if missing) instead of main.")
+    parser.add_argument("--private", action="store_true", help="Create the repo as private.")
+    parser.add_argument("--license", default=None, help="License id for the card (default: apache-2.0).")
+    parser.add_argument("--tags", nargs="*", default=None, help="Extra card tags (lerobot, saivla, robotics always).")
+    parser.add_argument(
+        "--stage-dir", type=Path, default=None, help="Write the repo's files here and stop (no upload): a dry run."
+    )
+    parser.set_defaults(handler=_run_publish)
+
+
+def _run_publish(args: argparse.Namespace) -> int:
+    import json
+
+    from lerobot_saivla.hub import publish_checkpoint, stage_checkpoint
+
+    evaluation = None
+    if args.eval_json is not None:
+        try:
+            evaluation = json.loads(args.eval_json.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"--eval-json {args.eval_json} is not valid JSON ({error}).") from error
+    options = {"license": args.license, "tags": args.tags}
+    if args.stage_dir is not None:
+        names = stage_checkpoint(args.checkpoint, args.stage_dir, args.repo_id, evaluation, **options)
+        print(f"Staged {len(names)} files for {args.repo_id} in {args.stage_dir} (not uploaded): {', '.join(names)}")
+        return 0
+    url = publish_checkpoint(
+        args.checkpoint, args.repo_id, evaluation, branch=args.branch, private=args.private or None, **options
+    )
+    print(f"Published {args.checkpoint} to {url}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -319,6 +319,16 @@ class SaiVLAConfig(PreTrainedConfig):
             decay_lr=self.scheduler_decay_lr,
         )
 
+    def _save_pretrained(self, save_directory) -> None:
+        """config.json, always with ``cerebrum_trust_remote_code=false``: a checkpoint cannot grant itself remote
+        code execution (`SaiVLAPolicy.from_pretrained` refuses a config.json that sets it)."""
+        trust = self.cerebrum_trust_remote_code
+        self.cerebrum_trust_remote_code = False
+        try:
+            super()._save_pretrained(save_directory)
+        finally:
+            self.cerebrum_trust_remote_code = trust
+
     def validate_features(self) -> None:
         """The policy needs an `action` output and at least one camera; the state is optional."""
         action = self.action_feature

@@ -14,6 +14,7 @@ into the policy checkpoint (they load from their own ids), but they follow the p
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -47,6 +48,10 @@ TASK = "task"
 INDEX = "index"  # global frame index: LeRobot's preprocessor keeps it (it drops frame_index)
 ACTION_IS_PAD = "action_is_pad"
 _EPS = 1e-8  # LeRobot's normalizer epsilon, to undo its normalization exactly
+
+
+def _stored_trust_remote_code(folder: Path) -> bool:
+    return bool(json.loads((Path(folder) / "config.json").read_text()).get("cerebrum_trust_remote_code"))
 
 
 def read_cerebrum_hidden_size(model_id: str, revision: str | None, trust_remote_code: bool) -> int:
@@ -297,6 +302,52 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     # LeRobot policy API.
 
+    @classmethod
+    def from_pretrained(
+        cls,
+        pretrained_name_or_path: str | Path,
+        *,
+        config: SaiVLAConfig | None = None,
+        revision: str | None = None,
+        strict: bool = True,
+        **kwargs,
+    ) -> SaiVLAPolicy:
+        """Load a checkpoint folder or Hub repo id (``revision``: branch, tag or commit), strictly: every tensor
+        of the architecture must be in `model.safetensors` (LeRobot's default, ``strict=False``, would leave
+        missing ones randomly initialised). Safetensors only; a missing file or a config whose shapes do not fit
+        the weights raises a `CheckpointError` / `ValueError` that says so. The frozen Cerebrum is not loaded here:
+        it is fetched by its own id on the first live Cerebrum call, so a cache-driven evaluation never needs it."""
+        from lerobot_saivla.hub import resolve_checkpoint
+
+        hub_kwargs = {
+            k: kwargs.pop(k) for k in ("cache_dir", "force_download", "token", "local_files_only") if k in kwargs
+        }
+        for unused in ("proxies", "resume_download"):
+            kwargs.pop(unused, None)
+        folder = resolve_checkpoint(pretrained_name_or_path, revision, processors=False, **hub_kwargs)
+        if config is None:
+            config = SaiVLAConfig.from_pretrained(folder)
+        if config.cerebrum_trust_remote_code and _stored_trust_remote_code(folder):
+            raise ValueError(
+                f"{pretrained_name_or_path}/config.json sets cerebrum_trust_remote_code=true. A checkpoint cannot "
+                "turn on remote code execution for you (saivla saves it as false). Remove the field from the "
+                "config, or load the config yourself and set `cerebrum_trust_remote_code=True` on it if you trust "
+                f"the Cerebrum repository {config.cerebrum_model_id!r}."
+            )
+        return super().from_pretrained(folder, config=config, strict=strict, **kwargs)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        try:
+            return super()._load_as_safetensor(model, model_file, map_location, strict)
+        except RuntimeError as error:  # size mismatch / missing or unexpected keys
+            problems = [line.strip() for line in str(error).splitlines()[1:] if line.strip()] or [str(error)]
+            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+            raise ValueError(
+                f"The weights in {model_file} do not fit the architecture its config.json describes (edited config, "
+                f"or config and weights from different checkpoints): {'; '.join(problems[:3])}{more}."
+            ) from error
+
     def generate_model_card(
         self,
         dataset_repo_id: str,
@@ -306,14 +357,19 @@ class SaiVLAPolicy(PreTrainedPolicy):
         cfg=None,
         dataset_meta=None,
     ):
-        """Our model card (`hub_cards/saivla_model_card.md`) for `push_model_to_hub`; renders offline."""
-        from lerobot_saivla.hub import render_model_card
+        """Our model card (`hub_cards/saivla_model_card.md`) for `push_model_to_hub`; renders offline. The training
+        command is the running `lerobot-train` command line (else rebuilt from ``cfg``)."""
+        import shlex
+        import sys
+
+        from lerobot_saivla.hub import render_model_card, train_command_from_config
 
         command = None
-        if cfg is not None:
-            command = (
-                f"lerobot-train --policy.type=saivla --dataset.repo_id={dataset_repo_id} "
-                f"--steps={cfg.steps} --batch_size={cfg.batch_size}"
+        if Path(sys.argv[0]).name in ("lerobot-train", "lerobot_train.py"):
+            command = shlex.join(["lerobot-train", *sys.argv[1:]])
+        elif cfg is not None:
+            command = train_command_from_config(
+                {"dataset": {"repo_id": dataset_repo_id}, "steps": cfg.steps, "batch_size": cfg.batch_size}
             )
         return render_model_card(self.config, dataset_repo_id, license=license, tags=tags, training_command=command)
 

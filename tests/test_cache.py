@@ -270,6 +270,32 @@ def test_a_checkpoint_trained_on_a_cache_evaluates_where_the_cache_is_absent(cac
         loaded.forward(batch)
 
 
+def test_a_cache_trained_checkpoint_from_the_hub_evaluates_on_the_cache_without_the_cerebrum(
+    cache_dir, sim_root, tmp_path, monkeypatch
+):
+    import huggingface_hub.constants
+
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+    from tests.offline_hub import place_in_hf_cache
+
+    dataset = LeRobotDataset(REPO_ID, root=sim_root, delta_timestamps={"action": [i / 20 for i in range(4)]})
+    torch.manual_seed(0)
+    policy = make_policy(_config(cerebrum_cache=str(cache_dir)), ds_meta=dataset.meta)
+    policy.save_pretrained(tmp_path / "checkpoint")
+    place_in_hf_cache(tmp_path / "checkpoint", "someone/saivla-cached", tmp_path / "hf_cache")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "hf_cache"))
+
+    loaded = SaiVLAPolicy.from_pretrained("someone/saivla-cached")  # offline, from the snapshot
+    preprocessor, _ = make_pre_post_processors(loaded.config, dataset_stats=dataset.meta.stats)
+    batch = _batch(dataset, preprocessor, (0, 8, 20))
+    policy.eval()
+    torch.testing.assert_close(loaded.predict_action_chunk(batch), policy.predict_action_chunk(batch), atol=0, rtol=0)
+    assert "cerebrum" not in loaded._frozen and loaded.cerebrum_calls == 0  # only the Cerebellum was needed
+    card = loaded.generate_model_card(REPO_ID, "saivla", None, None)  # the card names the cache it was trained on
+    manifest = read_manifest(cache_dir / "manifest.json")
+    assert f"version hash `{manifest['version_hash']}` over `{REPO_ID}`" in card.text
+
+
 def test_cache_viewer_writes_a_png_of_random_samples(cache_dir, tmp_path):
     result = subprocess.run(
         [SAIVLA, "cache", "view", str(cache_dir), "--output", str(tmp_path / "samples.png"), "--samples", "2"],

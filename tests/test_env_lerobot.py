@@ -1,5 +1,5 @@
 """`saivla_bimanual` through LeRobot: its env factory with ACT, and the real `lerobot-eval` with a `saivla`
-checkpoint trained by the real `lerobot-train` (closing the policy issue's deferred check)."""
+checkpoint trained by the real `lerobot-train`, from its folder and by Hub repo id (offline, from a local cache)."""
 
 import json
 import os
@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests.offline_hub import place_in_hf_cache
 from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES
 
@@ -74,16 +75,19 @@ def test_lerobot_eval_runs_a_saivla_checkpoint_on_the_sim(tmp_path):
     )  # fmt: skip
     assert train.returncode == 0, train.stderr[-4000:]
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
-    evaluation = subprocess.run(
-        [str(BIN / "lerobot-eval"), f"--config_path={REPO / 'configs/env/saivla_bimanual_put_in_pot.json'}",
-         f"--policy.path={checkpoint}", "--env.task_ids=[0]", "--env.observation_height=32",
-         "--env.observation_width=32", "--env.episode_length=12", "--eval.n_episodes=1",
-         "--policy.device=cpu", f"--output_dir={tmp_path / 'eval'}"],
-        capture_output=True, text=True, timeout=900, env=env,
-    )  # fmt: skip
-    assert evaluation.returncode == 0, evaluation.stdout[-3000:] + evaluation.stderr[-4000:]
-    results = json.loads(next((tmp_path / "eval").rglob("eval_info.json")).read_text())
-    assert results["overall"]["n_episodes"] == 1
+    # The folder, and the same checkpoint by Hub repo id from a local Hugging Face cache (offline).
+    place_in_hf_cache(checkpoint, "someone/saivla-trained", tmp_path / "hf_cache")
+    for name, path in (("folder", checkpoint), ("hub", "someone/saivla-trained")):
+        evaluation = subprocess.run(
+            [str(BIN / "lerobot-eval"), f"--config_path={REPO / 'configs/env/saivla_bimanual_put_in_pot.json'}",
+             f"--policy.path={path}", "--env.task_ids=[0]", "--env.observation_height=32",
+             "--env.observation_width=32", "--env.episode_length=12", "--eval.n_episodes=1",
+             "--policy.device=cpu", f"--output_dir={tmp_path / 'eval' / name}"],
+            capture_output=True, text=True, timeout=900, env={**env, "HF_HUB_CACHE": str(tmp_path / "hf_cache")},
+        )  # fmt: skip
+        assert evaluation.returncode == 0, evaluation.stdout[-3000:] + evaluation.stderr[-4000:]
+        results = json.loads(next((tmp_path / "eval" / name).rglob("eval_info.json")).read_text())
+        assert results["overall"]["n_episodes"] == 1
 
 
 @pytest.mark.parametrize("preset", sorted((REPO / "configs" / "env").glob("*.json")), ids=lambda p: p.stem)

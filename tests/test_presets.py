@@ -1,4 +1,5 @@
-"""Shipped presets in configs/policy/ are whole `lerobot-train --config_path` configs."""
+"""Shipped presets in configs/policy/ are whole `lerobot-train --config_path` configs (the env presets in
+configs/env/ are `lerobot-eval --config_path` configs: tests/test_env_lerobot.py)."""
 
 import json
 import os
@@ -29,6 +30,19 @@ def test_preset_parses_as_a_train_config(preset):
         if key != "type":
             got = getattr(config.policy, key)
             assert (list(got) if isinstance(got, tuple) else got) == value, key
+
+
+def test_bimanual_sim_preset_trains_on_the_sim_and_evaluates_in_it():
+    import lerobot_saivla  # noqa: F401
+
+    with draccus.config_type("json"):
+        config = draccus.parse(
+            TrainPipelineConfig, str(REPO / "configs/policy/saivla_bimanual_sim.json"), args=["--dataset.repo_id=x/y"]
+        )
+    assert config.env.type == "saivla_bimanual" and config.env.suites == ["put_in_pot"]
+    assert config.env.task_ids == [0, 1, 2] and config.env.features["pixels/main"].shape == (256, 256, 3)
+    assert config.env_eval_freq > 0 and config.eval.n_episodes > 0
+    assert config.policy.use_roi and config.policy.image_size == (128, 128) and config.policy.chunk_size == 20
 
 
 def test_paper_preset_keeps_the_paper_defaults():

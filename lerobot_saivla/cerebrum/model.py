@@ -224,7 +224,8 @@ class FrozenCerebrum(nn.Module):
         kwargs = dict(revision=revision, trust_remote_code=trust_remote_code, local_files_only=local_files_only)
         try:
             processor = AutoProcessor.from_pretrained(path, **kwargs)
-            vlm = AutoModelForImageTextToText.from_pretrained(path, dtype=torch_dtype, **kwargs)
+            # safetensors only: a repository with only pickled weights (pytorch_model.bin) is refused, not unpickled
+            vlm = AutoModelForImageTextToText.from_pretrained(path, dtype=torch_dtype, use_safetensors=True, **kwargs)
         except OSError as err:
             raise CerebrumLoadError(
                 f"Could not load the Cerebrum VLM {model_id!r} (revision {revision or 'default'}): {err}\n"

@@ -75,6 +75,7 @@ def load_policy(config: EvalConfig, env_config):
 
     policy_config = PreTrainedConfig.from_pretrained(config.policy_path, revision=config.revision)
     policy_config.pretrained_path = config.policy_path
+    policy_config.pretrained_revision = config.revision
     policy_config.device = config.device
     for name, value in config.policy_overrides.items():
         if not hasattr(policy_config, name):
@@ -85,6 +86,7 @@ def load_policy(config: EvalConfig, env_config):
     preprocessor, postprocessor = make_pre_post_processors(
         policy_cfg=policy_config,
         pretrained_path=config.policy_path,
+        pretrained_revision=config.revision,
         preprocessor_overrides={"device_processor": {"device": config.device}},
     )
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_config, policy_cfg=policy_config)
@@ -328,7 +330,8 @@ def _error_distribution(episodes: list[dict]) -> dict:
     return distribution
 
 
-def _fmt(stat: dict, scale: float = 1.0, digits: int = 2) -> str:
+def format_mean_std(stat: dict, scale: float = 1.0, digits: int = 2) -> str:
+    """``mean ± std`` of a `mean_std` dict times ``scale``, or "–" when it has no (finite) values."""
     if not stat or stat.get("n", 0) == 0 or stat["mean"] != stat["mean"]:
         return "–"
     return f"{scale * stat['mean']:.{digits}f} ± {scale * stat['std']:.{digits}f}"
@@ -351,11 +354,16 @@ def write_reports(output_dir: Path, results: dict) -> None:
     ]
     for name, task in results["tasks"].items():
         s = task["summary"]
-        lines.append(
-            f"| {name} | {_fmt(s['success'], 100, 1)} | {_fmt(s['jitter'], 1, 3)} | {_fmt(s['jerk'], 1, 1)} | "
-            f"{_fmt(s['intervention_rate'], 100, 1)} | {_fmt(s['position_error_median'], 100, 2)} | "
-            f"{_fmt(s['orientation_error_median'], 57.29578, 2)} | {_fmt(s['sr_cn'], 1, 3)} |"
-        )
+        cells = [
+            format_mean_std(s["success"], 100, 1),
+            format_mean_std(s["jitter"], 1, 3),
+            format_mean_std(s["jerk"], 1, 1),
+            format_mean_std(s["intervention_rate"], 100, 1),
+            format_mean_std(s["position_error_median"], 100, 2),
+            format_mean_std(s["orientation_error_median"], 57.29578, 2),
+            format_mean_std(s["sr_cn"], 1, 3),
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     latency = compute["latency"]
 
     def ms(role):
