@@ -254,6 +254,8 @@ def test_lerobot_train_push_to_hub_sends_model_processors_and_our_card(tmp_path)
     for commit in commits:
         shutil.copytree(capture / str(commit["dir"]), pushed, dirs_exist_ok=True)
     assert resolve_checkpoint(pushed) == pushed
+    config = json.loads((pushed / "config.json").read_text())
+    assert config["tokenizer_calibration"]["step"] and config["roi_calibration"]["K"]  # decodes and crops the same
     assert SaiVLAPolicy.from_pretrained(pushed).config.repo_id == "me/saivla-pushed"
 
 
