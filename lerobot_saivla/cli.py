@@ -6,6 +6,7 @@ Subcommands:
     cache      Stage-A Cerebrum feature cache: build, merge (shards), validate, view.
     eval       compute-aware evaluation of a checkpoint (any LeRobot policy) on the sim suites, resumable.
     ablate     one-factor-at-a-time ablation (N, stability, K, Nc, layers, roi) through the same evaluation.
+    demo       the whole system end to end: sim data → Stage-A cache → lerobot-train → evaluation → report.
     publish    push a checkpoint folder (weights, config, processors, our model card, an evaluation) to the Hub.
 """
 
@@ -150,26 +151,6 @@ def _run_generate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _policy_config_from(path: Path | None, overrides: dict):
-    """A `SaiVLAConfig` from a whole train config or a policy config JSON (its "policy" section) and flags."""
-    import json
-
-    from lerobot_saivla.configuration_saivla import SaiVLAConfig
-
-    fields = {}
-    if path is not None:
-        data = json.loads(Path(path).read_text())
-        fields = dict(data.get("policy", data))
-        fields.pop("type", None)
-        known = set(SaiVLAConfig.__dataclass_fields__)
-        fields = {k: v for k, v in fields.items() if k in known}
-        for key in ("cerebrum_image_size", "image_size", "roi_size", "optimizer_betas"):
-            if isinstance(fields.get(key), list):
-                fields[key] = tuple(fields[key])
-    fields.update({k: v for k, v in overrides.items() if v is not None})
-    return SaiVLAConfig(**fields)
-
-
 def _add_cache_parser(subparsers: argparse._SubParsersAction) -> None:
     cache = subparsers.add_parser(
         "cache",
@@ -223,7 +204,9 @@ def _run_cache_build(args: argparse.Namespace) -> int:
         "cerebrum_image_size": tuple(args.cerebrum_image_size) if args.cerebrum_image_size else None,
         "prompt_template": args.prompt_template,
     }
-    config = _policy_config_from(args.config, overrides)
+    from lerobot_saivla.configuration_saivla import load_policy_preset
+
+    config = load_policy_preset(args.config, overrides)
     manifest = build_cache(
         config,
         args.dataset_root,
@@ -392,8 +375,46 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cache_parser(subparsers)
     _add_eval_parser(subparsers)
     _add_ablate_parser(subparsers)
+    _add_demo_parser(subparsers)
     _add_publish_parser(subparsers)
     return parser
+
+
+def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "demo",
+        help="End-to-end demo: expert data → Stage-A cache → lerobot-train → evaluation → report (offline).",
+        description=(
+            "Generate expert demonstrations in the bimanual sim, cache the embedded Cerebrum's features (Stage A), "
+            "train the CPU preset on them with lerobot-train (Stage B), evaluate it with `saivla eval` and write "
+            "report.md / report.json / PNG plots / a Rerun recording of one episode. About 20-30 min on a 2-core CPU "
+            "(--quick: a few minutes). Resumable: rerun the same command after an interruption."
+        ),
+    )
+    parser.add_argument("--quick", action="store_true", help="Tiny policy, 32² views, a few steps (CI).")
+    parser.add_argument("--output-dir", type=Path, default=None, help="Default: outputs/demo (quick: demo_quick).")
+    parser.add_argument("--fresh", action="store_true", help="Delete an earlier run in --output-dir first.")
+    parser.add_argument("--steps", type=int, default=None, help="Training steps (default 600; quick 20).")
+    parser.add_argument("--episodes-per-task", type=int, default=None, help="Expert episodes per task.")
+    parser.add_argument("--tasks", nargs="+", default=None, help="Suites and task ids (default put_in_pot:0 "
+                        "move_by_distance:0; quick: put_in_pot:0).")  # fmt: skip
+    parser.set_defaults(handler=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    import dataclasses
+    import shutil
+
+    from lerobot_saivla.demo import DemoConfig, run_demo
+
+    config = DemoConfig.quick_profile() if args.quick else DemoConfig()
+    changes = {"steps": args.steps, "episodes_per_task": args.episodes_per_task, "tasks": args.tasks,
+               "output_dir": args.output_dir}  # fmt: skip
+    config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+    if args.fresh and config.output_dir.exists():
+        shutil.rmtree(config.output_dir)
+    run_demo(config)
+    return 0
 
 
 def _add_publish_parser(subparsers: argparse._SubParsersAction) -> None:

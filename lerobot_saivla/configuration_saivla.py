@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -361,3 +363,32 @@ class SaiVLAConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+def preset_path(name: str, kind: str = "policy") -> Path:
+    """The shipped preset ``configs/<kind>/<name>.json`` (package data `lerobot_saivla.presets`, also in a wheel)."""
+    from importlib.resources import files
+
+    path = Path(str(files("lerobot_saivla.presets").joinpath(kind, f"{name}.json")))
+    if not path.is_file():
+        shipped = sorted(p.stem for p in path.parent.glob("*.json"))
+        raise FileNotFoundError(f"No {kind} preset {name!r}; the shipped ones are {shipped}.")
+    return path
+
+
+def load_policy_preset(path: str | Path | None, overrides: dict | None = None) -> SaiVLAConfig:
+    """A `SaiVLAConfig` from a whole train config (its "policy" section) or a policy config JSON, then
+    ``overrides`` (None values ignored). Lists become tuples where the config has tuples."""
+    fields: dict[str, Any] = {}
+    if path is not None:
+        data = json.loads(Path(path).read_text())
+        fields = dict(data.get("policy", data))
+        fields.pop("type", None)
+    fields.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    unknown = sorted(set(fields) - set(SaiVLAConfig.__dataclass_fields__))
+    if unknown:
+        raise ValueError(f"{path or 'overrides'}: unknown saivla policy fields {unknown}.")
+    for key in ("cerebrum_image_size", "image_size", "roi_size", "optimizer_betas"):
+        if isinstance(fields.get(key), list):
+            fields[key] = tuple(fields[key])
+    return SaiVLAConfig(**fields)

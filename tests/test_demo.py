@@ -1,0 +1,74 @@
+"""`saivla demo --quick` end to end (data → Stage-A cache → lerobot-train → evaluation → report), as CI runs it:
+every artifact exists and parses, and a rerun resumes (skips every finished stage)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.image
+import pytest
+
+from lerobot_saivla.demo import STAGES, DemoConfig, train_command
+
+pytestmark = pytest.mark.integration
+
+SAIVLA = str(Path(sys.executable).parent / "saivla")
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "WANDB_MODE": "disabled"}
+
+
+def test_quick_demo_writes_every_artifact_and_resumes(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from rerun.experimental import RrdReader
+
+    from lerobot_saivla.cache.validate import validate_cache
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+
+    output = tmp_path / "demo"
+    command = [SAIVLA, "demo", "--quick", "--output-dir", str(output)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=900, env=ENV)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    for stage in STAGES:
+        assert f"[{stage}]" in result.stdout  # progress of every stage
+    assert "step 20/20  loss" in result.stdout
+
+    report = json.loads((output / "report.json").read_text())
+    assert report["profile"] == "quick" and set(report["stages"]) == {"data", "cache", "train", "eval"}
+    assert report["stages"]["data"]["episodes"] == 2 and report["stages"]["cache"]["calls"] > 0
+    assert [step for step, _ in report["train_loss"]] == [5, 10, 15, 20]
+    assert all(loss == loss and loss > 0 for _, loss in report["train_loss"])  # finite, positive CE
+    task = report["tasks"]["put_in_pot/0"]
+    assert task["success"]["n"] == 1 and 0.0 <= task["success"]["mean"] <= 1.0
+    assert report["compute"]["flops_cere_per_fwd"] > 0 and report["compute"]["latency"]["cerebrum"]["calls"] > 0
+    markdown = (output / "report.md").read_text()
+    assert (
+        "| put_in_pot/0 |" in markdown and "lerobot-train --config_path=" in markdown and "random weights" in markdown
+    )
+
+    artifacts = report["artifacts"]
+    for png in [artifacts["train_loss_png"], *artifacts["eval_pngs"]]:
+        assert matplotlib.image.imread(png).ndim == 3, png
+    dataset = LeRobotDataset("local/saivla_demo", root=artifacts["dataset"])
+    assert dataset.meta.total_episodes == 2 and dataset.meta.features["observation.state"]["shape"] == (16,)
+    assert validate_cache(artifacts["cache"]) == []
+    policy = SaiVLAPolicy.from_pretrained(artifacts["checkpoint"])
+    assert policy.config.cerebrum_cache == artifacts["cache"] and int(policy.optimizer_step) == 20
+    entities = set(RrdReader(artifacts["rerun"]).store().schema().entity_paths())
+    assert any(path.endswith("/main") for path in entities) and any("/events/cerebrum" in p for p in entities)
+
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert all(f"[{stage}] done earlier" in again.stdout for stage in ("data", "cache", "train", "eval"))
+    other = subprocess.run([*command, "--steps", "40"], capture_output=True, text=True, timeout=600, env=ENV)
+    assert other.returncode == 2 and "other settings" in other.stderr  # never mixes two runs in one folder
+
+
+def test_an_interrupted_training_resumes_from_its_last_checkpoint(tmp_path):
+    config = DemoConfig.quick_profile(tmp_path)
+    fresh = train_command(config)
+    assert fresh[1].startswith("--config_path=") and fresh[1].endswith("policy/saivla_cpu.json")  # the CPU preset
+    assert "--policy.cerebrum_cache=" + str(config.cache_dir) in fresh
+    (config.checkpoint).mkdir(parents=True)
+    (config.checkpoint / "train_config.json").write_text("{}")
+    assert train_command(config)[1:] == [f"--config_path={config.checkpoint / 'train_config.json'}", "--resume=true"]
