@@ -73,6 +73,12 @@ def load_policy(config: EvalConfig, env_config):
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
+    path = str(config.policy_path)
+    if not Path(path).exists() and (path.startswith((".", "/", "~")) or path.count("/") != 1):
+        raise FileNotFoundError(
+            f"No checkpoint folder at {path!r} (and it is not a Hub repo id <user>/<name>). Pass the "
+            "`pretrained_model` folder of a training run, e.g. outputs/train/<run>/checkpoints/last/pretrained_model."
+        )
     policy_config = PreTrainedConfig.from_pretrained(config.policy_path, revision=config.revision)
     policy_config.pretrained_path = config.policy_path
     policy_config.pretrained_revision = config.revision
