@@ -229,15 +229,11 @@ class SaiVLAPolicy(PreTrainedPolicy):
         if not config.use_roi:
             return False
         if config.roi_calibration is None and getattr(dataset_meta, "root", None) is not None:
-            from lerobot_saivla.envs.kinematics import ROBOT_MODEL_ID
             from lerobot_saivla.recording.meta import load_saivla_meta
+            from lerobot_saivla.roi import roi_calibration_from_meta
 
-            meta = load_saivla_meta(dataset_meta.root) or {}
             camera = self.image_keys[0].removeprefix("observation.images.")
-            calibration = (meta.get("camera_calibration") or {}).get(camera)
-            same_robot = meta.get("robot_model_id") == ROBOT_MODEL_ID  # our forward kinematics fits its state
-            if same_robot and calibration is not None and calibration.get("R") is not None:
-                config.roi_calibration = calibration
+            config.roi_calibration = roi_calibration_from_meta(load_saivla_meta(dataset_meta.root), camera)
         if config.roi_calibration is None or self.state_dim != 16:
             logger.info(
                 "SaiVLA: wrist ROIs are off (no main-camera calibration in the dataset meta, or a state other than "

@@ -15,6 +15,7 @@ import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
 
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
+from lerobot_saivla.roi import make_roi_step
 
 
 def make_saivla_pre_post_processors(
@@ -29,14 +30,10 @@ def make_saivla_pre_post_processors(
     preprocessor, postprocessor = make_default_pre_post_processors(
         config, dataset_stats, normalizer_device=config.device
     )
-    if config.use_roi and config.roi_calibration is not None and config.image_features:
+    step = make_roi_step(config, next(iter(config.image_features))) if config.image_features else None
+    if step is not None:
         from lerobot.processor import NormalizerProcessorStep
 
-        from lerobot_saivla.roi import SaiVLAROIStep
-
-        step = SaiVLAROIStep(
-            calibration=config.roi_calibration, image_key=next(iter(config.image_features)), roi_size=config.roi_size
-        )
         position = next(i for i, s in enumerate(preprocessor.steps) if isinstance(s, NormalizerProcessorStep))
         preprocessor.steps.insert(position, step)
     return preprocessor, postprocessor

@@ -9,6 +9,8 @@ pixel centres at half-integers).
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,9 +89,12 @@ def crop_rois(images: Tensor, boxes: Tensor | np.ndarray, size: tuple[int, int])
     return crops.unflatten(0, (batch, rois))  # (B, R, C, h, w)
 
 
-def occlusion_free(depth_buffer: np.ndarray, geometry: ROIGeometry, margin: float = 0.03) -> np.ndarray:
+def occlusion_free(
+    depth_buffer: np.ndarray, geometry: ROIGeometry, margin: float = 0.03, own: np.ndarray | None = None
+) -> np.ndarray:
     """(B, 2) fraction of 3×3 probe pixels around each projected grasp centre where the rendered depth is not in
-    front of the hand by more than ``margin`` m (1 = unoccluded). depth_buffer: (B, H, W) metres along the axis."""
+    front of the hand by more than ``margin`` m (1 = unoccluded). depth_buffer: (B, H, W) metres along the axis;
+    own: optional (B, 2, H, W) bool, pixels that show that hand itself (a segmentation buffer), never occluding."""
     batch, height, width = depth_buffer.shape
     result = np.zeros(geometry.depth.shape)
     offsets = np.array([-1, 0, 1]) * 0.25
@@ -104,7 +109,8 @@ def occlusion_free(depth_buffer: np.ndarray, geometry: ROIGeometry, margin: floa
                     col, row = int(u + du * half), int(v + dv * half)
                     if 0 <= col < width and 0 <= row < height:
                         total += 1
-                        hits += depth_buffer[b, row, col] >= geometry.depth[b, r] - margin
+                        itself = own is not None and own[b, r, row, col]
+                        hits += bool(itself or depth_buffer[b, row, col] >= geometry.depth[b, r] - margin)
             result[b, r] = hits / total if total else 0.0
     return result
 
@@ -154,6 +160,11 @@ class ROIFusion(torch.nn.Module):
 
 ROI_KEYS = ("observation.images.left_roi", "observation.images.right_roi")
 ROI_CONFIDENCE_KEY = "observation.roi_confidence"
+ROI_BOXES_KEY = "observation.roi_boxes"
+"""(B, 2, 4) u, v, half width, half height of each ROI in main-view pixels (for display: Rerun)."""
+ROI_VISIBILITY_KEY = "observation.roi_visibility"
+"""Optional input (B, 2): the unoccluded fraction of each hand (the sim's ``info["roi_visibility"]``, from its depth
+and segmentation buffers); without it the confidence has no occlusion term."""
 
 
 @ProcessorStepRegistry.register(name="saivla_roi")
@@ -163,8 +174,10 @@ class SaiVLAROIStep(ObservationProcessorStep):
     checkpoint so that training, Stage-A caching and inference crop identically.
 
     Runs on the raw (unnormalized) ``observation.state``. Adds ``observation.images.{left,right}_roi``
-    (B, 3, h, w) and ``observation.roi_confidence`` (B, 2); without calibration it adds nothing (ROIs off). The
-    calibration's K is rescaled when the main view arrives at another size than it was calibrated for.
+    (B, 3, h, w), ``observation.roi_confidence`` (B, 2) and ``observation.roi_boxes`` (B, 2, 4); without
+    calibration it adds nothing (ROIs off). The confidence includes the occlusion term when the observation carries
+    ``observation.roi_visibility`` (B, 2). The calibration's K is rescaled when the main view arrives at another
+    size than it was calibrated for.
     """
 
     calibration: dict | None = None  # K, R, t (nested lists), width, height of the main camera
@@ -188,16 +201,30 @@ class SaiVLAROIStep(ObservationProcessorStep):
         if images.ndim == 3:
             images, state = images[None], state.reshape(1, -1)
         height, width = images.shape[-2:]
-        calibration = dict(self.calibration)
-        scale = np.diag([width / calibration["width"], height / calibration["height"], 1.0])
-        calibration.update(K=scale @ np.asarray(calibration["K"]), width=width, height=height)
-        geometry = roi_geometry(state.detach().cpu().numpy(), calibration, self.hand_radius)
+        geometry = self.geometry(state.detach().cpu().numpy(), height, width)
         crops = crop_rois(images, torch.from_numpy(geometry.boxes), self.roi_size)  # (B, 2, 3, h, w)
         for index, key in enumerate(ROI_KEYS):
             observation[key] = crops[:, index]
-        confidence = torch.as_tensor(roi_confidence(geometry), dtype=torch.float32, device=images.device)
-        observation[ROI_CONFIDENCE_KEY] = confidence  # (B, 2)
+        visibility = observation.get(ROI_VISIBILITY_KEY)
+        if visibility is not None:
+            visibility = torch.as_tensor(visibility).reshape(-1, len(ROI_KEYS)).detach().cpu().numpy()
+        confidence = roi_confidence(geometry, unoccluded=visibility)
+        observation[ROI_CONFIDENCE_KEY] = torch.as_tensor(confidence, dtype=torch.float32, device=images.device)
+        observation[ROI_BOXES_KEY] = torch.as_tensor(geometry.boxes, dtype=torch.float32, device=images.device)
         return observation
+
+    def geometry(self, states: np.ndarray, height: int, width: int) -> ROIGeometry:
+        """`roi_geometry` of raw states (B, 16) for a main view of ``height`` × ``width`` (K rescaled to it)."""
+        calibration = dict(self.calibration)
+        scale = np.diag([width / calibration["width"], height / calibration["height"], 1.0])
+        calibration.update(K=scale @ np.asarray(calibration["K"]), width=width, height=height)
+        return roi_geometry(states, calibration, self.hand_radius)
+
+    def roi_meta(self) -> dict:
+        """What the Stage-A cache records about this step (its ``roi_meta``): the step's config and a hash of the
+        calibration, so a cache, a training run and an inference run can be checked to crop identically."""
+        digest = hashlib.sha256(json.dumps(self.calibration, sort_keys=True).encode()).hexdigest()
+        return {"step": "saivla_roi", **self.get_config(), "calibration_sha256": digest}
 
     def get_config(self) -> dict:
         return {"calibration": self.calibration, "image_key": self.image_key, "roi_size": list(self.roi_size),
@@ -210,3 +237,22 @@ class SaiVLAROIStep(ObservationProcessorStep):
         for key in ROI_KEYS:
             observation[key] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, *self.roi_size))
         return {**features, PipelineFeatureType.OBSERVATION: observation}
+
+
+def roi_calibration_from_meta(meta: dict | None, camera: str) -> dict | None:
+    """The main camera's calibration from a dataset's ``meta/saivla.json`` when its state is our robot's (the
+    forward kinematics must fit it) and the camera has extrinsics; else None (ROIs off)."""
+    from lerobot_saivla.envs.kinematics import ROBOT_MODEL_ID
+
+    meta = meta or {}
+    calibration = (meta.get("camera_calibration") or {}).get(camera)
+    if meta.get("robot_model_id") != ROBOT_MODEL_ID or calibration is None or calibration.get("R") is None:
+        return None
+    return calibration
+
+
+def make_roi_step(config, image_key: str) -> SaiVLAROIStep | None:
+    """The `saivla_roi` step of a policy config (None when its ROIs are off or it has no calibration)."""
+    if not config.use_roi or config.roi_calibration is None:
+        return None
+    return SaiVLAROIStep(calibration=config.roi_calibration, image_key=image_key, roi_size=config.roi_size)

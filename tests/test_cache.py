@@ -61,7 +61,21 @@ def test_manifest_has_the_appendix_schema_and_cadence(cache_dir, sim_root):
         assert key in manifest, key
     assert manifest["layers"] == [1, 4, 6] and manifest["d"] == 64 and manifest["Nc"] == 4 and manifest["K_chunk"] == 4
     assert manifest["camera_calib"]["main"]["width"] == 32  # filled from the dataset's meta/saivla.json
-    assert manifest["roi_meta"] is None
+    # roi_meta: exactly the training preprocessor's saivla_roi step, and the boxes it computes at the call frames.
+    from lerobot_saivla.roi import ROI_BOXES_KEY, SaiVLAROIStep
+
+    dataset = LeRobotDataset(REPO_ID, root=sim_root)
+    policy = make_policy(_config(), ds_meta=dataset.meta)
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    (step,) = [s for s in preprocessor.steps if isinstance(s, SaiVLAROIStep)]
+    assert manifest["roi_meta"] == json.loads(json.dumps(step.roi_meta()))
+    entry = manifest["episodes"]["1"]
+    arrays = np.load(cache_dir / entry["file"])
+    assert arrays["roi_boxes"].shape == (3, 2, 4) and arrays["roi_confidence"].shape == (3, 2)
+    frame = dataset[entry["from_index"] + 8]  # the second call frame
+    out = step.observation({"observation.images.main": frame["observation.images.main"][None],
+                            "observation.state": frame["observation.state"][None]})  # fmt: skip
+    np.testing.assert_allclose(arrays["roi_boxes"][1], out[ROI_BOXES_KEY][0].numpy(), rtol=1e-5)
     assert manifest["dependencies"]["torch"] == torch.__version__.split("+")[0] or manifest["dependencies"]["torch"]
     # One Cerebrum call every N = 2 chunks of K = 4 steps: frames 0, 8, 16 of each 20-frame episode.
     assert [e["call_frames"] for e in manifest["episodes"].values()] == [[0, 8, 16]] * 3

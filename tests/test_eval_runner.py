@@ -162,6 +162,8 @@ def test_evaluation_logs_a_rerun_recording(tiny_checkpoint, tmp_path):
     assert f"{prefix}/executed_delta/left_joint_1" in entities
     assert f"{prefix}/probabilities/right_gripper/plus" in entities
     assert {f"{prefix}/events/cerebrum", f"{prefix}/events/cerebellum"} <= entities
+    # The sim dataset is calibrated, so ROIs are on: boxes on the main view, confidences, the executor's mode.
+    assert {f"{prefix}/main/rois", f"{prefix}/roi_confidence/left", f"{prefix}/executor/conservative"} <= entities
 
 
 def test_the_stability_off_point_builds_a_valid_executor(tiny_checkpoint, tmp_path):

@@ -148,7 +148,7 @@ def test_missing_files_say_what_is_missing(offline_cache, tmp_path):
     (broken / "policy_postprocessor_step_0_unnormalizer_processor.safetensors").unlink()
     with pytest.raises(CheckpointError, match=r"lacks policy_postprocessor_step_0_unnormalizer_processor\.safetensors"):
         resolve_checkpoint(broken)
-    with pytest.raises(FileNotFoundError, match="No checkpoint folder at .* not a Hub repo id"):
+    with pytest.raises(FileNotFoundError, match=r"No checkpoint folder at .* not a Hub repo id"):
         _eval_style_load(str(tmp_path / "never_trained" / "pretrained_model"))  # a path, not a repo id
     (broken / "model.safetensors").rename(broken / "pytorch_model.bin")  # an old pickled checkpoint
     with pytest.raises(CheckpointError, match=r"lacks model\.safetensors\. It holds pickled files \(pytorch_model"):

@@ -250,4 +250,5 @@ def test_generator_rerun_recording_draws_the_end_effectors_on_the_main_view(gene
     assert path.stat().st_size > 10_000
     entities = set(RrdReader(str(path)).store().schema().entity_paths())
     assert {"/cameras/main", "/cameras/main/end_effector/left", "/cameras/main/end_effector/right"} <= entities
+    assert "/cameras/main/rois" in entities  # the wrist-ROI boxes with their confidences
     assert "/state/left_joint_1" in entities and "/action/right_gripper" in entities

@@ -245,3 +245,38 @@ def test_policies_with_and_without_rois_train_through_lerobot_train(calibrated_d
     assert (config["roi_calibration"] is not None) == use_roi
     preprocessor = (checkpoint / "policy_preprocessor.json").read_text()
     assert ("saivla_roi" in preprocessor) == use_roi
+
+
+def test_the_sim_reports_an_occluded_hand_and_the_policy_then_decodes_conservatively(calibrated_dataset):
+    import mujoco
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.envs.kinematics import forward_kinematics
+    from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY, SaiVLAROIStep
+    from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+    env = SaiVLABimanualEnv("put_in_pot", 0, 96, 128, roi_visibility=True)
+    observation, info = env.reset(seed=1_000_000)
+    assert np.allclose(info["roi_visibility"], 1.0)  # the hands' own fingers and palm do not count as occluders
+    calibration = env.camera_calibration("main")
+    camera = -np.asarray(calibration["R"]).T @ np.asarray(calibration["t"])
+    hand = forward_kinematics(observation["agent_pos"][None])["left"]["position"][0]
+    qpos = env._object_qpos  # the red cube, put on the ray from the camera to the left hand
+    env.data.qpos[qpos : qpos + 3] = camera + 0.6 * (hand - camera)
+    mujoco.mj_forward(env.model, env.data)
+    visibility = env.hand_visibility()
+    assert visibility[0] < 0.5 and visibility[1] == 1.0
+
+    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=calibrated_dataset.meta)
+    step = SaiVLAROIStep(calibration=calibration, roi_size=(16, 16))
+    image = torch.from_numpy(env.render()).permute(2, 0, 1).float()[None] / 255
+    state = torch.from_numpy(observation["agent_pos"])[None]
+    env.close()
+    frame = {"observation.images.main": image, "observation.state": state}
+    hidden = step.observation({**frame, ROI_VISIBILITY_KEY: torch.from_numpy(visibility)[None]})[ROI_CONFIDENCE_KEY]
+    threshold = policy.config.roi_confidence_threshold
+    assert hidden[0, 0] < threshold <= hidden[0, 1]
+    assert policy.set_roi_confidence(hidden).tolist() == [True]  # conservative decoding for this sample
+    visible = step.observation({**frame, ROI_VISIBILITY_KEY: torch.ones(1, 2)})[ROI_CONFIDENCE_KEY]
+    assert (visible >= threshold).all() and policy.set_roi_confidence(visible).tolist() == [False]

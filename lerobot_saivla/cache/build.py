@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lerobot.utils.constants import OBS_STATE
 
 from lerobot_saivla.cache.identity import cache_identity, version_hash
 from lerobot_saivla.cache.store import (
@@ -130,10 +131,15 @@ def build_cache(
             f"{manifest_path} was built for another Cerebrum configuration (version hash "
             f"{manifest.get('version_hash', '?')[:12]} ≠ {version_hash(identity)[:12]}); use a new --output."
         )
-    if manifest is None:
-        from lerobot_saivla.recording.meta import load_saivla_meta
+    from lerobot_saivla.recording.meta import load_saivla_meta
+    from lerobot_saivla.roi import make_roi_step, roi_calibration_from_meta, roi_confidence
 
-        saivla_meta = load_saivla_meta(dataset_root) or {}
+    saivla_meta = load_saivla_meta(dataset_root) or {}
+    main_key = dataset.meta.camera_keys[0]
+    if config.use_roi and config.roi_calibration is None:  # as the policy resolves it (`SaiVLAPolicy._resolve_roi`)
+        config.roi_calibration = roi_calibration_from_meta(saivla_meta, main_key.removeprefix("observation.images."))
+    roi_step = make_roi_step(config, main_key) if tuple(dataset.meta.features[OBS_STATE]["shape"]) == (16,) else None
+    if manifest is None:
         manifest = {
             "format_version": CACHE_FORMAT_VERSION,
             "version_hash": version_hash(identity),
@@ -158,7 +164,7 @@ def build_cache(
                 "seed": config.prompt_seed,
             },
             "camera_calib": saivla_meta.get("camera_calibration"),
-            "roi_meta": saivla_meta.get("roi_meta"),
+            "roi_meta": roi_step.roi_meta() if roi_step is not None else None,
             "timestamp": now_iso(),
             "dependencies": dependency_versions(),
             "complete": False,
@@ -187,8 +193,10 @@ def build_cache(
         length = int(episodes_meta["length"][episode])
         call_frames = list(range(0, length, interval))
         items = []  # (call row, variant, frame, seed, prompt)
+        samples = []
         for row, frame in enumerate(call_frames):
             sample = dataset[start + frame]
+            samples.append(sample)
             fields = prompt_fields_for(sample["task"], config.prompt_fields)
             views = torch.stack([sample[key] for key in image_keys])  # (V_c, 3, H, W)
             items.append((row, 0, views, -1, builder.render(fields, training=False)))
@@ -213,6 +221,11 @@ def build_cache(
         arrays["mask"] = np.zeros((n_calls, n_variants, longest), dtype=bool)
         arrays["call_frames"] = np.asarray(call_frames, dtype=np.int64)
         arrays["variant_seeds"] = np.full((n_calls, n_variants), -1, dtype=np.int64)
+        if roi_step is not None:  # the wrist-ROI boxes and geometric confidences at the call frames (roi_meta)
+            states = np.stack([samples[row][OBS_STATE].numpy() for row in range(n_calls)])
+            geometry = roi_step.geometry(states, *samples[0][main_key].shape[-2:])
+            arrays["roi_boxes"] = geometry.boxes.astype(np.float32)  # (n_calls, 2, 4) u, v, half w, half h (px)
+            arrays["roi_confidence"] = roi_confidence(geometry).astype(np.float32)  # (n_calls, 2)
         for row, v, _views, seed, _prompt in items:
             layers = tokens[(row, v)]
             for i, layer in enumerate(layers):

@@ -73,6 +73,8 @@ def validate_cache(cache_dir: str | Path, manifest_name: str = MANIFEST) -> list
             problems.append(f"{label}: unreadable ({type(error).__name__}: {error}); truncated or corrupted")
             continue
         expected_keys = {f"layer_{i}" for i in range(n_layers)} | {"mask", "call_frames", "variant_seeds"}
+        if manifest.get("roi_meta") is not None:
+            expected_keys |= {"roi_boxes", "roi_confidence"}
         if set(arrays) != expected_keys:
             problems.append(f"{label}: arrays {sorted(arrays)}, expected {sorted(expected_keys)}")
             continue
@@ -83,6 +85,11 @@ def validate_cache(cache_dir: str | Path, manifest_name: str = MANIFEST) -> list
         if mask.dtype != np.bool_ or mask.ndim != 3 or mask.shape[:2] != (calls, n_variants):
             problems.append(f"{label}: mask {mask.dtype} {mask.shape}, expected bool ({calls}, {n_variants}, T)")
             continue
+        if manifest.get("roi_meta") is not None:
+            shapes = {"roi_boxes": (calls, 2, 4), "roi_confidence": (calls, 2)}
+            for key, shape in shapes.items():
+                if arrays[key].shape != shape or not np.isfinite(arrays[key]).all():
+                    problems.append(f"{label}: {key} {arrays[key].shape}, expected finite {shape}")
         for i in range(n_layers):
             layer = arrays[f"layer_{i}"]
             if layer.dtype != np.float16:

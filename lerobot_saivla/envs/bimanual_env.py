@@ -94,6 +94,9 @@ class SaiVLABimanualEnv(gym.Env):
         wrist_cameras: add the physical wrist cameras of both hands to the observation.
         invalid_action: "raise" (default) or "reject" (hold the previous target, ``info["action_rejected"]``).
         render_mode: "rgb_array" (the main view).
+        roi_visibility: also render the main camera's depth buffer and report, per hand, the fraction of probe
+            pixels around its projected grasp centre that nothing closer hides, as ``info["roi_visibility"]`` (2,)
+            (the occlusion term of the wrist-ROI confidence, paper §ROI).
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
@@ -108,6 +111,7 @@ class SaiVLABimanualEnv(gym.Env):
         wrist_size: tuple[int, int] = (128, 128),
         invalid_action: str = "raise",
         render_mode: str | None = "rgb_array",
+        roi_visibility: bool = False,
     ) -> None:
         super().__init__()
         if invalid_action not in ("raise", "reject"):
@@ -123,6 +127,7 @@ class SaiVLABimanualEnv(gym.Env):
         self.wrist_size = tuple(wrist_size)
         self.invalid_action = invalid_action
         self.render_mode = render_mode
+        self.roi_visibility = roi_visibility
 
         import mujoco
 
@@ -146,6 +151,12 @@ class SaiVLABimanualEnv(gym.Env):
             self._cloth_dofs = (self.model.body_dofadr[vertex_bodies][:, None] + np.arange(3)).ravel()  # (3 V,)
         self._pad_geoms = {self.model.geom(f"{arm}/{side}_pad").id for arm in ARMS for side in ("left", "right")}
         self._renderers: dict[tuple[int, int], object] = {}
+        self._depth_renderer = None  # (depth, segmentation) renderers of the main camera, for roi_visibility
+        hand_bodies = {arm: [self.model.body(f"{arm}/{name}").id for name in ("hand", "left_finger", "right_finger")]
+                       for arm in ARMS}  # fmt: skip
+        self._hand_geoms = {
+            arm: np.flatnonzero(np.isin(self.model.geom_bodyid, ids)) for arm, ids in hand_bodies.items()
+        }
 
         cameras = {"main": spaces.Box(0, 255, (*self.image_size, 3), np.uint8)}
         if wrist_cameras:
@@ -212,6 +223,8 @@ class SaiVLABimanualEnv(gym.Env):
             self._start_yaw = self._object_yaw()
         info = self._info()
         info["camera_calibration"] = {name: self.camera_calibration(name) for name in self.camera_names()}
+        if self.roi_visibility:
+            info["roi_visibility"] = self.hand_visibility()
         return self._observation(), info
 
     def step(self, action):
@@ -235,6 +248,8 @@ class SaiVLABimanualEnv(gym.Env):
         diverged = self._warning_count() > warnings_before or not np.all(np.isfinite(self.data.qpos))
         info = self._info()
         info.update(flags)
+        if self.roi_visibility:
+            info["roi_visibility"] = self.hand_visibility()
         info["physics_diverged"] = diverged
         if diverged:
             self._mujoco.mj_resetDataKeyframe(self.model, self.data, self.index.home_key)
@@ -247,6 +262,9 @@ class SaiVLABimanualEnv(gym.Env):
         return self._render("main", self.image_size)
 
     def close(self) -> None:
+        for renderer in self._depth_renderer or ():
+            renderer.close()
+        self._depth_renderer = None
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
@@ -357,6 +375,29 @@ class SaiVLABimanualEnv(gym.Env):
         renderer = self._renderers[size]
         renderer.update_scene(self.data, camera)
         return renderer.render()
+
+    def hand_visibility(self) -> np.ndarray:
+        """(2,) left / right: fraction of 3×3 probe pixels around each hand's projected grasp centre that nothing
+        hides: the main camera's depth buffer is not in front of the grasp centre, or the segmentation buffer shows
+        the hand itself there (1 = unoccluded; 0 behind the camera or out of view)."""
+        from lerobot_saivla.roi import occlusion_free, roi_geometry
+
+        if self._depth_renderer is None:
+            height, width = self.image_size
+            depth, segmentation = (self._mujoco.Renderer(self.model, height=height, width=width) for _ in range(2))
+            depth.enable_depth_rendering()
+            segmentation.enable_segmentation_rendering()
+            self._depth_renderer = (depth, segmentation)
+        buffers = []
+        for renderer in self._depth_renderer:
+            renderer.update_scene(self.data, "main")
+            buffers.append(renderer.render())
+        depth, segmentation = buffers  # (H, W) metres along the optical axis; (H, W, 2) object id, object type
+        geoms = np.where(segmentation[..., 1] == self._mujoco.mjtObj.mjOBJ_GEOM, segmentation[..., 0], -1)
+        own = np.stack([np.isin(geoms, self._hand_geoms[arm]) for arm in ARMS])[None]  # (1, 2, H, W)
+        state = self.data.qpos[self.index.arm_qpos]
+        geometry = roi_geometry(state, self.camera_calibration("main"))
+        return occlusion_free(depth[None], geometry, own=own)[0].astype(np.float32)
 
     def _observation(self) -> dict:
         pixels = {"main": self._render("main", self.image_size)}

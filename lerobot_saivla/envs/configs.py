@@ -43,6 +43,7 @@ class SaiVLABimanualEnvConfig(EnvConfig):
     wrist_size: tuple[int, int] = (128, 128)
     invalid_action: str = "raise"
     render_mode: str = "rgb_array"
+    roi_visibility: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
@@ -93,6 +94,7 @@ class SaiVLABimanualEnvConfig(EnvConfig):
             "wrist_size": tuple(self.wrist_size),
             "invalid_action": self.invalid_action,
             "render_mode": self.render_mode,
+            "roi_visibility": self.roi_visibility,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):

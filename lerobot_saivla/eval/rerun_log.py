@@ -1,5 +1,6 @@
 """Rerun logging of evaluation rollouts (behind ``--rerun``): the main view, executed deltas per joint, chunk
-boundaries, Cerebrum calls and, for saivla, the per-dimension ternary probabilities of the executed step."""
+boundaries, Cerebrum calls and, for saivla, the per-dimension ternary probabilities of the executed step, the wrist
+ROI boxes on the main view with their confidences, and whether the executor decodes conservatively."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_saivla.envs.model import STATE_NAMES
+from lerobot_saivla.envs.model import ARMS, STATE_NAMES
+from lerobot_saivla.recording.rerun_view import EE_COLORS
 
 
 class RolloutLogger:
@@ -39,12 +41,25 @@ class RolloutLogger:
         self._prefix = f"episodes/{name}"
         return True
 
-    def log_step(self, step: int, image: np.ndarray, delta: np.ndarray, probe, policy) -> None:
+    def log_step(self, step: int, image: np.ndarray, delta: np.ndarray, probe, policy, rois=None) -> None:
+        """``rois``: (boxes (2, 4) u, v, half width, half height in main-view pixels, confidences (2,)) or None."""
         if not self.active:
             return
         rr, rec, prefix = self._rr, self.recording, self._prefix
         rec.set_time("step", sequence=step)
         rec.log(f"{prefix}/main", rr.Image(image))
+        if rois is not None:
+            boxes, confidence = (np.asarray(x.cpu() if hasattr(x, "cpu") else x, dtype=float) for x in rois)
+            rec.log(
+                f"{prefix}/main/rois",
+                rr.Boxes2D(centers=boxes[:, :2], half_sizes=boxes[:, 2:], colors=[EE_COLORS[arm] for arm in ARMS],
+                           labels=[f"{arm} ROI {c:.2f}" for arm, c in zip(ARMS, confidence, strict=True)]),
+            )  # fmt: skip
+            for arm, value in zip(ARMS, confidence, strict=True):
+                rec.log(f"{prefix}/roi_confidence/{arm}", rr.Scalars(float(value)))
+            conservative = getattr(getattr(policy, "executor", None), "conservative", None)
+            if conservative is not None:
+                rec.log(f"{prefix}/executor/conservative", rr.Scalars(float(conservative[0])))
         for index, name in enumerate(STATE_NAMES):
             rec.log(f"{prefix}/executed_delta/{name}", rr.Scalars(float(delta[index])))
         for role in ("cerebrum", "cerebellum"):

@@ -52,6 +52,7 @@ class EvalConfig:
     policy_overrides: dict = field(default_factory=dict)  # config fields changed before the policy is built
     rerun_path: Path | None = None  # save a Rerun recording of the first ``rerun_episodes`` episodes (env 0)
     rerun_episodes: int = 1
+    roi_occlusion: bool = True  # saivla with ROIs: the sim's depth + segmentation buffers give the occlusion term
 
     def __post_init__(self) -> None:
         from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
@@ -136,6 +137,8 @@ def rollout_batch(
     """Run one batch of episodes to the end; per-episode metrics. ``rerun`` (a `RolloutLogger`) logs env 0."""
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
 
+    from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
+
     preprocessor, postprocessor, env_pre, env_post = processors
     policy.reset()
     observation, info = env.reset(seed=seeds, options={NEW_ROLLOUT_OPTION: True})
@@ -149,6 +152,8 @@ def rollout_batch(
     while not done.all() and step < max_steps:
         batch = preprocess_observation(observation)
         batch["task"] = list(env.call("task_description"))
+        if "roi_visibility" in info:  # (B, 2) the sim's occlusion term of the ROI confidence
+            batch[ROI_VISIBILITY_KEY] = torch.as_tensor(info["roi_visibility"], dtype=torch.float32)
         batch = preprocessor(env_pre(batch))
         with torch.inference_mode():
             action = policy.select_action(batch)
@@ -156,7 +161,8 @@ def rollout_batch(
         action = action.to("cpu").numpy()
         if rerun is not None and rerun.active and not done[0]:
             image = np.asarray(observation["pixels"]["main"][0])
-            rerun.log_step(step, image, action[0] - targets[0][-1], probe, policy)
+            rois = (batch[ROI_BOXES_KEY][0], batch[ROI_CONFIDENCE_KEY][0]) if ROI_BOXES_KEY in batch else None
+            rerun.log_step(step, image, action[0] - targets[0][-1], probe, policy, rois)
         observation, _, terminated, truncated, info = env.step(action)
         step += 1
         for b in range(n):
@@ -209,6 +215,7 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         observation_width=config.image_size[1], episode_length=config.episode_length,
     )  # fmt: skip
     policy, *processors = load_policy(config, env_config)
+    roi_visibility = config.roi_occlusion and bool(getattr(policy, "use_roi", False))
     probe = PolicyProbe(policy)
     jobs = [
         (suite, task_id, run, list(range(first, min(first + config.batch_size, config.episodes))))
@@ -232,7 +239,8 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         key = (suite, task_id, len(episodes))
         if key not in envs_cache:
             one = SaiVLABimanualEnvConfig(task=suite, task_ids=[task_id], observation_height=config.image_size[0],
-                         observation_width=config.image_size[1], episode_length=config.episode_length)  # fmt: skip
+                         observation_width=config.image_size[1], episode_length=config.episode_length,
+                         roi_visibility=roi_visibility)  # fmt: skip
             envs_cache[key] = one.create_envs(len(episodes))[suite][task_id]
         env = envs_cache[key]
         seeds = [config.episode_seed(run, e) for e in episodes]

@@ -1,6 +1,7 @@
-"""Rerun recordings of sim episodes: the main view with both end-effector projections drawn on it (forward
-kinematics of ``observation.state`` through the camera's K, R, t, as the ROI step will do), wrist views, and
-state / action per joint. Open the saved ``.rrd`` with ``rerun <file>``."""
+"""Rerun recordings of sim episodes: the main view with both end-effector projections and the wrist-ROI boxes drawn
+on it (forward kinematics of ``observation.state`` through the camera's K, R, t, as the ROI step does; labelled
+with the geometric ROI confidence), wrist views, and state / action per joint. Open the ``.rrd`` with
+``rerun <file>``."""
 
 from __future__ import annotations
 
@@ -31,7 +32,11 @@ def save_episode_recording(path: str | Path, episode: dict, calibrations: dict, 
     recording = rr.RecordingStream(application)
     recording.save(str(path))
     states, actions = np.asarray(episode["states"]), np.asarray(episode["actions"])
+    from lerobot_saivla.roi import roi_confidence, roi_geometry
+
     projections = end_effector_pixels(states, calibrations["main"])
+    geometry = roi_geometry(states, calibrations["main"])
+    confidence = roi_confidence(geometry)  # (T, 2)
     for t, frame in enumerate(episode["pixels"]):
         recording.set_time("frame", sequence=t)
         for camera, image in frame.items():
@@ -43,6 +48,12 @@ def save_episode_recording(path: str | Path, episode: dict, calibrations: dict, 
                     f"cameras/main/end_effector/{arm}",
                     rr.Points2D([uv[t]], colors=[EE_COLORS[arm]], radii=[3.0], labels=[f"{arm} hand"]),
                 )
+        boxes = geometry.boxes[t]  # (2, 4)
+        recording.log(
+            "cameras/main/rois",
+            rr.Boxes2D(centers=boxes[:, :2], half_sizes=boxes[:, 2:], colors=[EE_COLORS[arm] for arm in ARMS],
+                       labels=[f"{arm} ROI {c:.2f}" for arm, c in zip(ARMS, confidence[t], strict=True)]),
+        )  # fmt: skip
         for index, name in enumerate(STATE_NAMES):
             recording.log(f"state/{name}", rr.Scalars(float(states[t, index])))
             recording.log(f"action/{name}", rr.Scalars(float(actions[t, index])))
