@@ -467,6 +467,7 @@ def _run_publish(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder of LeRobot's videos: errors only, not its banner
     args = build_parser().parse_args(argv)
     try:
         return args.handler(args)

@@ -16,7 +16,7 @@ def test_readme_has_exactly_two_setup_commands_and_ci_runs_them():
     commands = _setup_commands()
     assert len(commands) == 2
     main_job, tests = commands
-    assert "saivla cerebrum" in main_job
+    assert main_job.endswith(".venv/bin/saivla demo")  # the end-to-end demo (tests/test_demo.py runs --quick)
     assert "pytest" in tests and '".[test]"' in tests
     ci_lines = [line for line in (REPO / ".ci" / "run").read_text().splitlines() if line and not line.startswith("#")]
     assert main_job in ci_lines and tests in ci_lines

@@ -1,0 +1,267 @@
+"""Trained results under one compute budget: policy variants × training seeds trained by the real `lerobot-train` on
+the same dataset, each stopped at the same CPU budget, all evaluated by the same harness (`saivla eval`: R runs × E
+episodes per task at the 256² main view), and one side-by-side table.
+
+Variants (`VARIANTS`): ``saivla`` (CPU preset, Stage B on its Stage-A cache, wrist ROIs on), ``saivla_roi_off``
+(the same with ``--policy.use_roi=false``: ablation A2) and ``act`` (LeRobot ACT, no pretrained backbone download).
+
+Fairness: every training runs with one CPU thread (OMP_NUM_THREADS=1, no dataloader workers) and is stopped when its
+process has used ``--budget-cpu-min`` minutes of CPU time (on an otherwise idle core that is the same wall clock;
+CPU time stays fair when ``--parallel`` trainings or other jobs share the machine). Its last checkpoint (saved every
+``--save-freq`` steps) is evaluated. The Stage-A cache is built once, its cost reported separately.
+
+Resumable: ``<work-dir>/state.json`` holds each run's CPU seconds and status; a killed training continues from its last
+checkpoint with the rest of its budget, and the evaluation keeps finished episodes.
+
+    saivla generate --root /work/runs/standard_256 --repo-id local/saivla_standard --set standard --image-size 256 256
+    python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/compare \
+        --variants saivla act --budget-cpu-min 180 --name saivla_vs_act --output-dir benchmarks/results
+    python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/roi \
+        --variants saivla saivla_roi_off --seeds 1000 1001 1002 --tasks move_by_distance:0,1,2 \
+        --budget-cpu-min 60 --name roi_on_off --output-dir benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
+              "SVT_LOG": "1"}  # fmt: skip
+CPU_PRESET = REPO / "configs" / "policy" / "saivla_cpu.json"
+
+
+def _saivla(args, extra=()) -> list[str]:
+    return [f"--config_path={CPU_PRESET}", f"--policy.cerebrum_cache={args.work_dir / 'cache'}", *extra]
+
+
+VARIANTS = {
+    "saivla": lambda args: _saivla(args),
+    "saivla_roi_off": lambda args: _saivla(args, ["--policy.use_roi=false"]),
+    "act": lambda args: [
+        "--policy.type=act",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null",
+    ],
+}
+NEEDS_CACHE = {"saivla", "saivla_roi_off"}
+
+
+def _load_state(work_dir: Path) -> dict:
+    path = work_dir / "state.json"
+    return json.loads(path.read_text()) if path.is_file() else {"runs": {}, "cache": None}
+
+
+def _save_state(work_dir: Path, state: dict) -> None:
+    tmp = work_dir / "state.json.tmp"
+    tmp.write_text(json.dumps(state, indent=2))
+    tmp.replace(work_dir / "state.json")
+
+
+def _runs(args) -> list[tuple[str, str, int]]:
+    return [(f"{variant}_seed{seed}", variant, seed) for variant in args.variants for seed in args.seeds]
+
+
+def build_cache(args, state: dict) -> None:
+    if state["cache"] is not None or not NEEDS_CACHE & set(args.variants):
+        return
+    start = time.perf_counter()
+    subprocess.run(
+        [str(BIN / "saivla"), "cache", "build", "--dataset-root", str(args.dataset_root), "--repo-id", args.repo_id,
+         "--output", str(args.work_dir / "cache"), "--config", str(CPU_PRESET)],
+        check=True, env={**os.environ, **ONE_THREAD, "OMP_NUM_THREADS": "2"},
+    )  # fmt: skip
+    state["cache"] = {"wall_s": time.perf_counter() - start, "dir": str(args.work_dir / "cache")}
+    _save_state(args.work_dir, state)
+
+
+def train_command(args, name: str, variant: str, seed: int) -> list[str]:
+    output = args.work_dir / "train" / name
+    last = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if last.is_file():
+        return [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true"]
+    return [str(BIN / "lerobot-train"), *VARIANTS[variant](args), f"--dataset.repo_id={args.repo_id}",
+            f"--dataset.root={args.dataset_root}", f"--output_dir={output}", f"--steps={args.max_steps}",
+            f"--batch_size={args.batch_size}", "--num_workers=0", f"--save_freq={args.save_freq}", "--log_freq=50",
+            f"--seed={seed}", "--wandb.enable=false", f"--job_name={name}"]  # fmt: skip
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a running process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _last_step(output: Path) -> int | None:
+    steps = [int(p.name) for p in (output / "checkpoints").glob("[0-9]*")]
+    return max(steps) if steps else None
+
+
+def train(args, state: dict) -> None:
+    """Every run to its CPU budget, ``--parallel`` at a time, one thread each (resumable)."""
+    budget = 60 * args.budget_cpu_min
+    queue = [run for run in _runs(args) if not state["runs"].get(run[0], {}).get("trained")]
+    running: dict[str, tuple[subprocess.Popen, float]] = {}
+    try:
+        while queue or running:
+            while queue and len(running) < args.parallel:
+                name, variant, seed = queue.pop(0)
+                record = state["runs"].setdefault(name, {"variant": variant, "seed": seed, "cpu_s": 0.0,
+                                                         "wall_s": 0.0, "launches": 0, "trained": False})  # fmt: skip
+                log = open(args.work_dir / f"train_{name}.log", "a")
+                process = subprocess.Popen(train_command(args, name, variant, seed), stdout=log,
+                                           stderr=subprocess.STDOUT, env={**os.environ, **ONE_THREAD})  # fmt: skip
+                record["launches"] += 1
+                running[name] = (process, record["cpu_s"], record["wall_s"], time.perf_counter())
+            time.sleep(5)
+            for name, (process, cpu_before, wall_before, started) in list(running.items()):
+                record = state["runs"][name]
+                finished = process.poll() is not None
+                if not finished:
+                    record["cpu_s"] = cpu_before + cpu_seconds(process.pid)
+                record["wall_s"] = wall_before + time.perf_counter() - started
+                if finished or record["cpu_s"] >= budget:
+                    if not finished:
+                        process.send_signal(signal.SIGINT)
+                        process.wait(timeout=120)
+                    record["trained"] = True
+                    record["checkpoint_step"] = _last_step(args.work_dir / "train" / name)
+                    del running[name]
+                    print(f"{name}: {record['cpu_s'] / 60:.1f} CPU-min ({record['wall_s'] / 60:.1f} min wall), "
+                          f"last checkpoint at step {record['checkpoint_step']}", flush=True)  # fmt: skip
+            _save_state(args.work_dir, state)
+    finally:
+        for process, *_ in running.values():
+            process.send_signal(signal.SIGINT)
+            process.wait(timeout=120)
+        _save_state(args.work_dir, state)
+
+
+def evaluate(args, state: dict) -> None:
+    """Every trained run through `saivla eval`, ``--parallel`` at a time (resumable: finished episodes are kept)."""
+    queue = [name for name, *_ in _runs(args)]
+    running = []
+    while queue or running:
+        while queue and len(running) < args.parallel:
+            name = queue.pop(0)
+            checkpoint = args.work_dir / "train" / name / "checkpoints" / "last" / "pretrained_model"
+            command = [str(BIN / "saivla"), "eval", "--policy-path", str(checkpoint), "--output-dir",
+                       str(args.work_dir / "eval" / name), "--tasks", *args.tasks, "--runs", str(args.runs),
+                       "--episodes", str(args.episodes), "--batch-size", str(args.eval_batch_size)]  # fmt: skip
+            if args.episode_length:
+                command += ["--episode-length", str(args.episode_length)]
+            log = open(args.work_dir / f"eval_{name}.log", "a")
+            running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
+                                                   env={**os.environ, **ONE_THREAD})))  # fmt: skip
+        time.sleep(5)
+        for name, process in list(running):
+            if process.poll() is not None:
+                running.remove((name, process))
+                if process.returncode != 0:
+                    raise RuntimeError(f"Evaluation of {name} failed; see {args.work_dir}/eval_{name}.log")
+
+
+def _pooled(values: list[float]) -> dict:
+    return {"mean": statistics.mean(values), "std": statistics.pstdev(values) if len(values) > 1 else 0.0,
+            "n": len(values)} if values else {"mean": float("nan"), "std": 0.0, "n": 0}  # fmt: skip
+
+
+def report(args, state: dict) -> None:
+    sys.path.insert(0, str(REPO))
+    from lerobot_saivla.eval.runner import format_mean_std
+
+    results = {
+        name: json.loads((args.work_dir / "eval" / name / "results.json").read_text()) for name, *_ in _runs(args)
+    }
+    first = next(iter(results.values()))
+    rows = []
+    for task in first["tasks"]:
+        for variant in args.variants:
+            names = [name for name, v, _ in _runs(args) if v == variant]
+
+            def per_run(metric, names=names, task=task):  # every (seed, run) value of a metric
+                return [value[metric] for n in names for value in results[n]["tasks"][task]["runs"].values()
+                        if value[metric] is not None]  # fmt: skip
+
+            compute = results[names[0]]["compute"]
+            latency = {role: compute["latency"][role]["median_ms_per_call"] for role in ("cerebrum", "cerebellum")}
+            sr_cn = [results[n]["tasks"][task]["summary"]["sr_cn"]["mean"] for n in names]
+            row = {"task": task, "variant": variant, "seeds": [state["runs"][n]["seed"] for n in names]}
+            for metric in ("success", "position_error_median", "jitter", "jerk"):
+                row[metric] = _pooled(per_run(metric))
+            row["sr_cn"] = _pooled([value for value in sr_cn if value == value])
+            row.update(f_fwd=compute["f_fwd"], f_eff=compute["f_eff"], latency_ms=latency)
+            row["train_steps"] = [state["runs"][n].get("checkpoint_step") for n in names]
+            rows.append(row)
+    budget_line = ", ".join(f"{name}: {r['cpu_s'] / 60:.0f} CPU-min → step {r.get('checkpoint_step')}"
+                            for name, r in state["runs"].items() if name in results)  # fmt: skip
+    lines = [
+        f"# {args.name}: {' vs '.join(args.variants)} — same data, same CPU budget, same evaluation",
+        "",
+        f"Command: `{command_line()}`  ",
+        f"Dataset `{args.dataset_root}`; training budget {args.budget_cpu_min:g} CPU-minutes per run (one thread, "
+        f"batch {args.batch_size}; {budget_line}). "
+        + (f"Stage-A cache built once in {state['cache']['wall_s'] / 60:.1f} min. " if state["cache"] else "")
+        + f"Evaluation: {args.runs} runs × {args.episodes} episodes per task and seed, 256² main view; mean ± std "
+        "over (seed, run) pairs.",
+        "",
+        "| task | variant | seeds | success % | position error cm | jitter | jerk rad/s³ | f_fwd Hz | f_eff Hz "
+        "| latency Cerebrum / Cerebellum ms | SR_cn |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in rows:
+        latency = " / ".join("–" if v is None else f"{v:.1f}" for v in row["latency_ms"].values())
+        lines.append(
+            f"| {row['task']} | {row['variant']} | {len(row['seeds'])} | {format_mean_std(row['success'], 100, 1)} | "
+            f"{format_mean_std(row['position_error_median'], 100, 2)} | {format_mean_std(row['jitter'], 1, 3)} | "
+            f"{format_mean_std(row['jerk'], 1, 1)} | {row['f_fwd']:.2f} | {row['f_eff']:.1f} | {latency} | "
+            f"{format_mean_std(row['sr_cn'], 1, 3)} |"
+        )
+    payload = {"command": command_line(), "budget_cpu_min": args.budget_cpu_min, "state": state, "rows": rows}
+    write_report(args.output_dir, args.name, payload, "\n".join(lines) + "\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser.add_argument("--repo-id", default="local/saivla_standard")
+    parser.add_argument("--work-dir", type=Path, required=True, help="Checkpoints, cache, logs, state.json.")
+    parser.add_argument("--variants", nargs="+", default=["saivla", "act"], choices=sorted(VARIANTS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1000])
+    parser.add_argument("--budget-cpu-min", type=float, default=180.0, help="Training CPU-minutes per run.")
+    parser.add_argument("--parallel", type=int, default=2, help="Trainings / evaluations at a time.")
+    parser.add_argument("--max-steps", type=int, default=100_000, help="lerobot-train --steps (the budget stops it).")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--save-freq", type=int, default=250)
+    parser.add_argument("--tasks", nargs="+", default=["put_in_pot:0,1,2", "move_by_distance:0,1,2"])
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--eval-batch-size", type=int, default=5)
+    parser.add_argument("--episode-length", type=int, default=None, help="Evaluation horizon override (smoke runs).")
+    parser.add_argument("--stages", nargs="+", default=["cache", "train", "eval", "report"])
+    parser.add_argument("--name", default="saivla_vs_act", help="Report file stem in --output-dir.")
+    parser.add_argument("--output-dir", type=Path, default=REPO / "benchmarks" / "results")
+    args = parser.parse_args()
+    args.work_dir.mkdir(parents=True, exist_ok=True)
+    state = _load_state(args.work_dir)
+    for stage, run in (("cache", build_cache), ("train", train), ("eval", evaluate), ("report", report)):
+        if stage in args.stages:
+            print(f"[{stage}]", flush=True)
+            run(args, state)
+
+
+if __name__ == "__main__":
+    main()
