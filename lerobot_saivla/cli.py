@@ -394,7 +394,7 @@ def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--quick", action="store_true", help="Tiny policy, 32² views, a few steps (CI).")
     parser.add_argument("--output-dir", type=Path, default=None, help="Default: outputs/demo (quick: demo_quick).")
     parser.add_argument("--fresh", action="store_true", help="Delete an earlier run in --output-dir first.")
-    parser.add_argument("--steps", type=int, default=None, help="Training steps (default 600; quick 20).")
+    parser.add_argument("--steps", type=int, default=None, help="Training steps (default 300; quick 20).")
     parser.add_argument("--episodes-per-task", type=int, default=None, help="Expert episodes per task.")
     parser.add_argument("--tasks", nargs="+", default=None, help="Suites and task ids (default put_in_pot:0 "
                         "move_by_distance:0; quick: put_in_pot:0).")  # fmt: skip
@@ -413,7 +413,7 @@ def _run_demo(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     if args.fresh and config.output_dir.exists():
         shutil.rmtree(config.output_dir)
-    run_demo(config)
+    run_demo(config, command=" ".join(["saivla", *sys.argv[1:]]))
     return 0
 
 

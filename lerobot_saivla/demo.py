@@ -64,7 +64,7 @@ class DemoConfig:
     image_size: tuple[int, int] = (128, 128)  # main view of the recorded data and of the evaluation
     preset: str = "saivla_cpu"
     policy_overrides: dict = field(default_factory=dict)
-    steps: int = 600
+    steps: int = 300
     batch_size: int = 8
     log_freq: int = 25
     num_workers: int = 2
@@ -313,7 +313,7 @@ def _run_eval(config: DemoConfig) -> dict:
             "rerun": str(config.output_dir / RERUN_FILE)}  # fmt: skip
 
 
-def _run_report(config: DemoConfig, state: dict) -> dict:
+def _run_report(config: DemoConfig, state: dict, command: str) -> dict:
     from lerobot_saivla.eval.runner import format_mean_std
     from lerobot_saivla.recording.meta import atomic_write, atomic_write_json
 
@@ -341,6 +341,7 @@ def _run_report(config: DemoConfig, state: dict) -> dict:
         "rerun": stages["eval"]["rerun"],
     }
     report = {
+        "command": command,
         "profile": "quick" if config.quick else "default",
         "config": state["config"],
         "stages": {name: stages[name] for name in STAGES if name in stages},
@@ -356,6 +357,8 @@ def _run_report(config: DemoConfig, state: dict) -> dict:
         "Data → Stage-A cache → Stage-B training (lerobot-train) → compute-aware evaluation, on this machine, offline. "
         "The embedded Cerebrum has **random weights** (no language grounding): these numbers show the pipeline "
         "works and how much compute each part takes, not the trained results (README).",
+        "",
+        f"Command: `{command}`",
         "",
         "| stage | wall time | result |",
         "| --- | --- | --- |",
@@ -408,8 +411,8 @@ def plot_losses(losses: list[tuple[int, float]], path: Path) -> None:
     plt.close(figure)
 
 
-def run_demo(config: DemoConfig) -> dict:
-    """Run (or continue) every stage; returns the report dict."""
+def run_demo(config: DemoConfig, command: str = "saivla demo") -> dict:
+    """Run (or continue) every stage; returns the report dict. ``command`` is printed in the report."""
     config.output_dir.mkdir(parents=True, exist_ok=True)
     state = _load_state(config)
     _save_state(config, state)
@@ -417,7 +420,7 @@ def run_demo(config: DemoConfig) -> dict:
     for name, run in runners.items():
         _stage(config, state, name, run)
     state["stages"].pop("report", None)  # always rewritten from the finished stages
-    _stage(config, state, "report", lambda c: _run_report(c, state))
+    _stage(config, state, "report", lambda c: _run_report(c, state, command))
     total = sum(stage["wall_s"] for stage in state["stages"].values())
     print(f"Demo finished ({total:.0f} s of stage time): {config.output_dir / REPORT_MD}")
     return json.loads((config.output_dir / REPORT_JSON).read_text())

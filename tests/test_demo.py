@@ -34,7 +34,11 @@ def test_quick_demo_writes_every_artifact_and_resumes(tmp_path):
     assert "step 20/20  loss" in result.stdout
 
     report = json.loads((output / "report.json").read_text())
-    assert report["profile"] == "quick" and set(report["stages"]) == {"data", "cache", "train", "eval"}
+    assert (
+        report["command"].startswith("saivla demo --quick")
+        and report["profile"] == "quick"
+        and set(report["stages"]) == {"data", "cache", "train", "eval"}
+    )
     assert report["stages"]["data"]["episodes"] == 2 and report["stages"]["cache"]["calls"] > 0
     assert [step for step, _ in report["train_loss"]] == [5, 10, 15, 20]
     assert all(loss == loss and loss > 0 for _, loss in report["train_loss"])  # finite, positive CE

@@ -42,9 +42,16 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: Path, write: Callable[[IO], None], binary: bool = False) -> None:
     """Call ``write(file)`` on a temp file in ``path``'s folder, fsync, then rename it to ``path``: readers see the
-    old file or the whole new one, never a partial write (also when the process is killed)."""
+    old file or the whole new one, never a partial write (also when the process is killed). The file gets the
+    permissions a plain ``open`` would give it (mkstemp's are owner-only)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -52,6 +59,7 @@ def atomic_write(path: Path, write: Callable[[IO], None], binary: bool = False) 
             write(file)
             file.flush()
             os.fsync(file.fileno())
+        os.chmod(temp, 0o666 & ~_umask())
         os.replace(temp, path)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
