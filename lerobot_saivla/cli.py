@@ -7,6 +7,7 @@ Subcommands:
     eval       compute-aware evaluation of a checkpoint (any LeRobot policy) on the sim suites, resumable.
     ablate     one-factor-at-a-time ablation (N, stability, K, Nc, layers, roi) through the same evaluation.
     demo       the whole system end to end: sim data → Stage-A cache → lerobot-train → evaluation → report.
+    rl         Cerebellum-only reinforcement learning in the sim from a behaviour-cloned checkpoint.
     publish    push a checkpoint folder (weights, config, processors, our model card, an evaluation) to the Hub.
 """
 
@@ -376,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval_parser(subparsers)
     _add_ablate_parser(subparsers)
     _add_demo_parser(subparsers)
+    _add_rl_parser(subparsers)
     _add_publish_parser(subparsers)
     return parser
 
@@ -414,6 +416,48 @@ def _run_demo(args: argparse.Namespace) -> int:
     if args.fresh and config.output_dir.exists():
         shutil.rmtree(config.output_dir)
     run_demo(config, command=" ".join(["saivla", *sys.argv[1:]]))
+    return 0
+
+
+def _add_rl_parser(subparsers: argparse._SubParsersAction) -> None:
+    from lerobot_saivla.rl import RLConfig
+
+    defaults = RLConfig(policy_path="", output_dir=Path("."))
+    parser = subparsers.add_parser(
+        "rl",
+        help="Cerebellum-only RL fine-tuning in the sim (Cerebrum and Pons frozen), from a BC checkpoint.",
+        description=(
+            "Fine-tune only the Cerebellum (or its ParaCAT head) of a saivla checkpoint in the bimanual sim with a "
+            "clipped factorised policy gradient and a KL penalty to the BC policy (paper Appendix, Cerebellum-only "
+            "RL). Rewards: success, progress on the task error, jerk, jitter, latency. Writes LeRobot checkpoints "
+            "(<output-dir>/checkpoints/<iteration>/pretrained_model), rl_log.jsonl and rl_curves.png."
+        ),
+    )
+    parser.add_argument("--policy-path", required=True, help="Behaviour-cloned saivla checkpoint folder.")
+    parser.add_argument("--output-dir", required=True, type=Path)
+    parser.add_argument("--suite", default=defaults.suite)
+    parser.add_argument("--task-ids", type=int, nargs="+", default=defaults.task_ids)
+    parser.add_argument("--image-size", type=int, nargs=2, default=defaults.image_size, metavar=("H", "W"))
+    parser.add_argument("--head-only", action="store_true", help="Train only the ParaCAT head.")
+    for name in ("iterations", "num_envs", "chunks", "epochs", "save_every", "seed"):
+        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
+    for name in ("learning_rate", "clip", "kl_coef", "gamma", "reward_success", "reward_progress", "reward_jerk",
+                 "reward_jitter", "reward_latency"):  # fmt: skip
+        parser.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
+    parser.add_argument("--device", default="cpu")
+    parser.set_defaults(handler=_run_rl)
+
+
+def _run_rl(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from lerobot_saivla.rl import CerebellumRL, RLConfig
+
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(RLConfig)}
+    log = CerebellumRL(RLConfig(**fields)).run()
+    last = log[-1]
+    print(f"RL done: {len(log)} iterations; last success {last['success']:.2f}, return {last['return']:.3f}, "
+          f"KL {last['kl']}; checkpoints in {args.output_dir / 'checkpoints'}")  # fmt: skip
     return 0
 
 

@@ -16,7 +16,6 @@ works and learns from data, not language grounding; trained results are in the R
 from __future__ import annotations
 
 import json
-import logging
 import re
 import subprocess
 import sys
@@ -24,8 +23,6 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-
-logger = logging.getLogger(__name__)
 
 STATE_FILE = "demo_state.json"
 REPORT_JSON = "report.json"

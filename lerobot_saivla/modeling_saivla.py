@@ -488,7 +488,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.cerebrum_calls += 1
         return self.pons(features.hidden_states, features.attention_mask.to(views.device))
 
-    def _chunk_logits(self, batch: dict[str, Tensor], context: Tensor) -> Tensor:
+    def _chunk_logits(self, batch: dict[str, Tensor], context: Tensor, cerebellum: nn.Module | None = None) -> Tensor:
+        """(B, K, D, 3) logits of this policy's Cerebellum, or of another one with the same architecture (the frozen
+        behaviour-cloning reference of Cerebellum-only RL)."""
         size = tuple(self.config.image_size)
         views = torch.stack(
             [
@@ -502,7 +504,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
         rois, confidence = self._rois(batch, size)
-        return self.cerebellum(context, views, text, state, rois, confidence)  # (B, K, D, 3)
+        return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence)  # (B, K, D, 3)
 
     def _rois(self, batch: dict[str, Tensor], size: tuple[int, int]) -> tuple[Tensor | None, Tensor | None]:
         """(B, 2, 3, H, W) wrist-ROI crops resized to the ViT input and (B, 2) confidences, from the ROI step."""

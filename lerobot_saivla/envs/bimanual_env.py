@@ -173,6 +173,12 @@ class SaiVLABimanualEnv(gym.Env):
         self._start_xy = np.zeros(2)
         self._start_yaw = 0.0
 
+    @property
+    def commanded_target(self) -> np.ndarray:
+        """(16,) the joint / hand targets the position actuators track now (the last action after the safety
+        clipping; the home pose after reset)."""
+        return self._target.copy()
+
     # Task text, as LeRobot's evaluation loop asks for it (`env.call("task_description")`).
 
     @property

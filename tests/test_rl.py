@@ -1,0 +1,112 @@
+"""Cerebellum-only RL (paper Appendix): a few iterations on a tiny checkpoint change only the Cerebellum (the Pons
+and the frozen parts bit-identical) and save checkpoints that load like any other."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+from lerobot_saivla import SaiVLAConfig
+from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+from lerobot_saivla.rl import CerebellumRL, RLConfig, decision_log_probs, kl_to_reference
+from tests.tiny_dataset import make_sim_dataset
+from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rl") / "dataset"
+    make_sim_dataset(root, suite="move_by_distance", task_id=0, num_episodes=1, episode_length=16, image_size=(32, 32))
+    dataset = LeRobotDataset("local/saivla_sim_tiny", root=root)
+    torch.manual_seed(0)
+    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta)
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    directory = root.parent / "bc"
+    for part in (policy, preprocessor, postprocessor):
+        part.save_pretrained(directory)
+    return directory
+
+
+def _state(module) -> dict:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _config(checkpoint, output, **overrides) -> RLConfig:
+    fields = dict(policy_path=str(checkpoint), output_dir=output, task_ids=[0], iterations=2, num_envs=2, chunks=2,
+                  image_size=(32, 32), learning_rate=1e-2, save_every=1)  # fmt: skip
+    return RLConfig(**{**fields, **overrides})
+
+
+def test_rl_changes_only_the_cerebellum_and_saves_loadable_checkpoints(checkpoint, tmp_path):
+    from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
+    from lerobot_saivla.eval.runner import EvalConfig, load_policy
+
+    trainer = CerebellumRL(_config(checkpoint, tmp_path / "rl"))
+    policy = trainer.policy
+    assert policy.use_roi  # the sim dataset is calibrated: ROIs (and the sim's occlusion term) are in the loop
+    pons, cerebellum = _state(policy.pons), _state(policy.cerebellum)
+    text = _state(policy.text_encoder)
+    log = trainer.run(progress=False)
+
+    assert [entry["iteration"] for entry in log] == [0, 1]
+    assert all(np.isfinite(entry["loss"]) and entry["kl"] >= 0 for entry in log)
+    assert all(0.0 <= entry["success"] <= 1.0 and entry["jitter"] >= 0 and entry["jerk"] >= 0 for entry in log)
+    for key, value in _state(policy.pons).items():
+        assert torch.equal(value, pons[key]), key  # the Pons is untouched, bit for bit
+    for key, value in _state(policy.text_encoder).items():
+        assert torch.equal(value, text[key]), key
+    assert "cerebrum" not in dict(policy.named_parameters())  # the Cerebrum is outside the module tree (frozen)
+    assert any(not torch.equal(value, cerebellum[key]) for key, value in _state(policy.cerebellum).items())
+    assert log[-1]["kl"] > 0  # moved away from the BC policy, and the penalty sees it
+    lines = (tmp_path / "rl" / "rl_log.jsonl").read_text().splitlines()
+    assert [json.loads(line)["iteration"] for line in lines] == [0, 1]
+    assert (tmp_path / "rl" / "rl_curves.png").stat().st_size > 0
+
+    saved = tmp_path / "rl" / "checkpoints" / "000002" / "pretrained_model"
+    loaded = SaiVLAPolicy.from_pretrained(saved)
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    evaluated, *_ = load_policy(EvalConfig(policy_path=str(saved), output_dir=tmp_path / "unused"),
+                                SaiVLABimanualEnvConfig(task="move_by_distance"))  # fmt: skip
+    assert torch.equal(evaluated.cerebellum.head.proj.weight, policy.cerebellum.head.proj.weight)
+    original = SaiVLAPolicy.from_pretrained(checkpoint)
+    for key, value in original.pons.state_dict().items():
+        assert torch.equal(loaded.pons.state_dict()[key], value), key
+
+
+def test_an_interrupted_run_resumes_from_its_last_checkpoint(checkpoint, tmp_path):
+    first = CerebellumRL(_config(checkpoint, tmp_path / "rl", iterations=1))
+    (entry,) = first.run(progress=False)
+    after_one = _state(first.policy.cerebellum)
+    second = CerebellumRL(_config(checkpoint, tmp_path / "rl", iterations=2))  # e.g. after a kill
+    assert second._resume() == [entry]
+    for key, value in _state(second.policy.cerebellum).items():
+        assert torch.equal(value, after_one[key]), key  # continues from the saved weights, not the BC ones
+    log = second.run(progress=False)
+    assert [e["iteration"] for e in log] == [0, 1] and log[0] == entry  # iteration 0 kept, 1 computed now
+    assert sorted(p.name for p in (tmp_path / "rl" / "checkpoints").iterdir()) == ["000001", "000002"]
+
+
+def test_head_only_rl_changes_only_the_paracat_head(checkpoint, tmp_path):
+    trainer = CerebellumRL(_config(checkpoint, tmp_path / "rl", head_only=True, iterations=1))
+    before = _state(trainer.policy.cerebellum)
+    trainer.run(progress=False)
+    changed = {k for k, v in _state(trainer.policy.cerebellum).items() if not torch.equal(v, before[k])}
+    assert changed and all(key.startswith("head.") for key in changed)
+
+
+def test_factorised_log_probs_and_kl():
+    logits = torch.randn(2, 3, 4, 3)
+    decisions = torch.randint(0, 3, (2, 3, 4))
+    expected = torch.log_softmax(logits, -1)[torch.arange(2)[:, None, None], torch.arange(3)[None, :, None],
+                                             torch.arange(4)[None, None, :], decisions]  # fmt: skip
+    torch.testing.assert_close(decision_log_probs(logits, decisions), expected)
+    assert torch.allclose(kl_to_reference(logits, logits), torch.zeros(2), atol=1e-6)
+    assert (kl_to_reference(logits, torch.zeros_like(logits)) > 0).all()
+    with pytest.raises(ValueError, match="clip"):
+        RLConfig(policy_path="x", output_dir="y", clip=1.5)
