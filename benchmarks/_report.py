@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from pathlib import Path
 
 
 def command_line() -> str:
     """How this script was invoked, to be printed with its results."""
-    return "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]])
+    return "python " + shlex.join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]])
 
 
 def write_report(output_dir: Path, stem: str, report: dict, markdown: str) -> None:
