@@ -212,7 +212,7 @@ class CerebellumRL:
             "success": float(success.mean()),
             "jerk": float(np.mean([np.mean(v) for v in stats["jerk"] if v])),
             "jitter": float(np.mean([np.mean(v) for v in stats["jitter"] if v])),
-            "final_error": float(np.mean([e for e in errors if e is not None])) if any(errors) else None,
+            "final_error": float(np.mean(known)) if (known := [e for e in errors if e is not None]) else None,
         }
 
     def update(self, chunks: list[dict]) -> dict:
