@@ -25,6 +25,8 @@ def test_card_has_valid_metadata_and_the_architecture(config):
     text = card.text
     assert "`embedded:tiny-qwen3-vl`" in text and "Nc = 24" in text and "K = 20 steps × D = 16 dims" in text
     assert "random weights and no language understanding" in text  # honest about the embedded Cerebrum
+    assert "## Intended use and limitations" in text and "emergency stop" in text  # the paper's safety limits
+    assert "## License\n\napache-2.0" in text
     assert "lerobot-train ..." in text and "@article{shi2026saivla0" in text
     assert "## Evaluation" not in text
 
