@@ -66,9 +66,9 @@ def _load_state(work_dir: Path) -> dict:
 
 
 def _save_state(work_dir: Path, state: dict) -> None:
-    tmp = work_dir / "state.json.tmp"
-    tmp.write_text(json.dumps(state, indent=2))
-    tmp.replace(work_dir / "state.json")
+    from lerobot_saivla.recording.meta import atomic_write_json
+
+    atomic_write_json(work_dir / "state.json", state)
 
 
 def _runs(args) -> list[tuple[str, str, int]]:

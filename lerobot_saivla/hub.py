@@ -32,6 +32,8 @@ EVALUATION_FILE = "eval_results.json"
 PUBLISHED_PATTERNS = ("*.safetensors", "*.json", "*.md")
 """What a `saivla` Hub repo holds (LeRobot's own push also allows *.yaml; we write none)."""
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".pkl", ".pickle", ".ckpt", ".npy", ".npz")
+HUB_DOWNLOAD_KWARGS = ("cache_dir", "force_download", "token", "local_files_only")
+"""The `from_pretrained` keyword arguments that reach the download (`resolve_checkpoint`)."""
 
 
 class CheckpointError(FileNotFoundError):
@@ -162,13 +164,18 @@ def required_files(folder: Path, processors: bool = True) -> list[str]:
     return names
 
 
+def pickled_files(folder: Path) -> list[str]:
+    """Names of the files in ``folder`` that would need unpickling (never loaded, never published)."""
+    return sorted(p.name for p in Path(folder).iterdir() if p.suffix in PICKLE_SUFFIXES)
+
+
 def check_checkpoint(folder: str | Path, source: str | None = None, processors: bool = True) -> Path:
     """``folder`` if it holds every `required_files` entry, else a `CheckpointError` naming what is missing."""
     folder = Path(folder)
     source = source or str(folder)
     missing = [name for name in required_files(folder, processors) if not (folder / name).is_file()]
     if missing:
-        pickles = sorted(p.name for p in folder.glob("*") if p.suffix in PICKLE_SUFFIXES)
+        pickles = pickled_files(folder)
         hint = (
             f" It holds pickled files ({', '.join(pickles)}), which saivla never loads: re-save the policy with "
             "`save_pretrained` (safetensors)."
@@ -198,7 +205,7 @@ def resolve_checkpoint(
 
     repo_id = str(name_or_path)
     at = f"{repo_id}@{revision}" if revision else repo_id
-    kwargs = {k: v for k, v in hub_kwargs.items() if k in ("cache_dir", "force_download", "token", "local_files_only")}
+    kwargs = {k: v for k, v in hub_kwargs.items() if k in HUB_DOWNLOAD_KWARGS}
     try:
         folder = snapshot_download(repo_id, revision=revision, allow_patterns=list(PUBLISHED_PATTERNS), **kwargs)
     except LocalEntryNotFoundError as error:
@@ -236,7 +243,7 @@ def stage_checkpoint(
     from lerobot.configs.policies import PreTrainedConfig
 
     checkpoint, stage_dir = check_checkpoint(checkpoint), Path(stage_dir)
-    pickles = sorted(p.name for p in checkpoint.iterdir() if p.suffix in PICKLE_SUFFIXES)
+    pickles = pickled_files(checkpoint)
     if pickles:
         raise CheckpointError(
             f"{checkpoint} holds pickled files ({', '.join(pickles)}); saivla publishes safetensors only. Remove "

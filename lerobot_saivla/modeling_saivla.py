@@ -313,11 +313,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         missing ones randomly initialised). Safetensors only; a missing file or a config whose shapes do not fit
         the weights raises a `CheckpointError` / `ValueError` that says so. The frozen Cerebrum is not loaded here:
         it is fetched by its own id on the first live Cerebrum call, so a cache-driven evaluation never needs it."""
-        from lerobot_saivla.hub import resolve_checkpoint
+        from lerobot_saivla.hub import HUB_DOWNLOAD_KWARGS, resolve_checkpoint
 
-        hub_kwargs = {
-            k: kwargs.pop(k) for k in ("cache_dir", "force_download", "token", "local_files_only") if k in kwargs
-        }
+        hub_kwargs = {k: kwargs.pop(k) for k in HUB_DOWNLOAD_KWARGS if k in kwargs}
         for unused in ("proxies", "resume_download"):
             kwargs.pop(unused, None)
         folder = resolve_checkpoint(pretrained_name_or_path, revision, processors=False, **hub_kwargs)

@@ -131,17 +131,12 @@ class CerebellumRL:
                 for _ in range(self.config.num_envs)]  # fmt: skip
 
     def _batch(self, observations: list[dict], infos: list[dict], tasks: list[str]) -> dict:
-        from lerobot.envs.utils import preprocess_observation
-
-        from lerobot_saivla.roi import ROI_VISIBILITY_KEY
+        from lerobot_saivla.eval.runner import policy_inputs
 
         stacked = {"pixels": {"main": np.stack([o["pixels"]["main"] for o in observations])},
                    "agent_pos": np.stack([o["agent_pos"] for o in observations])}  # fmt: skip
-        batch = preprocess_observation(stacked)
-        batch["task"] = tasks
-        if self.policy.use_roi:
-            batch[ROI_VISIBILITY_KEY] = torch.as_tensor(np.stack([i["roi_visibility"] for i in infos]))
-        return self.preprocessor(self.env_pre(batch))
+        info = {"roi_visibility": np.stack([i["roi_visibility"] for i in infos])} if self.policy.use_roi else {}
+        return policy_inputs(stacked, tasks, info, self.preprocessor, self.env_pre)
 
     def rollout(self, task_id: int, iteration: int) -> dict:
         """``num_envs`` episodes of up to ``chunks`` chunks; returns the stored chunks and episode statistics."""

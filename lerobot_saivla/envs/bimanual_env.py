@@ -152,6 +152,7 @@ class SaiVLABimanualEnv(gym.Env):
         self._pad_geoms = {self.model.geom(f"{arm}/{side}_pad").id for arm in ARMS for side in ("left", "right")}
         self._renderers: dict[tuple[int, int], object] = {}
         self._depth_renderer = None  # (depth, segmentation) renderers of the main camera, for roi_visibility
+        self._main_calibration = None
         hand_bodies = {arm: [self.model.body(f"{arm}/{name}").id for name in ("hand", "left_finger", "right_finger")]
                        for arm in ARMS}  # fmt: skip
         self._hand_geoms = {
@@ -401,8 +402,9 @@ class SaiVLABimanualEnv(gym.Env):
         depth, segmentation = buffers  # (H, W) metres along the optical axis; (H, W, 2) object id, object type
         geoms = np.where(segmentation[..., 1] == self._mujoco.mjtObj.mjOBJ_GEOM, segmentation[..., 0], -1)
         own = np.stack([np.isin(geoms, self._hand_geoms[arm]) for arm in ARMS])[None]  # (1, 2, H, W)
-        state = self.data.qpos[self.index.arm_qpos]
-        geometry = roi_geometry(state, self.camera_calibration("main"))
+        if self._main_calibration is None:  # the main camera is fixed in the world: compute it once
+            self._main_calibration = self.camera_calibration("main")
+        geometry = roi_geometry(self.data.qpos[self.index.arm_qpos], self._main_calibration)
         return occlusion_free(depth[None], geometry, own=own)[0].astype(np.float32)
 
     def _observation(self) -> dict:

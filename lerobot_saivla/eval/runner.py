@@ -131,13 +131,27 @@ def _append(path: Path, records: list[dict]) -> None:
         os.fsync(file.fileno())
 
 
+def policy_inputs(observation: dict, tasks: list[str], info: dict, preprocessor, env_pre) -> dict:
+    """A batched env observation → the policy's preprocessed batch, as lerobot-eval builds it, plus the sim's ROI
+    visibility (B, 2) when the env reports it (the occlusion term of the ROI confidence)."""
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_saivla.roi import ROI_VISIBILITY_KEY
+
+    batch = preprocess_observation(observation)
+    batch["task"] = tasks
+    if "roi_visibility" in info:
+        batch[ROI_VISIBILITY_KEY] = torch.as_tensor(np.asarray(info["roi_visibility"]), dtype=torch.float32)
+    return preprocessor(env_pre(batch))
+
+
 def rollout_batch(
     env, policy, processors, seeds: list[int], probe: PolicyProbe, joint_dims, fps: int, rerun=None
 ) -> list[dict]:
     """Run one batch of episodes to the end; per-episode metrics. ``rerun`` (a `RolloutLogger`) logs env 0."""
-    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
-    from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
+    from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY
 
     preprocessor, postprocessor, env_pre, env_post = processors
     policy.reset()
@@ -150,11 +164,7 @@ def rollout_batch(
     max_steps = env.call("_max_episode_steps")[0]
     step = 0
     while not done.all() and step < max_steps:
-        batch = preprocess_observation(observation)
-        batch["task"] = list(env.call("task_description"))
-        if "roi_visibility" in info:  # (B, 2) the sim's occlusion term of the ROI confidence
-            batch[ROI_VISIBILITY_KEY] = torch.as_tensor(info["roi_visibility"], dtype=torch.float32)
-        batch = preprocessor(env_pre(batch))
+        batch = policy_inputs(observation, list(env.call("task_description")), info, preprocessor, env_pre)
         with torch.inference_mode():
             action = policy.select_action(batch)
         action = env_post({"action": postprocessor(action)})["action"]
