@@ -17,8 +17,8 @@ checkpoint with the rest of its budget, and the evaluation keeps finished episod
     python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/compare \
         --variants saivla act --budget-cpu-min 180 --name saivla_vs_act --output-dir benchmarks/results
     python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/roi \
-        --variants saivla saivla_roi_off --seeds 1000 1001 1002 --tasks move_by_distance:0,1,2 \
-        --budget-cpu-min 60 --name roi_on_off --output-dir benchmarks/results
+        --variants saivla saivla_roi_off --seeds 1000 1001 1002 --tasks move_by_distance:0,1,2 --train-on-eval-tasks \
+        --budget-cpu-min 15 --runs 2 --episodes 5 --name roi_on_off --output-dir benchmarks/results
 """
 
 from __future__ import annotations
@@ -88,15 +88,36 @@ def build_cache(args, state: dict) -> None:
     _save_state(args.work_dir, state)
 
 
+def training_episodes(args) -> list[int] | None:
+    """With ``--train-on-eval-tasks``: the dataset's episodes whose instruction is one of the evaluated tasks'
+    (so a suite-specific comparison spends its whole budget on that suite); else None (every episode)."""
+    if not args.train_on_eval_tasks:
+        return None
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_saivla.envs.tasks import get_task
+    from lerobot_saivla.recording.generate import parse_task_list
+
+    suites, _ = parse_task_list(args.tasks)
+    instructions = {get_task(suite, task_id).instruction for suite, ids in suites.items() for task_id in ids}
+    episodes = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root).episodes
+    selected = [int(e["episode_index"]) for e in episodes if set(e["tasks"]) & instructions]
+    if not selected:
+        raise ValueError(f"No episode of {args.dataset_root} has one of the instructions {sorted(instructions)}.")
+    return selected
+
+
 def train_command(args, name: str, variant: str, seed: int) -> list[str]:
     output = args.work_dir / "train" / name
     last = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.is_file():
         return [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true"]
-    return [str(BIN / "lerobot-train"), *VARIANTS[variant](args), f"--dataset.repo_id={args.repo_id}",
+    command = [str(BIN / "lerobot-train"), *VARIANTS[variant](args), f"--dataset.repo_id={args.repo_id}",
             f"--dataset.root={args.dataset_root}", f"--output_dir={output}", f"--steps={args.max_steps}",
             f"--batch_size={args.batch_size}", "--num_workers=0", f"--save_freq={args.save_freq}", "--log_freq=50",
             f"--seed={seed}", "--wandb.enable=false", f"--job_name={name}"]  # fmt: skip
+    episodes = training_episodes(args)
+    return command if episodes is None else [*command, f"--dataset.episodes={episodes}"]
 
 
 def cpu_seconds(pid: int) -> float:
@@ -247,6 +268,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--save-freq", type=int, default=250)
     parser.add_argument("--tasks", nargs="+", default=["put_in_pot:0,1,2", "move_by_distance:0,1,2"])
+    parser.add_argument("--train-on-eval-tasks", action="store_true",
+                        help="Train only on the dataset's episodes of the --tasks being evaluated.")  # fmt: skip
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--eval-batch-size", type=int, default=5)
