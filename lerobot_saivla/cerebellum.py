@@ -14,6 +14,7 @@ maps the final hidden state z_kj of each query to 3 logits (−1 / 0 / +1): logi
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -43,7 +44,9 @@ def _rotate_half(x: Tensor) -> Tensor:
 class CerebellumBlock(nn.Module):
     """Pre-norm transformer encoder block; rotary positions when tables are given (the ViT passes none)."""
 
-    def __init__(self, dim: int, n_heads: int, dim_feedforward: int, dropout: float) -> None:
+    def __init__(
+        self, dim: int, n_heads: int, dim_feedforward: int, dropout: float, attention_dropout: float = 0.0
+    ) -> None:
         super().__init__()
         if dim % n_heads:
             raise ValueError(f"Block width {dim} must be divisible by its {n_heads} heads.")
@@ -54,7 +57,7 @@ class CerebellumBlock(nn.Module):
         self.mlp_norm = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, dim_feedforward), nn.GELU(), nn.Linear(dim_feedforward, dim))
         self.dropout = nn.Dropout(dropout)
-        self.attention_dropout = dropout
+        self.attention_dropout = attention_dropout
 
     def forward(self, x: Tensor, key_padding: Tensor | None = None, rotary: tuple[Tensor, Tensor] | None = None):
         """x: (B, T, dim); key_padding: (B, T) bool, True on padding; rotary: cos / sin (B, 1, T, head_dim)."""
@@ -63,7 +66,12 @@ class CerebellumBlock(nn.Module):
         if rotary is not None:  # (B, heads, T, head_dim) each
             cos, sin = rotary
             q, k = q * cos + _rotate_half(q) * sin, k * cos + _rotate_half(k) * sin
-        mask = None if key_padding is None else ~key_padding[:, None, None, :]  # (B, 1, 1, T), True = attend
+        # Additive float mask (B, 1, 1, T), -inf on padding: on CPU it takes a fused kernel (a bool mask, or attention
+        # dropout, falls back to the math path: ~1.4x / ~3.6x slower for the CPU preset's 460 tokens).
+        mask = None
+        if key_padding is not None:
+            mask = torch.zeros(key_padding.shape, dtype=q.dtype, device=q.device).masked_fill(key_padding, -math.inf)
+            mask = mask[:, None, None, :]
         attended = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, dropout_p=self.attention_dropout if self.training else 0.0
         )  # (B, heads, T, head_dim)
@@ -78,7 +86,14 @@ class CerebellumViT(nn.Module):
     """
 
     def __init__(
-        self, image_size: tuple[int, int], patch_size: int, dim: int, depth: int, n_heads: int, dropout: float
+        self,
+        image_size: tuple[int, int],
+        patch_size: int,
+        dim: int,
+        depth: int,
+        n_heads: int,
+        dropout: float,
+        attention_dropout: float = 0.0,
     ):
         super().__init__()
         self.image_size = tuple(image_size)
@@ -86,19 +101,35 @@ class CerebellumViT(nn.Module):
         self.grid = (image_size[0] // patch_size, image_size[1] // patch_size)
         self.patch_embedding = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
         self.position_embedding = nn.Parameter(torch.randn(1, self.grid[0] * self.grid[1], dim) * 0.02)
-        self.blocks = nn.ModuleList(CerebellumBlock(dim, n_heads, 4 * dim, dropout) for _ in range(depth))
+        self.blocks = nn.ModuleList(
+            CerebellumBlock(dim, n_heads, 4 * dim, dropout, attention_dropout) for _ in range(depth)
+        )
         self.norm = nn.LayerNorm(dim)
 
     @property
     def num_tokens(self) -> int:
         return self.grid[0] * self.grid[1]
 
-    def forward(self, images: Tensor) -> Tensor:
-        """images: (N, 3, H, W) in [0, 1] → tokens (N, T_V, dim). Views of another size are resized."""
-        if tuple(images.shape[-2:]) != self.image_size:
+    def _position_embedding(self, grid: tuple[int, int]) -> Tensor:
+        """(1, T_V, dim) learned positions, bicubically interpolated when the patch grid is not the trained one."""
+        if grid == self.grid:
+            return self.position_embedding
+        table = self.position_embedding.unflatten(1, self.grid).permute(0, 3, 1, 2)  # (1, dim, gh, gw)
+        table = F.interpolate(table, size=grid, mode="bicubic", align_corners=False)
+        return table.flatten(2).transpose(1, 2)
+
+    def forward(self, images: Tensor, resize: bool = True) -> Tensor:
+        """images: (N, 3, H, W) in [0, 1] → tokens (N, T_V, dim). Views of another size are resized to
+        ``image_size``, or with ``resize=False`` (the wrist ROIs) tokenized on their own patch grid with the position
+        embeddings interpolated to it (T_V = H·W / patch²)."""
+        size = tuple(images.shape[-2:])
+        if size != self.image_size and resize:
             images = F.interpolate(images, size=self.image_size, mode="bilinear", antialias=True, align_corners=False)
-        x = self.patch_embedding(images * 2.0 - 1.0).flatten(2).transpose(1, 2)  # (N, T_V, dim)
-        x = x + self.position_embedding
+        elif size[0] % self.patch_size or size[1] % self.patch_size:
+            raise ValueError(f"ViT inputs must be multiples of the patch size {self.patch_size}; got {size}.")
+        x = self.patch_embedding(images * 2.0 - 1.0)  # (N, dim, H / p, W / p)
+        grid = tuple(x.shape[-2:])
+        x = x.flatten(2).transpose(1, 2) + self._position_embedding(grid)  # (N, T_V, dim)
         for block in self.blocks:
             x = block(x)
         return self.norm(x)
@@ -191,8 +222,9 @@ class Cerebellum(nn.Module):
 
     Args:
         action_dim: D. chunk_size: K. state_dim: width of `observation.state` (0: no state token).
-        num_views: camera (and ROI) views per sample. dim_model / n_heads / n_layers / dim_feedforward / dropout:
-        the encoder. image_size / patch_size / vision_dim / vision_layers / vision_heads: the ViT.
+        num_views: camera (and ROI) views per sample. dim_model / n_heads / n_layers / dim_feedforward / dropout /
+        attention_dropout: the encoder (attention_dropout also in the ViT). image_size / patch_size / vision_dim /
+        vision_layers / vision_heads: the ViT.
         text_dim: width of the text encoder's tokens (0: no text tokens).
     """
 
@@ -215,11 +247,14 @@ class Cerebellum(nn.Module):
         vision_heads: int,
         text_dim: int,
         num_rois: int = 0,
+        attention_dropout: float = 0.0,
     ) -> None:
         super().__init__()
         self.action_dim, self.chunk_size, self.num_views = action_dim, chunk_size, num_views
         self.n_heads = n_heads
-        self.vit = CerebellumViT(image_size, patch_size, vision_dim, vision_layers, vision_heads, dropout)
+        self.vit = CerebellumViT(
+            image_size, patch_size, vision_dim, vision_layers, vision_heads, dropout, attention_dropout
+        )
         self.vision_projection = nn.Linear(vision_dim, dim_model)
         self.view_embeddings = nn.Parameter(torch.zeros(num_views, dim_model))
         self.text_projection = nn.Linear(text_dim, dim_model) if text_dim else None
@@ -227,7 +262,7 @@ class Cerebellum(nn.Module):
         self.modality_embeddings = nn.Parameter(torch.randn(len(MODALITIES), dim_model) * 0.02)
         self.action_queries = nn.Parameter(torch.randn(chunk_size, action_dim, dim_model) * 0.02)  # q_kj
         self.blocks = nn.ModuleList(
-            CerebellumBlock(dim_model, n_heads, dim_feedforward, dropout) for _ in range(n_layers)
+            CerebellumBlock(dim_model, n_heads, dim_feedforward, dropout, attention_dropout) for _ in range(n_layers)
         )
         self.norm = nn.LayerNorm(dim_model)
         self.head = ParaCATHead(dim_model)
@@ -254,7 +289,8 @@ class Cerebellum(nn.Module):
             views: (B, V, 3, H, W) images in [0, 1] (main view first, then extra cameras).
             text: text tokens (B, T_W, d_text) and their mask (B, T_W), or None.
             state: (B, S) normalized robot state, or None.
-            rois: (B, R, 3, H, W) wrist-ROI crops and roi_confidence (B, R), when the Cerebellum has ROIs.
+            rois: (B, R, 3, h, w) wrist-ROI crops (h, w multiples of the patch size) and roi_confidence (B, R),
+                when the Cerebellum has ROIs.
 
         Returns:
             logits (B, K, D, 3).
@@ -316,7 +352,8 @@ class Cerebellum(nn.Module):
                 raise ValueError(
                     "This Cerebellum was built with wrist ROIs: pass rois (B, R, 3, H, W) and roi_confidence."
                 )
-            roi_vision = self.vision_projection(self.vit(rois.flatten(0, 1))).unflatten(0, rois.shape[:2])
+            # ROIs keep their own resolution (roi_size): T_r = roi_size / patch² tokens each.
+            roi_vision = self.vision_projection(self.vit(rois.flatten(0, 1), resize=False)).unflatten(0, rois.shape[:2])
             fused, roi_tokens = self.roi_fusion(vision[:, 0], roi_vision, roi_confidence)  # main view ← ROIs
             vision = torch.cat([fused[:, None], vision[:, 1:]], dim=1)
         add(vision.flatten(1, 2), patch_positions)  # (B, V * T_V, d)

@@ -63,7 +63,10 @@ class SaiVLAConfig(PreTrainedConfig):
         n_heads: attention heads of the Cerebellum transformer (paper: 8).
         n_layers: L, depth of the encoder-only Cerebellum transformer (paper: 6).
         dim_feedforward: feed-forward width of the Cerebellum transformer blocks.
-        dropout: dropout in the Cerebellum transformer.
+        dropout: dropout in the Cerebellum transformer (residual and feed-forward paths).
+        attention_dropout: dropout on the attention weights of the Cerebellum and its ViT. 0 (default) keeps
+            PyTorch's fused attention kernels; with dropout on the weights CPU attention falls back to the math
+            path (`benchmarks/train_step.py`: a CPU-preset training step ~1.2x slower at 0.1).
         image_size: (H, W) of the main view fed to the Cerebellum ViT (paper: 1028x800 resized to 256x256).
         patch_size: ViT patch size (paper: 16).
         use_roi: use the two geometry-tied wrist ROIs when calibration is available (ablation A2 turns it off).
@@ -164,7 +167,8 @@ class SaiVLAConfig(PreTrainedConfig):
     n_heads: int = 8  # Cerebellum attention heads (paper: 8)
     n_layers: int = 6  # L: Cerebellum encoder depth (paper: 6)
     dim_feedforward: int = 4096  # feed-forward width of the Cerebellum blocks
-    dropout: float = 0.1  # dropout in the Cerebellum transformer
+    dropout: float = 0.1  # dropout in the Cerebellum transformer (residual / feed-forward)
+    attention_dropout: float = 0.0  # dropout on attention weights (0 keeps the fused attention kernels)
     image_size: tuple[int, int] = (
         256,
         256,
@@ -280,7 +284,7 @@ class SaiVLAConfig(PreTrainedConfig):
         for name in ("prompt_shuffle_prob", "prompt_synonym_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"`{name}` must be a probability in [0, 1]. Got {name}={getattr(self, name)}")
-        for name in ("ema_alpha", "dropout", "label_smoothing"):
+        for name in ("ema_alpha", "dropout", "attention_dropout", "label_smoothing"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"`{name}` must be in [0, 1). Got {name}={getattr(self, name)}")
         if not 0.0 < self.class_weight_min <= self.class_weight_max:

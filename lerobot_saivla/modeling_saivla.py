@@ -143,6 +143,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             vision_layers=config.vision_layers,
             vision_heads=config.vision_heads,
             text_dim=text_encoder.hidden_size,
+            attention_dropout=config.attention_dropout,
             num_rois=2 if self.use_roi else 0,
         )
         # Frozen helpers live outside the module tree (not in state_dict); see `_apply` and `train`.
@@ -501,11 +502,12 @@ class SaiVLAPolicy(PreTrainedPolicy):
         )  # (B, V, 3, H, W): cameras of any size, resized to the ViT input
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
-        rois, confidence = self._rois(batch, size)
+        rois, confidence = self._rois(batch)
         return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence)  # (B, K, D, 3)
 
-    def _rois(self, batch: dict[str, Tensor], size: tuple[int, int]) -> tuple[Tensor | None, Tensor | None]:
-        """(B, 2, 3, H, W) wrist-ROI crops resized to the ViT input and (B, 2) confidences, from the ROI step."""
+    def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
+        """(B, 2, 3, h, w) wrist-ROI crops at `roi_size` (the ViT tokenizes them on their own patch grid) and
+        (B, 2) confidences, from the ROI step."""
         if not self.use_roi:
             return None, None
         missing = [key for key in (*ROI_KEYS, ROI_CONFIDENCE_KEY) if key not in batch]
@@ -514,6 +516,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 f"This policy uses wrist ROIs but the batch lacks {missing}: run it with its own preprocessor "
                 "(make_pre_post_processors with the checkpoint, which holds the 'saivla_roi' step)."
             )
+        size = tuple(self.config.roi_size)
         crops = [
             batch[key] if tuple(batch[key].shape[-2:]) == size
             else nn.functional.interpolate(batch[key], size=size, mode="bilinear", antialias=True)

@@ -200,6 +200,11 @@ class SaiVLAROIStep(ObservationProcessorStep):
         images, state = observation[self.image_key], observation[OBS_STATE]
         if images.ndim == 3:
             images, state = images[None], state.reshape(1, -1)
+        if not torch.is_floating_point(images):
+            raise ValueError(
+                f"The ROI step expects '{self.image_key}' as float images in [0, 1]; got {images.dtype}. Convert "
+                "frames first (uint8 / 255), as lerobot-train does before the preprocessor."
+            )
         height, width = images.shape[-2:]
         geometry = self.geometry(state.detach().cpu().numpy(), height, width)
         crops = crop_rois(images, torch.from_numpy(geometry.boxes), self.roi_size)  # (B, 2, 3, h, w)

@@ -120,3 +120,61 @@ def test_action_queries_are_positioned_by_their_time_step():
         cerebellum.action_queries[[0, 2]] = cerebellum.action_queries[[2, 0]].clone()
     swapped = cerebellum(context, views)
     assert not torch.allclose(swapped[:, 0], base[:, 2], atol=1e-4)  # same query, different step position
+
+
+def test_padded_keys_are_ignored_exactly_as_with_a_boolean_mask():
+    """The additive float mask (fused CPU kernel) computes what the boolean key-padding mask does."""
+    from lerobot_saivla.cerebellum import CerebellumBlock
+
+    torch.manual_seed(0)
+    block = CerebellumBlock(dim=16, n_heads=2, dim_feedforward=32, dropout=0.0).eval()
+    x = torch.randn(3, 7, 16)
+    padding = torch.zeros(3, 7, dtype=torch.bool)
+    padding[0, 5:] = padding[2, 1:3] = True
+    q, k, v = block.qkv(block.attention_norm(x)).view(3, 7, 3, 2, -1).permute(2, 0, 3, 1, 4)
+    reference = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=~padding[:, None, None, :])
+    reference = x + block.attention_out(reference.transpose(1, 2).reshape(3, 7, 16))
+    reference = reference + block.mlp(block.mlp_norm(reference))
+    torch.testing.assert_close(block(x, padding), reference)
+    changed = x.clone()
+    changed[0, 5:] += 10.0  # what padded tokens hold does not reach the others
+    torch.testing.assert_close(block(changed, padding)[0, :5], block(x, padding)[0, :5])
+
+
+def test_attention_dropout_is_its_own_setting_and_off_by_default():
+    from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.cerebellum import CerebellumBlock
+
+    assert SaiVLAConfig().attention_dropout == 0.0
+    with pytest.raises(ValueError, match="attention_dropout"):
+        SaiVLAConfig(attention_dropout=1.0)
+    torch.manual_seed(0)
+    x = torch.randn(2, 6, 16)
+    quiet = CerebellumBlock(16, 2, 32, dropout=0.0).train()
+    torch.testing.assert_close(quiet(x), quiet(x))  # no attention dropout: training forward is deterministic
+    noisy = CerebellumBlock(16, 2, 32, dropout=0.0, attention_dropout=0.5).train()
+    assert not torch.allclose(noisy(x), noisy(x))
+    assert torch.allclose(noisy.eval()(x), noisy(x))  # off at inference
+
+
+def test_wrist_rois_are_tokenized_on_their_own_patch_grid():
+    """A 16² ROI gives (16/8)² = 4 tokens with the ViT's positions interpolated, not the 16 of a resized 32² view."""
+    torch.manual_seed(0)
+    cerebellum = Cerebellum(
+        action_dim=2, chunk_size=2, state_dim=0, num_views=1, dim_model=16, n_heads=2, n_layers=1,
+        dim_feedforward=32, dropout=0.0, image_size=(32, 32), patch_size=8, vision_dim=8, vision_layers=1,
+        vision_heads=2, text_dim=0, num_rois=2,
+    ).eval()  # fmt: skip
+    context, views = torch.randn(1, 3, 16), torch.rand(1, 1, 3, 32, 32)
+    rois, confidence = torch.rand(1, 2, 3, 16, 16), torch.ones(1, 2)
+    tokens, _, _ = cerebellum.observation_prefix(context, views, rois=rois, roi_confidence=confidence)
+    assert tokens.shape[1] == 3 + 16 + 2 * 4  # context + main-view patches + 2 ROIs × 4 patches
+    vit = cerebellum.vit
+    assert vit._position_embedding(vit.grid) is vit.position_embedding
+    assert vit._position_embedding((2, 2)).shape == (1, 4, 8)
+    with torch.no_grad():  # a table that is constant over the grid stays that constant on any grid
+        vit.position_embedding.copy_(torch.arange(8.0).expand(1, 16, 8))
+    torch.testing.assert_close(vit._position_embedding((2, 3)), torch.arange(8.0).expand(1, 6, 8))
+    assert cerebellum(context, views, rois=rois, roi_confidence=confidence).shape == (1, 2, 2, 3)
+    with pytest.raises(ValueError, match="multiples of the patch size"):
+        vit(torch.rand(1, 3, 12, 12), resize=False)

@@ -168,6 +168,8 @@ def test_roi_processor_step_crops_like_the_geometry_and_round_trips_through_save
     assert loaded.steps[0].get_config() == step.get_config()
     torch.testing.assert_close(loaded({"observation.images.main": image, "observation.state": state})[ROI_KEYS[1]],
                                out[ROI_KEYS[1]])  # fmt: skip
+    with pytest.raises(ValueError, match=r"float images in \[0, 1\]; got torch.uint8"):
+        pipeline({"observation.images.main": (image * 255).to(torch.uint8), "observation.state": state})
     unc = SaiVLAROIStep(calibration=None)({"observation": {"observation.state": state}})  # no calibration: ROIs off
     assert ROI_KEYS[0] not in unc["observation"]
     with pytest.raises(ValueError, match=r"missing \['R', 't'\]"):

@@ -1,0 +1,148 @@
+"""CPU cost of one Stage-B training step (forward + backward + AdamW) of the policies `train_budget.py` compares,
+through the real LeRobot path: `make_dataset` → `make_policy` → the policy's preprocessor → `policy.forward`, on the
+same batches, one thread. This is what sets how many steps a CPU budget buys.
+
+Variants: ``saivla`` (the CPU preset as shipped), ``saivla_attention_dropout`` (the same with
+``--policy.attention_dropout=0.1``: attention dropout forces PyTorch's math attention path on CPU; it was the
+default before the fused-kernel change), ``saivla_roi_off`` and ``act`` (LeRobot ACT as `train_budget.py` trains it).
+Reported: CPU seconds per step of this process (`time.process_time`, so other jobs on the machine do not inflate it),
+wall seconds, and each variant's ratio to ACT.
+
+Without ``--dataset-root`` a small 256² dataset (2 episodes of move_by_distance/0) is generated with `saivla generate`
+and its Stage-A cache built in ``--work-dir``.
+
+    python benchmarks/train_step.py --output-dir benchmarks/results
+    python benchmarks/train_step.py --dataset-root /work/runs/standard_256 --repo-id local/saivla_standard \
+        --output-dir benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("SVT_LOG", "1")
+
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+from train_budget import BIN, CPU_PRESET, VARIANTS
+
+EXTRA = {"saivla_attention_dropout": ("saivla", ["--policy.attention_dropout=0.1"])}
+
+
+def prepare_dataset(args) -> None:
+    if args.dataset_root is None:
+        args.dataset_root = args.work_dir / "dataset"
+        if not (args.dataset_root / "meta" / "info.json").is_file():
+            subprocess.run(
+                [str(BIN / "saivla"), "generate", "--root", str(args.dataset_root), "--repo-id", args.repo_id,
+                 "--tasks", "move_by_distance:0@2", "--image-size", "256", "256", "--workers", "1"],
+                check=True,
+            )  # fmt: skip
+    cache = args.work_dir / "cache"
+    if not (cache / "manifest.json").is_file():
+        subprocess.run(
+            [str(BIN / "saivla"), "cache", "build", "--dataset-root", str(args.dataset_root), "--repo-id",
+             args.repo_id, "--output", str(cache), "--config", str(CPU_PRESET)],
+            check=True,
+        )  # fmt: skip
+
+
+def measure(args, variant: str) -> dict:
+    import draccus
+    import torch
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.datasets.factory import make_dataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    import lerobot_saivla  # noqa: F401  (registers the policy)
+
+    base, extra = EXTRA.get(variant, (variant, []))
+    cli = [*VARIANTS[base](args), *extra, f"--dataset.repo_id={args.repo_id}", f"--dataset.root={args.dataset_root}",
+           f"--batch_size={args.batch_size}", f"--output_dir={args.work_dir / 'out' / variant}",
+           "--seed=1000"]  # fmt: skip
+    cfg = draccus.parse(TrainPipelineConfig, args=cli)
+    cfg.validate()
+    torch.manual_seed(1000)
+    dataset = make_dataset(cfg)
+    policy = make_policy(cfg.policy, ds_meta=dataset.meta)
+    preprocessor, _ = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
+    policy.train()
+    optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-4)
+    generator = torch.Generator().manual_seed(0)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=True, generator=generator)
+    batches = []
+    for raw in loader:  # the same batches for every variant, prepared outside the timed steps
+        for key in dataset.meta.camera_keys:
+            if key in raw and raw[key].dtype == torch.uint8:  # as lerobot-train does before the preprocessor
+                raw[key] = raw[key].float() / 255.0
+        batches.append(preprocessor(raw))
+        if len(batches) == args.warmup + args.steps:
+            break
+    cpu, wall = [], []
+    for index, batch in enumerate(batches):
+        cpu_start, wall_start = time.process_time(), time.perf_counter()
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        if index >= args.warmup:
+            cpu.append(time.process_time() - cpu_start)
+            wall.append(time.perf_counter() - wall_start)
+    parameters = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    return {"cpu_s_per_step": statistics.median(cpu), "wall_s_per_step": statistics.median(wall),
+            "steps": len(cpu), "trainable_parameters": parameters}  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset-root", type=Path, default=None)
+    parser.add_argument("--repo-id", default="local/saivla_train_step")
+    parser.add_argument("--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "saivla_train_step")
+    parser.add_argument("--variants", nargs="+", default=["saivla", "saivla_attention_dropout", "saivla_roi_off",
+                                                          "act"], choices=sorted({*VARIANTS, *EXTRA}))  # fmt: skip
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=6)
+    parser.add_argument("--output-dir", type=Path, default=Path(__file__).parent / "results")
+    args = parser.parse_args()
+    args.work_dir.mkdir(parents=True, exist_ok=True)
+    prepare_dataset(args)
+
+    import torch
+
+    torch.set_num_threads(1)
+    results = {}
+    for variant in args.variants:
+        results[variant] = measure(args, variant)
+        print(variant, results[variant], flush=True)
+    reference = results.get("act")
+    lines = [
+        "# One training step on CPU (forward + backward + AdamW), one thread",
+        "",
+        f"Command: `{command_line()}`  ",
+        f"Batch {args.batch_size}, 256² main view, dataset `{args.dataset_root}`; median over {args.steps} steps "
+        f"after {args.warmup} warm-up steps, same batches for every variant. torch {torch.__version__}, "
+        f"{os.cpu_count()} CPUs on the machine. CPU s = this process's CPU time (robust to other jobs).",
+        "",
+        "| variant | trainable params | CPU s / step | wall s / step | CPU time vs ACT |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for variant, row in results.items():
+        ratio = f"{row['cpu_s_per_step'] / reference['cpu_s_per_step']:.2f}×" if reference else "–"
+        lines.append(f"| {variant} | {row['trainable_parameters'] / 1e6:.1f} M | {row['cpu_s_per_step']:.2f} | "
+                     f"{row['wall_s_per_step']:.2f} | {ratio} |")  # fmt: skip
+    payload = {"command": command_line(), "torch": torch.__version__, "batch_size": args.batch_size,
+               "results": results}  # fmt: skip
+    write_report(args.output_dir, "train_step", payload, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
