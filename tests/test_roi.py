@@ -282,3 +282,38 @@ def test_the_sim_reports_an_occluded_hand_and_the_policy_then_decodes_conservati
     assert policy.set_roi_confidence(hidden).tolist() == [True]  # conservative decoding for this sample
     visible = step.observation({**frame, ROI_VISIBILITY_KEY: torch.ones(1, 2)})[ROI_CONFIDENCE_KEY]
     assert (visible >= threshold).all() and policy.set_roi_confidence(visible).tolist() == [False]
+
+
+def test_a_dataset_without_calibration_trains_and_acts_with_rois_off_and_says_so_once(tmp_path, caplog):
+    """Deliver 3: ROIs are on by default, but an uncalibrated dataset turns them off automatically (one log line)."""
+    import logging
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.roi import ROI_KEYS, SaiVLAROIStep
+    from tests.tiny_dataset import make_tiny_dataset
+    from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+    plain = make_tiny_dataset(tmp_path / "plain", num_episodes=1, episode_length=12)
+    chunk = [i / plain.meta.fps for i in range(TINY_POLICY_OVERRIDES["chunk_size"])]
+    dataset = LeRobotDataset(plain.repo_id, root=tmp_path / "plain", delta_timestamps={"action": chunk})
+    config = SaiVLAConfig(**TINY_POLICY_OVERRIDES)
+    assert config.use_roi
+    with caplog.at_level(logging.INFO, logger="lerobot_saivla.modeling_saivla"):
+        policy = make_policy(config, ds_meta=dataset.meta)
+    assert sum("wrist ROIs are off" in record.getMessage() for record in caplog.records) == 1
+    assert not policy.use_roi and policy.config.roi_calibration is None
+    assert not any("roi_fusion" in key for key in policy.state_dict())
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    frames = [dataset[i] for i in (0, 5)]
+    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
+    batch["task"] = [f["task"] for f in frames]
+    batch = preprocessor(batch)
+    assert not any(isinstance(step, SaiVLAROIStep) and step.calibration for step in preprocessor.steps)
+    assert not set(ROI_KEYS) & set(batch)
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    policy.eval()
+    assert policy.select_action(batch).shape == (2, policy.action_dim)
