@@ -18,7 +18,7 @@ checkpoint with the rest of its budget, and the evaluation keeps finished episod
         --variants saivla act --budget-cpu-min 180 --name saivla_vs_act --output-dir benchmarks/results
     python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/roi \
         --variants saivla saivla_roi_off --seeds 1000 1001 1002 --tasks move_by_distance:0,1,2 --train-on-eval-tasks \
-        --budget-cpu-min 15 --runs 2 --episodes 5 --name roi_on_off --output-dir benchmarks/results
+        --budget-cpu-min 15 --save-freq 50 --runs 2 --episodes 5 --name roi_on_off --output-dir benchmarks/results
 """
 
 from __future__ import annotations

@@ -41,6 +41,14 @@ def _rotate_half(x: Tensor) -> Tensor:
     return torch.cat([-second, first], dim=-1)
 
 
+def additive_padding_mask(key_padding: Tensor, dtype: torch.dtype) -> Tensor:
+    """(B, T) bool, True on padding → (B, 1, 1, T) additive attention mask (0 / −inf). On CPU an additive mask takes
+    a fused attention kernel; a bool mask (or attention dropout) falls back to the math path (~1.4x / ~3.6x slower
+    per call for the CPU preset's 460 tokens)."""
+    mask = torch.zeros(key_padding.shape, dtype=dtype, device=key_padding.device).masked_fill(key_padding, -math.inf)
+    return mask[:, None, None, :]
+
+
 class CerebellumBlock(nn.Module):
     """Pre-norm transformer encoder block; rotary positions when tables are given (the ViT passes none)."""
 
@@ -59,21 +67,16 @@ class CerebellumBlock(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.attention_dropout = attention_dropout
 
-    def forward(self, x: Tensor, key_padding: Tensor | None = None, rotary: tuple[Tensor, Tensor] | None = None):
-        """x: (B, T, dim); key_padding: (B, T) bool, True on padding; rotary: cos / sin (B, 1, T, head_dim)."""
+    def forward(self, x: Tensor, attention_mask: Tensor | None = None, rotary: tuple[Tensor, Tensor] | None = None):
+        """x: (B, T, dim); attention_mask: (B, 1, 1, T) additive (`additive_padding_mask`, built once per forward);
+        rotary: cos / sin (B, 1, T, head_dim)."""
         batch, tokens, dim = x.shape
         q, k, v = self.qkv(self.attention_norm(x)).view(batch, tokens, 3, self.n_heads, -1).permute(2, 0, 3, 1, 4)
         if rotary is not None:  # (B, heads, T, head_dim) each
             cos, sin = rotary
             q, k = q * cos + _rotate_half(q) * sin, k * cos + _rotate_half(k) * sin
-        # Additive float mask (B, 1, 1, T), -inf on padding: on CPU it takes a fused kernel (a bool mask, or attention
-        # dropout, falls back to the math path: ~1.4x / ~3.6x slower for the CPU preset's 460 tokens).
-        mask = None
-        if key_padding is not None:
-            mask = torch.zeros(key_padding.shape, dtype=q.dtype, device=q.device).masked_fill(key_padding, -math.inf)
-            mask = mask[:, None, None, :]
         attended = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=self.attention_dropout if self.training else 0.0
+            q, k, v, attn_mask=attention_mask, dropout_p=self.attention_dropout if self.training else 0.0
         )  # (B, heads, T, head_dim)
         x = x + self.dropout(self.attention_out(attended.transpose(1, 2).reshape(batch, tokens, dim)))
         return x + self.dropout(self.mlp(self.mlp_norm(x)))
@@ -311,8 +314,9 @@ class Cerebellum(nn.Module):
         positions = torch.cat([positions, query_positions[None].expand(batch, -1)], dim=1)
         rotary = rotary_tables(positions, x.shape[-1] // self.n_heads)
         key_padding = ~torch.cat([mask, torch.ones(batch, count, dtype=torch.bool, device=queries.device)], dim=1)
+        attention_mask = additive_padding_mask(key_padding, x.dtype)
         for block in self.blocks:
-            x = block(x, key_padding, rotary)
+            x = block(x, attention_mask, rotary)
         return self.norm(x[:, -count:])
 
     def observation_prefix(

@@ -124,7 +124,7 @@ def test_action_queries_are_positioned_by_their_time_step():
 
 def test_padded_keys_are_ignored_exactly_as_with_a_boolean_mask():
     """The additive float mask (fused CPU kernel) computes what the boolean key-padding mask does."""
-    from lerobot_saivla.cerebellum import CerebellumBlock
+    from lerobot_saivla.cerebellum import CerebellumBlock, additive_padding_mask
 
     torch.manual_seed(0)
     block = CerebellumBlock(dim=16, n_heads=2, dim_feedforward=32, dropout=0.0).eval()
@@ -135,10 +135,11 @@ def test_padded_keys_are_ignored_exactly_as_with_a_boolean_mask():
     reference = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=~padding[:, None, None, :])
     reference = x + block.attention_out(reference.transpose(1, 2).reshape(3, 7, 16))
     reference = reference + block.mlp(block.mlp_norm(reference))
-    torch.testing.assert_close(block(x, padding), reference)
+    mask = additive_padding_mask(padding, x.dtype)
+    torch.testing.assert_close(block(x, mask), reference)
     changed = x.clone()
     changed[0, 5:] += 10.0  # what padded tokens hold does not reach the others
-    torch.testing.assert_close(block(changed, padding)[0, :5], block(x, padding)[0, :5])
+    torch.testing.assert_close(block(changed, mask)[0, :5], block(x, mask)[0, :5])
 
 
 def test_attention_dropout_is_its_own_setting_and_off_by_default():

@@ -22,7 +22,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lerobot_saivla.cerebellum import Cerebellum, CerebellumBlock, _rotate_half, rotary_tables
+from lerobot_saivla.cerebellum import (
+    Cerebellum,
+    CerebellumBlock,
+    _rotate_half,
+    additive_padding_mask,
+    rotary_tables,
+)
 
 
 def _attend(block: CerebellumBlock, x: Tensor, rotary, key_padding: Tensor | None, prefix_kv=None, causal_prefix=0):
@@ -37,11 +43,11 @@ def _attend(block: CerebellumBlock, x: Tensor, rotary, key_padding: Tensor | Non
     if prefix_kv is not None:
         keys, values = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
         padding = torch.cat([prefix_kv[2], key_padding], dim=1)
-    mask = ~padding[:, None, None, :]  # (B, 1, 1, T_keys): True = attend
+    mask = additive_padding_mask(padding, q.dtype)  # (B, 1, 1, T_keys), as the ParaCAT path attends
     if causal_prefix:
         blocked = torch.zeros(tokens, keys.shape[2], dtype=torch.bool, device=x.device)
         blocked[:causal_prefix, causal_prefix:] = True  # prefix rows never see action columns
-        mask = mask & ~blocked
+        mask = mask.masked_fill(blocked, -math.inf)
     attended = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
     x = x + block.attention_out(attended.transpose(1, 2).reshape(batch, tokens, dim))
     return x + block.mlp(block.mlp_norm(x)), (k, v)
