@@ -127,15 +127,16 @@ class CerebellumRL:
         from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 
         height, width = self.config.image_size
-        return [SaiVLABimanualEnv(self.config.suite, task_id, height, width, roi_visibility=self.policy.use_roi)
-                for _ in range(self.config.num_envs)]  # fmt: skip
+        return [SaiVLABimanualEnv(self.config.suite, task_id, height, width) for _ in range(self.config.num_envs)]
 
-    def _batch(self, observations: list[dict], infos: list[dict], tasks: list[str]) -> dict:
+    def _batch(self, observations: list[dict], envs: list, tasks: list[str]) -> dict:
+        """The policy's batch at a chunk boundary; an ROI policy also gets each hand's visibility, rendered here
+        (the only step that reads it) rather than on every env step."""
         from lerobot_saivla.eval.runner import policy_inputs
 
         stacked = {"pixels": {"main": np.stack([o["pixels"]["main"] for o in observations])},
                    "agent_pos": np.stack([o["agent_pos"] for o in observations])}  # fmt: skip
-        info = {"roi_visibility": np.stack([i["roi_visibility"] for i in infos])} if self.policy.use_roi else {}
+        info = {"roi_visibility": np.stack([env.hand_visibility() for env in envs])} if self.policy.use_roi else {}
         return policy_inputs(stacked, tasks, info, self.preprocessor, self.env_pre)
 
     def rollout(self, task_id: int, iteration: int) -> dict:
@@ -160,7 +161,7 @@ class CerebellumRL:
         for c in range(config.chunks):
             if not alive.any():
                 break
-            batch = self._batch(observations, infos, tasks)
+            batch = self._batch(observations, envs, tasks)
             with torch.no_grad():
                 if c % int(policy.config.cerebrum_interval) == 0:
                     context = policy._context_tokens(batch)

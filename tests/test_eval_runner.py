@@ -173,3 +173,44 @@ def test_the_stability_off_point_builds_a_valid_executor(tiny_checkpoint, tmp_pa
     config.policy_overrides = STABILITY_OFF
     results = evaluate(config, progress=False)
     assert results["policy_overrides"] == STABILITY_OFF and results["tasks"]["put_in_pot/1"]["runs"]
+
+
+def test_roi_visibility_is_rendered_only_where_the_policy_decodes_and_changes_nothing(
+    tiny_checkpoint, monkeypatch, tmp_path
+):
+    """The occlusion term costs two extra renders: the runner asks for it on chunk-decode steps only, and the rollout
+    is identical to one where the sim reports it on every step."""
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
+    from lerobot_saivla.eval.probe import PolicyProbe
+    from lerobot_saivla.eval.runner import load_policy, rollout_batch
+
+    calls = []
+    real = SaiVLABimanualEnv.hand_visibility
+    monkeypatch.setattr(SaiVLABimanualEnv, "hand_visibility", lambda env: calls.append(1) or real(env))
+
+    def rollout(every_step: bool) -> tuple[list[dict], int]:
+        env_config = SaiVLABimanualEnvConfig(
+            task="put_in_pot", task_ids=[1], observation_height=32, observation_width=32, episode_length=12,
+            roi_visibility=every_step,
+        )  # fmt: skip
+        config = _base(tiny_checkpoint, tmp_path)
+        policy, *processors = load_policy(config, env_config)
+        assert policy.use_roi
+        env = env_config.create_envs(2)["put_in_pot"][1]
+        calls.clear()
+        records = rollout_batch(env, policy, processors, [5, 6], PolicyProbe(policy), list(range(7)), 20,
+                                roi_visibility=not every_step)  # fmt: skip
+        env.close()
+        return records, len(calls)
+
+    every, every_calls = rollout(every_step=True)
+    lazy, lazy_calls = rollout(every_step=False)
+    chunks = 12 // policy_chunk(tiny_checkpoint)
+    assert every_calls == 2 * (12 + 1)  # reset + every step, both envs
+    assert lazy_calls == 2 * chunks  # one per decoded chunk and env
+    assert lazy == every
+
+
+def policy_chunk(checkpoint: Path) -> int:
+    return int(json.loads((Path(checkpoint) / "config.json").read_text())["n_action_steps"])

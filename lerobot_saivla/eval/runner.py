@@ -145,10 +145,29 @@ def policy_inputs(observation: dict, tasks: list[str], info: dict, preprocessor,
     return preprocessor(env_pre(batch))
 
 
+def decodes_next_step(policy) -> bool:
+    """Whether the policy's next `select_action` decodes a new chunk (saivla: its executor's chunk is used up;
+    policies without that state are assumed to decode on every step)."""
+    executor = getattr(policy, "executor", None)
+    return bool(getattr(executor, "needs_chunk", True))
+
+
 def rollout_batch(
-    env, policy, processors, seeds: list[int], probe: PolicyProbe, joint_dims, fps: int, rerun=None
+    env,
+    policy,
+    processors,
+    seeds: list[int],
+    probe: PolicyProbe,
+    joint_dims,
+    fps: int,
+    rerun=None,
+    roi_visibility: bool = False,
 ) -> list[dict]:
-    """Run one batch of episodes to the end; per-episode metrics. ``rerun`` (a `RolloutLogger`) logs env 0."""
+    """Run one batch of episodes to the end; per-episode metrics. ``rerun`` (a `RolloutLogger`) logs env 0.
+
+    ``roi_visibility``: ask the sim for each hand's unoccluded fraction (depth + segmentation renders, ~4× an env
+    step) on the steps that need it only: where the policy decodes a chunk, the only time it reads the ROI
+    confidence, and every step of a Rerun-logged episode (its confidence plot)."""
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
     from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY
@@ -164,12 +183,15 @@ def rollout_batch(
     max_steps = env.call("_max_episode_steps")[0]
     step = 0
     while not done.all() and step < max_steps:
+        logging_step = rerun is not None and rerun.active and not done[0]
+        if roi_visibility and (logging_step or decodes_next_step(policy)):
+            info = {**info, "roi_visibility": np.stack(env.call("hand_visibility"))}  # (B, 2)
         batch = policy_inputs(observation, list(env.call("task_description")), info, preprocessor, env_pre)
         with torch.inference_mode():
             action = policy.select_action(batch)
         action = env_post({"action": postprocessor(action)})["action"]
         action = action.to("cpu").numpy()
-        if rerun is not None and rerun.active and not done[0]:
+        if logging_step:
             image = np.asarray(observation["pixels"]["main"][0])
             rois = (batch[ROI_BOXES_KEY][0], batch[ROI_CONFIDENCE_KEY][0]) if ROI_BOXES_KEY in batch else None
             rerun.log_step(step, image, action[0] - targets[0][-1], probe, policy, rois)
@@ -249,15 +271,14 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         key = (suite, task_id, len(episodes))
         if key not in envs_cache:
             one = SaiVLABimanualEnvConfig(task=suite, task_ids=[task_id], observation_height=config.image_size[0],
-                         observation_width=config.image_size[1], episode_length=config.episode_length,
-                         roi_visibility=roi_visibility)  # fmt: skip
+                         observation_width=config.image_size[1], episode_length=config.episode_length)  # fmt: skip
             envs_cache[key] = one.create_envs(len(episodes))[suite][task_id]
         env = envs_cache[key]
         seeds = [config.episode_seed(run, e) for e in episodes]
         start = time.perf_counter()
         if rerun is not None:
             rerun.start_episode(f"{suite}_{task_id}_run{run}_seed{seeds[0]}")
-        records = rollout_batch(env, policy, processors, seeds, probe, joint_dims, CONTROL_FPS, rerun)
+        records = rollout_batch(env, policy, processors, seeds, probe, joint_dims, CONTROL_FPS, rerun, roi_visibility)
         timing["wall_s"] += time.perf_counter() - start
         timing["env_steps"] += sum(r["steps"] for r in records)
         for record, episode in zip(records, episodes, strict=True):
