@@ -18,6 +18,7 @@ from lerobot_saivla.envs.model import (
     ACTION_HIGH,
     ACTION_LOW,
     ARMS,
+    GRIPPER_CLOSED,
     HOME_STATE,
     ClothSpec,
     build_bimanual_spec,
@@ -116,16 +117,26 @@ def test_actions_are_clipped_to_limits_and_per_step_change(env):
     assert info["action_clamped"] and np.all(env._target <= ACTION_HIGH) and np.all(env._target >= ACTION_LOW)
 
 
-def test_workspace_guard_holds_targets_that_would_hit_the_table(env):
+def test_workspace_guard_stops_an_arm_at_the_table_and_lets_everything_else_through(env):
+    from lerobot_saivla.envs.bimanual_env import WORKSPACE_LOW
+
     env.reset(seed=0)
     target = HOME_STATE.copy()
-    infos = []
+    infos, floors = [], []
     for _ in range(60):  # push the left elbow down until the hand would go through the table
         target[1] += math.radians(5)
         target[3] += math.radians(3)
+        target[8] += math.radians(0.5)  # the right arm turns a little; both hands close
+        target[[7, 15]] = np.maximum(target[[7, 15]] - 0.001, GRIPPER_CLOSED)
         *_, info = env.step(target)
         infos.append(info)
+        floors.append(forward_kinematics(env._target[None])["left"]["position"][0, 2])  # commanded grasp centre z
+        if info["workspace_violation"]:  # only the left arm's joints are held back, and only as far as needed
+            np.testing.assert_allclose(env._target[8:], target[8:], atol=1e-6)
+            np.testing.assert_allclose(env._target[7], target[7], atol=1e-6)
     assert any(i["workspace_violation"] for i in infos)
+    assert min(floors) >= WORKSPACE_LOW[2] - 1e-6  # never commanded below the floor of the workspace
+    assert min(floors) < WORKSPACE_LOW[2] + 0.005  # but brought down to it, not frozen where the step began
     tcp = env.data.site_xpos[env.index.tcp_sites["left"]]
     assert tcp[2] > 0.0  # the grasp centre never went below the table top
 

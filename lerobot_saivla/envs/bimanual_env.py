@@ -9,9 +9,10 @@ Action: (16,) absolute joint-position targets in the same layout (rad, and m for
 
 Control runs at 20 Hz (`CONTROL_FPS`) over a 2 ms physics step (25 substeps). Safety: each action is clipped to
 the joint limits and to a maximum change per step (Franka's joint velocity limits × 50 ms; 1 cm for the hands);
-a target that would put a fingertip below the table top or outside the workspace box is rejected (the previous
-target is held); NaN / inf or wrong-shape actions raise (or, with ``invalid_action="reject"``, are held and
-flagged); a physics divergence ends the episode with ``info["physics_diverged"]``.
+an arm whose target would put its grasp centre below the table top or outside the workspace box moves only as far
+along its step as stays inside (the other arm and the hands' commands pass; ``info["workspace_violation"]``);
+NaN / inf or wrong-shape actions raise (or, with ``invalid_action="reject"``, are held and flagged); a physics
+divergence ends the episode with ``info["physics_diverged"]``.
 
 Camera calibration (intrinsics K, extrinsics R, t in the OpenCV convention) is exposed by `camera_calibration`
 and in ``info["camera_calibration"]`` at reset, not as per-frame observations.
@@ -30,6 +31,7 @@ from lerobot_saivla.envs.model import (
     ACTION_DIM,
     ACTION_HIGH,
     ACTION_LOW,
+    ARM_JOINTS,
     ARMS,
     CONTROL_FPS,
     HOME_STATE,
@@ -52,6 +54,8 @@ MAX_TARGET_STEP = np.concatenate([JOINT_VELOCITY_LIMIT / CONTROL_FPS, [0.01]] * 
 """Largest change of the commanded target per control step (rad for joints, m for the hands)."""
 WORKSPACE_LOW = np.array([-0.7, -0.65, 0.02])  # m: box for the grasp centre; z floor keeps the pads above the table
 WORKSPACE_HIGH = np.array([0.6, 0.65, 1.0])
+GUARD_BISECTIONS = 8  # the workspace guard keeps 1 - 2⁻⁸ of an arm's step at most short of the boundary
+ARM_STRIDE = len(ARM_JOINTS) + 1  # per arm in the state / action vector: 7 joints, then the hand
 DEFAULT_IMAGE_SIZE = (800, 1028)  # (H, W): the paper's main view, captured at 1028x800
 
 
@@ -241,10 +245,9 @@ class SaiVLABimanualEnv(gym.Env):
             limited = np.clip(action, ACTION_LOW, ACTION_HIGH)
             limited = np.clip(limited, self._target - MAX_TARGET_STEP, self._target + MAX_TARGET_STEP)
             flags["action_clamped"] = bool(np.any(np.abs(limited - action) > 1e-6))
-            if self._inside_workspace(limited):
-                self._target = limited.astype(np.float32)
-            else:
-                flags["workspace_violation"] = True
+            guarded = self._workspace_guard(limited)
+            flags["workspace_violation"] = bool(np.any(guarded != limited))
+            self._target = guarded.astype(np.float32)
         self.data.ctrl[self.index.actuators] = self._target
         warnings_before = self._warning_count()
         for _ in range(N_SUBSTEPS):
@@ -313,16 +316,38 @@ class SaiVLABimanualEnv(gym.Env):
         flags["action_rejected"] = True
         return None
 
-    def _inside_workspace(self, target: np.ndarray) -> bool:
+    def _workspace_guard(self, target: np.ndarray) -> np.ndarray:
+        """(16,) ``target`` with each arm whose grasp centre it would put outside the workspace box moved only as far
+        along its step from the current target as stays inside (bisection; the previous target when none does).
+        The other arm and both hands' open / close commands pass unchanged."""
+        inside = self._arms_inside(target)
+        if all(inside.values()):
+            return target
+        guarded = target.copy()
+        for index, arm in enumerate(ARMS):
+            if inside[arm]:
+                continue
+            joints = slice(index * ARM_STRIDE, index * ARM_STRIDE + len(ARM_JOINTS))  # this arm's 7 joints
+            start, stop = self._target[joints].astype(np.float64), target[joints].astype(np.float64)
+            low, high = 0.0, 1.0  # fraction of the step: `low` is inside, `high` outside
+            for _ in range(GUARD_BISECTIONS):
+                middle = 0.5 * (low + high)
+                guarded[joints] = start + middle * (stop - start)
+                low, high = (middle, high) if self._arms_inside(guarded)[arm] else (low, middle)
+            guarded[joints] = start + low * (stop - start)
+        return guarded
+
+    def _arms_inside(self, target: np.ndarray) -> dict[str, bool]:
+        """Per arm: whether ``target`` (16,) keeps its grasp centre inside the workspace box."""
         scratch = self._scratch
         scratch.qpos[:] = self.data.qpos
         scratch.qpos[self.index.arm_qpos] = target
         self._mujoco.mj_kinematics(self.model, scratch)
+        inside = {}
         for arm in ARMS:
             tip = scratch.site_xpos[self.index.tcp_sites[arm]]
-            if np.any(tip < WORKSPACE_LOW) or np.any(tip > WORKSPACE_HIGH):
-                return False
-        return True
+            inside[arm] = bool(np.all(tip >= WORKSPACE_LOW) and np.all(tip <= WORKSPACE_HIGH))
+        return inside
 
     def _touched_by_hand(self) -> bool:
         """Whether a finger pad touches the task object (or, for cloth tasks, any cloth vertex)."""
