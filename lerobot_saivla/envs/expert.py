@@ -43,13 +43,18 @@ CLOTH_CLEAR = 0.0  # m the opening hand moves off a pad the cloth lies against (
 CLOTH_TURN = True  # turn the hand during the carry so that the corner is laid the way round the flap lies
 CLOTH_TURN_RATE = 0.95  # fraction of JOINT_STEP the hand turns per carry step
 CLOTH_DROP_PINCH_HEIGHT = 0.021  # m: grasp-centre height of the pinch in the drop plan
-CLOTH_DROP_HEIGHT = 0.041  # m: grasp-centre height the drop plan lets a corner go at (the pads 2 cm above the table)
-FOLD_PLANS = {0: "drop", 1: "drop", 2: "lay", 3: "drop", 4: "lay"}
-"""Plan per fold_cloth task id: "lay" (`_plan_fold`: turn the hand on a half-ellipse carry, lay the corner on the
-table, open in two steps) or "drop" (`_plan_fold_drop`: carry over the arc's midpoint without turning, open 2 cm
-above the target). Chosen per task on seeds outside the benchmark's: the grid mesh makes two of the four cloth
-corners a single triangle that the pads squash (it springs open and can hook on a pad when laid flat), and the
-two-arm half folds of the small cloth keep their corners in step better with the drop plan."""
+CLOTH_DROP_HEIGHT = 0.051  # m: grasp-centre height the drop plan lets a corner go at (3 cm above the pinch)
+FOLD_PLANS: dict[int, str] = {}
+"""Plan per fold_cloth task id (default "drop"): "drop" (`_plan_fold_drop`, the first plan: carry over the arc's
+midpoint without turning, open `CLOTH_DROP_HEIGHT` above the target) or "lay" (`_plan_fold`: straight joint-space
+reach, pinch and wait for the fingers, both arms in step, turn the hand on a half-ellipse carry, lay the corner on
+the table, open in two steps). Default: drop everywhere (the committed expert). Measured on the benchmark's 20 seeds
+per task (2be5f24: lay for tasks 2 and 4, drop at 0.041 m for 0, 1, 3): 45 / 15 / 75 / 60 / 25 % against the drop
+plan's 65 / 60 / 35 / 55 / 10 % (44 % vs 45 % overall), so the lay plan helps the diagonal fold of a two-triangle
+corner (task 2) and the large cloth (task 4) and the lower drop hurts tasks 0 and 1; see FOLD_PLANS_CANDIDATE.
+The grid mesh makes two of the four cloth corners ((0, n) and (n, 0)) a single triangle that the pads squash
+(its diagonal shrinks from 3.5 cm to 4 mm): it springs open when let go and can stay skewered on a pad."""
+FOLD_PLANS_CANDIDATE = {2: "lay", 4: "lay"}  # not yet measured as a whole on the benchmark (see above)
 
 
 @dataclass
@@ -197,7 +202,7 @@ class ScriptedExpert:
         env = self.env
         task = env.spec_task
         if task.suite == "fold_cloth":
-            if FOLD_PLANS.get(task.task_id, "lay") == "drop":
+            if FOLD_PLANS.get(task.task_id, "drop") == "drop":
                 self.controllers = [self._plan_fold_drop(arm, start, goal) for arm, start, goal in env.fold_plan()]
                 return
             vertices = [task.cloth.vertex(*goal) for _, _, goal in task.folds]
@@ -242,8 +247,8 @@ class ScriptedExpert:
         return (yaw + math.pi / 2) % math.pi - math.pi / 2, bisector  # the two pads are symmetric
 
     def _plan_fold_drop(self, arm: str, start: np.ndarray, goal: np.ndarray) -> _ArmController:
-        """Pinch a cloth corner at ``start``, carry it over the arc's midpoint and let it go
-        `CLOTH_DROP_HEIGHT` above ``goal`` (the hand keeps its yaw)."""
+        """Pinch a cloth corner at ``start``, carry it over the arc's midpoint and let it go `CLOTH_DROP_HEIGHT`
+        above ``goal`` (the hand keeps its yaw; with the defaults this is the committed fold plan)."""
         yaw, bisector = self._pinch_yaw(arm, start)
         inward = np.array([*(-CLOTH_PINCH_INSET * bisector), 0.0])
         pinch = np.array([start[0], start[1], CLOTH_DROP_PINCH_HEIGHT]) + inward
