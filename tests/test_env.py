@@ -62,6 +62,32 @@ def test_mjcf_compiles_and_steps_one_second_under_random_control_without_warning
     assert np.all(np.isfinite(data.qpos))
 
 
+@pytest.mark.parametrize("count", [9, 11])
+def test_cloth_triangulation_is_mirror_symmetric_with_two_triangles_at_every_corner(count):
+    cloth = ClothSpec(count=count)
+    model = compile_bimanual_model(cloth=cloth)
+    flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, "cloth")
+    start, number = model.flex_elemdataadr[flex], model.flex_elemnum[flex]
+    triangles = model.flex_elem[start : start + 3 * number].reshape(-1, 3)  # (T, 3) compiled vertex ids
+    np.testing.assert_array_equal(triangles, cloth.triangles())
+    assert number == 2 * (count - 1) ** 2 and model.flex_vertnum[flex] == count**2
+    n = count - 1
+    for corner in [(0, 0), (0, n), (n, 0), (n, n)]:
+        assert int((triangles == cloth.vertex(*corner)).any(axis=1).sum()) == 2, corner
+    # Mirroring the vertex grid about either centre line maps the set of triangles onto itself.
+    index = np.arange(count**2).reshape(count, count)  # index[ix, iy] = vertex(ix, iy)
+    as_sets = {frozenset(t) for t in triangles.tolist()}
+    for mirrored in (index[::-1, :], index[:, ::-1]):
+        mapping = dict(zip(index.ravel().tolist(), mirrored.ravel().tolist(), strict=True))
+        assert {frozenset(mapping[v] for v in t) for t in as_sets} == as_sets
+    # Vertex (ix, iy) rests where the tasks expect it, and the cloth weighs 30 g.
+    bodies = [model.body(f"cloth_{i}").id for i in range(count**2)]
+    np.testing.assert_allclose(model.body_pos[bodies[cloth.vertex(n, 0)], :2], [cloth.half_extent, -cloth.half_extent])
+    assert model.body_mass[bodies].sum() == pytest.approx(0.03)
+    with pytest.raises(ValueError, match="odd"):
+        ClothSpec(count=10)
+
+
 def test_model_structure():
     spec = build_bimanual_spec([OBJECTS["red cube"]])
     model = spec.compile()

@@ -46,13 +46,21 @@ N_SUBSTEPS = round(1.0 / (CONTROL_FPS * TIMESTEP))  # 25 physics steps per contr
 
 @dataclass(frozen=True)
 class ClothSpec:
-    """A square cloth: a MuJoCo flexcomp grid of ``count`` x ``count`` vertices ``spacing`` m apart, with
-    inextensible edges (vertex radius 3 mm, 30 g). Vertex (ix, iy) has index ``ix * count + iy`` and rests at
-    x = (ix - (count - 1) / 2) * spacing, y likewise, about the table centre."""
+    """A square cloth: a MuJoCo flex of ``count`` x ``count`` vertices ``spacing`` m apart, with inextensible
+    edges (vertex radius 3 mm, 30 g). Vertex (ix, iy) has index ``ix * count + iy`` and rests at
+    x = (ix - (count - 1) / 2) * spacing, y likewise, about the table centre.
 
-    count: int = 9
+    The squares are split along alternating diagonals (`triangles`), so the mesh is mirror-symmetric about both
+    centre lines and every corner vertex belongs to two triangles (a grid flexcomp splits every square along the
+    same diagonal, which leaves two corners a single triangle that a pinch squashes)."""
+
+    count: int = 9  # odd: an even number of squares per side keeps the alternating split symmetric
     spacing: float = 0.025
     mass: float = 0.03
+
+    def __post_init__(self) -> None:
+        if self.count < 3 or self.count % 2 == 0:
+            raise ValueError(f"ClothSpec.count must be odd and >= 3 (a symmetric triangulation), got {self.count}.")
 
     @property
     def half_extent(self) -> float:
@@ -61,11 +69,29 @@ class ClothSpec:
     def vertex(self, ix: int, iy: int) -> int:
         return ix * self.count + iy
 
+    def rest_positions(self) -> np.ndarray:
+        """(count², 3) vertex rest positions in the cloth frame (m), in vertex-index order."""
+        ix, iy = np.meshgrid(np.arange(self.count), np.arange(self.count), indexing="ij")
+        offsets = (np.stack([ix, iy], axis=-1).reshape(-1, 2) - (self.count - 1) / 2.0) * self.spacing
+        return np.concatenate([offsets, np.zeros((self.count**2, 1))], axis=1)
+
+    def triangles(self) -> np.ndarray:
+        """(2 (count - 1)², 3) vertex indices of the triangles, counter-clockwise seen from above (+z). Square
+        (ix, iy) is split along its diagonal through (ix, iy) when ix + iy is even, else along the other one."""
+        triangles = []
+        for ix in range(self.count - 1):
+            for iy in range(self.count - 1):
+                a, b = self.vertex(ix, iy), self.vertex(ix + 1, iy)  # a b: -y edge, d c: +y edge
+                c, d = self.vertex(ix + 1, iy + 1), self.vertex(ix, iy + 1)
+                triangles += [(a, b, c), (a, c, d)] if (ix + iy) % 2 == 0 else [(a, b, d), (b, c, d)]
+        return np.array(triangles)
+
     def xml(self) -> str:
+        points = " ".join(f"{value:.6g}" for value in self.rest_positions().ravel())
+        elements = " ".join(str(index) for index in self.triangles().ravel())
         return (
-            f'<flexcomp name="cloth" type="grid" count="{self.count} {self.count} 1" '
-            f'spacing="{self.spacing} {self.spacing} {self.spacing}" pos="0 0 0.004" radius="0.003" dim="2" '
-            f'mass="{self.mass}" rgba="0.85 0.85 0.95 1">'
+            f'<flexcomp name="cloth" type="direct" dim="2" point="{points}" element="{elements}" '
+            f'pos="0 0 0.004" radius="0.003" mass="{self.mass}" rgba="0.85 0.85 0.95 1">'
             '<contact condim="3" selfcollide="none" solref="0.005 1" friction="1.2 0.05 0.001"/>'
             '<edge equality="true" damping="0.02"/></flexcomp>'
         )
