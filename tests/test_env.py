@@ -253,8 +253,8 @@ def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
 
 @pytest.mark.integration  # cloth physics: ~20 s
 def test_fold_expert_pinches_a_corner_and_carries_it_over_the_cloth():
-    """fold_cloth is experimental (expert success in benchmarks/results/expert_success.md is below the 80 % bar);
-    what is tested here is the mechanism: a corner is pinched, lifted clear of the table and laid on the far side."""
+    """The mechanism of a fold (expert success per task: benchmarks/results/expert_success.md): a corner is pinched,
+    lifted clear of the table and laid on the far side."""
     env = SaiVLABimanualEnv("fold_cloth", 1, 16, 16)
     _, info = env.reset(seed=1_000_321)
     cloth, (_, start, _) = env.spec_task.cloth, env.spec_task.folds[0]

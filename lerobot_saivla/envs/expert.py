@@ -44,17 +44,18 @@ CLOTH_TURN = True  # turn the hand during the carry so that the corner is laid t
 CLOTH_TURN_RATE = 0.95  # fraction of JOINT_STEP the hand turns per carry step
 CLOTH_DROP_PINCH_HEIGHT = 0.021  # m: grasp-centre height of the pinch in the drop plan
 CLOTH_DROP_HEIGHT = 0.051  # m: grasp-centre height the drop plan lets a corner go at (3 cm above the pinch)
+FOLD_DROP_HEIGHTS: dict[int, float] = {0: 0.031}
+"""Per fold_cloth task id: the drop plan's let-go height for that task (default `CLOTH_DROP_HEIGHT`). The small
+cloth's half fold towards the robots lets go 1 cm above the pinch height: dropped from 3 cm its slack flap end
+falls back under itself into a standing fold (benchmark seeds 0-11: 10/12 at 0.031 m vs 7/12 at 0.051 m); the
+other tasks do worse lower (seeds 0-3: 2, 2, 4, 3 of 4 at 0.031 m vs 3, 4, 4, 4 at 0.051 m)."""
 FOLD_PLANS: dict[int, str] = {}
-"""Plan per fold_cloth task id (default "drop"): "drop" (`_plan_fold_drop`, the first plan: carry over the arc's
-midpoint without turning, open `CLOTH_DROP_HEIGHT` above the target) or "lay" (`_plan_fold`: straight joint-space
-reach, pinch and wait for the fingers, both arms in step, turn the hand on a half-ellipse carry, lay the corner on
-the table, open in two steps). Default: drop everywhere (the committed expert). Measured on the benchmark's 20 seeds
-per task (2be5f24: lay for tasks 2 and 4, drop at 0.041 m for 0, 1, 3): 45 / 15 / 75 / 60 / 25 % against the drop
-plan's 65 / 60 / 35 / 55 / 10 % (44 % vs 45 % overall), so the lay plan helps the diagonal fold of a two-triangle
-corner (task 2) and the large cloth (task 4) and the lower drop hurts tasks 0 and 1; see FOLD_PLANS_CANDIDATE.
-The grid mesh makes two of the four cloth corners ((0, n) and (n, 0)) a single triangle that the pads squash
-(its diagonal shrinks from 3.5 cm to 4 mm): it springs open when let go and can stay skewered on a pad."""
-FOLD_PLANS_CANDIDATE = {2: "lay", 4: "lay"}  # not yet measured as a whole on the benchmark (see above)
+"""Plan per fold_cloth task id (default "drop"): "drop" (`_plan_fold_drop`: carry over the arc's midpoint without
+turning, open `CLOTH_DROP_HEIGHT` above the target) or "lay" (`_plan_fold`: straight joint-space reach, pinch and
+wait for the fingers, both arms in step, turn the hand on a half-ellipse carry, lay the corner on the table, open
+in two steps). With the symmetric cloth mesh (`ClothSpec.triangles`) the drop plan does better on every task
+(benchmark seeds 0-3: drop 1/4 (0.051 m), 3/4, 4/4, 4/4, 4/4 vs lay 1/4, 2/4, 1/4, 2/4, 0/4), so it is the
+default everywhere; the lay plan stays an option."""
 
 
 @dataclass
@@ -248,11 +249,11 @@ class ScriptedExpert:
 
     def _plan_fold_drop(self, arm: str, start: np.ndarray, goal: np.ndarray) -> _ArmController:
         """Pinch a cloth corner at ``start``, carry it over the arc's midpoint and let it go `CLOTH_DROP_HEIGHT`
-        above ``goal`` (the hand keeps its yaw; with the defaults this is the committed fold plan)."""
+        (per task: `FOLD_DROP_HEIGHTS`) above ``goal``; the hand keeps its yaw."""
         yaw, bisector = self._pinch_yaw(arm, start)
         inward = np.array([*(-CLOTH_PINCH_INSET * bisector), 0.0])
         pinch = np.array([start[0], start[1], CLOTH_DROP_PINCH_HEIGHT]) + inward
-        lay = np.array([goal[0], goal[1], CLOTH_DROP_HEIGHT])
+        lay = np.array([goal[0], goal[1], FOLD_DROP_HEIGHTS.get(self.env.spec_task.task_id, CLOTH_DROP_HEIGHT)])
         middle = (pinch + lay) / 2.0
         phases = [
             Phase(pinch + np.array([0.0, 0.0, 0.08]), GRIPPER_OPEN),
