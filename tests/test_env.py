@@ -284,6 +284,22 @@ def test_fold_expert_pinches_a_corner_and_carries_it_over_the_cloth():
     env.close()
 
 
+@pytest.mark.integration  # cloth physics: ~20 s
+def test_fold_expert_folds_the_large_cloth_in_half():
+    """A sample of the expert benchmark (fold_cloth/4: 100 % over its 20 seeds): success by the settled fold
+    measure, within the 3 cm tolerance."""
+    env = SaiVLABimanualEnv("fold_cloth", 4, 16, 16)
+    env.reset(seed=1_000_321)
+    expert = ScriptedExpert(env)
+    expert.reset()
+    for _ in range(env.spec_task.max_steps):
+        _, _, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            break
+    assert info["is_success"] and info["fold_error"] < 0.03, info
+    env.close()
+
+
 def test_tasks_have_instructions_prompts_and_horizons():
     assert [len(TASKS[s]) for s in ("put_in_pot", "move_by_distance", "fold_cloth")] == [10, 10, 5]
     instructions = {t.instruction for suite in TASKS.values() for t in suite}
