@@ -175,6 +175,19 @@ def test_the_stability_off_point_builds_a_valid_executor(tiny_checkpoint, tmp_pa
     assert results["policy_overrides"] == STABILITY_OFF and results["tasks"]["put_in_pot/1"]["runs"]
 
 
+def test_the_ema_ablation_evaluates_each_alpha_with_its_own_executor(tiny_checkpoint, tmp_path):
+    from lerobot_saivla.eval.ablation import AblationConfig, run_ablation
+
+    config = AblationConfig(factor="ema", base=_base(tiny_checkpoint, tmp_path), output_dir=tmp_path,
+                            values=["0.8", "0.0"])  # fmt: skip
+    report = run_ablation(config, progress=False)
+    assert [row["value"] for row in report["rows"]] == ["0.8", "0.0"] and report["stage"] == "inference"
+    for value in ("0.8", "0.0"):
+        results = json.loads((tmp_path / value / "eval" / "results.json").read_text())
+        assert results["policy_overrides"] == {"ema_alpha": float(value)}
+    assert (tmp_path / "ablation_ema.md").exists()
+
+
 def test_roi_visibility_is_rendered_only_where_the_policy_decodes_and_changes_nothing(
     tiny_checkpoint, monkeypatch, tmp_path
 ):
