@@ -1,0 +1,198 @@
+"""The ceiling of saivla's action interface: a perfectly trained ParaCAT head, in closed loop in the sim.
+
+At every chunk boundary the scripted expert plans its next K targets from the current sim state (in a shadow copy of
+the env, so the real episode is untouched); they are labelled by the checkpoint's calibrated ternary tokenizer exactly
+as training labels them (`TernaryActionTokenizer.encode`, anchored on the measured state) and turned into one-hot
+logits, which the `TernaryExecutor` with the checkpoint's inference settings executes. The success rate of that
+loop bounds what any trained policy with these settings can reach: a trained head can only match its labels. Rows
+vary one setting at a time against the raw expert (paper §Action Labeling, §ParaCAT stability: EMA, re-anchoring).
+
+    python benchmarks/ternary_oracle.py --policy-path <saivla checkpoint>/pretrained_model --seeds 10 \
+        --output-dir benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+from tqdm import tqdm
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+SEED_BASE = 7_000_000  # disjoint from the data generators' and the evaluation seeds
+ONE_HOT_LOGIT = 20.0  # a label's logit; the others 0: p(label) ≈ 1 at τ = 0.7
+VARIANTS = {
+    "expert": "the scripted expert's own targets (no tokenizer, no executor)",
+    "ternary": "labels anchored on the measured state (as trained), the checkpoint's executor settings",
+    "ternary_no_ema": "as `ternary`, EMA off (ema_alpha 0)",
+    "ternary_no_reanchor": "as `ternary`, never re-anchor on the measured state (reanchor_tolerance inf)",
+    "ternary_command_anchor": "labels anchored on the last commanded target instead of the measured state",
+    "ternary_half_step": "as `ternary` with half the tokenizer's steps δ and deadbands (0.5° joints)",
+}
+
+
+def _executor_config(policy_config: dict, variant: str):
+    from lerobot_saivla.executor import ExecutorConfig
+
+    return ExecutorConfig(
+        temperature=policy_config["temperature_end"],
+        hysteresis_up=policy_config["hysteresis_up"],
+        hysteresis_down=policy_config["hysteresis_down"],
+        return_to_zero_margin=policy_config["return_to_zero_margin"],
+        ema_alpha=0.0 if variant == "ternary_no_ema" else policy_config["ema_alpha"],
+        entropy_cap=policy_config["entropy_cap"],
+        reanchor_tolerance=math.inf if variant == "ternary_no_reanchor" else policy_config["reanchor_tolerance"],
+    )
+
+
+def _lookahead(env, shadow, planner, horizon: int) -> np.ndarray:
+    """(K, 16) the next ``horizon`` targets of ``planner`` (an expert bound to ``shadow``), planned from ``env``'s
+    current state: the shadow is synced to it first, then stepped along the planner's targets. The planner keeps
+    its phase progress between chunks, as a demonstration's phases advance along its own targets."""
+    import mujoco
+
+    mujoco.mj_copyData(shadow.data, env.model, env.data)
+    shadow._target = env._target.copy()
+    targets = []
+    for _ in range(horizon):
+        action = planner.act()
+        targets.append(action)
+        shadow.step(action)
+    return np.stack(targets)
+
+
+def _scaled_tokenizer(tokenizer, factor: float):
+    """The same tokenizer with its steps δ and deadbands scaled by ``factor`` (the step-size ablation)."""
+    from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
+
+    calibration = tokenizer.calibration.to_dict()
+    for key in ("step", "deadband"):
+        calibration[key] = [factor * value for value in calibration[key]]
+    return TernaryActionTokenizer(TernaryCalibration.from_dict(calibration))
+
+
+def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, policy_config: dict) -> dict:
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.envs.model import CONTROL_FPS, STATE_NAMES
+    from lerobot_saivla.eval.metrics import jerk, jitter_rate
+    from lerobot_saivla.eval.runner import JITTER_DEADBAND
+    from lerobot_saivla.executor import TernaryExecutor
+    from lerobot_saivla.tokenizer import labels_to_classes
+
+    env, shadow = SaiVLABimanualEnv(suite, task_id, 32, 32), SaiVLABimanualEnv(suite, task_id, 32, 32)
+    observation, info = env.reset(seed=seed)
+    shadow.reset(seed=seed)  # same objects and pot; its state is overwritten from `env` before each plan
+    expert = ScriptedExpert(env if variant == "expert" else shadow)
+    expert.reset()
+    horizon = int(policy_config["chunk_size"])
+    if variant == "ternary_half_step":
+        tokenizer = _scaled_tokenizer(tokenizer, 0.5)
+    executor = TernaryExecutor(tokenizer.step, _executor_config(policy_config, variant))
+    path = [env._target.astype(np.float64)]  # commanded targets, for jitter and jerk as `saivla eval` measures them
+    for _ in range(env.spec_task.max_steps):
+        if variant == "expert":
+            action = expert.act()
+        else:
+            if executor.needs_chunk:
+                targets = torch.as_tensor(_lookahead(env, shadow, expert, horizon))[None]  # (1, K, 16)
+                measured = torch.as_tensor(observation["agent_pos"], dtype=torch.float64)[None]  # (1, 16)
+                anchor = torch.as_tensor(env._target, dtype=torch.float64)[None]
+                labels = tokenizer.encode(targets, anchor if variant == "ternary_command_anchor" else measured).labels
+                logits = ONE_HOT_LOGIT * torch.nn.functional.one_hot(labels_to_classes(labels), 3).float()
+                executor.start_chunk(logits, measured.float())
+            action = executor.step()[0].numpy()
+        observation, _, terminated, truncated, info = env.step(action)
+        path.append(np.asarray(action, dtype=np.float64))
+        if terminated or truncated:
+            break
+    env.close()
+    shadow.close()
+    path, joints = np.array(path), [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    return {"success": bool(info["is_success"]), "position_error": info.get("position_error"),
+            "jitter": jitter_rate(path, JITTER_DEADBAND, joints),
+            "jerk": jerk(path, 1.0 / CONTROL_FPS, joints)["mean_abs"]}  # fmt: skip
+
+
+def main() -> None:
+    from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy-path", type=Path, required=True, help="a saivla checkpoint: its tokenizer and "
+                        "executor settings are used (its weights are not)")  # fmt: skip
+    parser.add_argument("--tasks", default="put_in_pot:0,1,2;move_by_distance:0,1,2")
+    parser.add_argument("--seeds", type=int, default=10, help="episodes per task and variant")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    args = parser.parse_args()
+    policy_config = json.loads((args.policy_path / "config.json").read_text())
+    if policy_config.get("type") != "saivla" or not policy_config.get("tokenizer_calibration"):
+        raise SystemExit(f"{args.policy_path} is not a saivla checkpoint with a calibrated tokenizer (config.json).")
+    tokenizer = TernaryActionTokenizer(TernaryCalibration.from_dict(policy_config["tokenizer_calibration"]))
+    tasks = [(suite, int(t)) for part in args.tasks.split(";") for suite, ids in [part.split(":")]
+             for t in ids.split(",")]  # fmt: skip
+    start = time.perf_counter()
+    rows = []
+    jobs = [(v, s, t) for v in args.variants for s, t in tasks]
+    with tqdm(total=len(jobs) * args.seeds, desc="oracle episodes") as bar:
+        for variant, suite, task_id in jobs:
+            episodes = []
+            for e in range(args.seeds):
+                seed = SEED_BASE + 1000 * task_id + e + (0 if suite == "put_in_pot" else 500)
+                episodes.append(run_episode(suite, task_id, seed, variant, tokenizer, policy_config))
+                bar.update()
+            errors = [r["position_error"] for r in episodes if r["position_error"] is not None]
+            rows.append({"variant": variant, "suite": suite, "task_id": task_id,
+                         "success": sum(r["success"] for r in episodes) / len(episodes),
+                         "position_error_median": statistics.median(errors) if errors else None,
+                         "jitter": statistics.mean(r["jitter"] for r in episodes),
+                         "jerk": statistics.mean(r["jerk"] for r in episodes), "episodes": len(episodes)})  # fmt: skip
+    report = {"command": command_line(), "policy_path": str(args.policy_path), "seeds": args.seeds,
+              "executor": {k: policy_config[k] for k in ("temperature_end", "hysteresis_up", "hysteresis_down",
+                           "return_to_zero_margin", "ema_alpha", "entropy_cap", "reanchor_tolerance", "chunk_size")},
+              "tokenizer_step": tokenizer.step.tolist(), "variants": VARIANTS, "rows": rows,
+              "wall_s": time.perf_counter() - start}  # fmt: skip
+    write_report(args.output_dir, "ternary_oracle", report, to_markdown(report))
+
+
+def to_markdown(report: dict) -> str:
+    tasks = sorted({(r["suite"], r["task_id"]) for r in report["rows"]})
+    lines = [
+        "# Ternary oracle: the expert's own next K targets through saivla's tokenizer and executor",
+        "",
+        f"Command: `{report['command']}`  ",
+        f"{report['seeds']} episodes per task and row, closed loop in the sim; executor settings of the checkpoint: "
+        + ", ".join(f"{k} {v}" for k, v in report["executor"].items())
+        + f"; wall time {report['wall_s']:.0f} s.",
+        "",
+        "| row | " + " | ".join(f"{s}/{t}" for s, t in tasks) + " | mean success | jitter | jerk rad/s³ |",
+        "| --- | " + " | ".join("---" for _ in tasks) + " | --- | --- | --- |",
+    ]
+    for variant in dict.fromkeys(r["variant"] for r in report["rows"]):
+        mine = {(r["suite"], r["task_id"]): r for r in report["rows"] if r["variant"] == variant}
+        cells = []
+        for key in tasks:
+            row = mine[key]
+            error = row["position_error_median"]
+            cells.append(f"{100 * row['success']:.0f} %" + (f" ({100 * error:.1f} cm)" if error is not None else ""))
+        mean = {m: statistics.mean(mine[k][m] for k in tasks) for m in ("success", "jitter", "jerk")}
+        lines.append(f"| `{variant}` | " + " | ".join(cells) + f" | {100 * mean['success']:.0f} % | "
+                     f"{mean['jitter']:.3f} | {mean['jerk']:.1f} |")  # fmt: skip
+    lines += ["", "Rows: " + "; ".join(f"`{k}`: {v}" for k, v in report["variants"].items()
+                                       if any(r["variant"] == k for r in report["rows"])) + ".",
+              "Cells: success (median position error of move_by_distance tasks); jitter and jerk: means over "
+              "tasks, as `saivla eval` measures them on the commanded joint targets."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
