@@ -14,6 +14,7 @@ vary one setting at a time against the raw expert (paper §Action Labeling, §Pa
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -40,18 +41,13 @@ VARIANTS = {
 }
 
 
-def _executor_config(policy_config: dict, variant: str):
-    from lerobot_saivla.executor import ExecutorConfig
+def _executor_config(policy_config, variant: str):
+    """The checkpoint's own inference settings (`executor_config`, as the policy builds them), with one changed
+    for the ablation rows."""
+    from lerobot_saivla.modeling_saivla import executor_config
 
-    return ExecutorConfig(
-        temperature=policy_config["temperature_end"],
-        hysteresis_up=policy_config["hysteresis_up"],
-        hysteresis_down=policy_config["hysteresis_down"],
-        return_to_zero_margin=policy_config["return_to_zero_margin"],
-        ema_alpha=0.0 if variant == "ternary_no_ema" else policy_config["ema_alpha"],
-        entropy_cap=policy_config["entropy_cap"],
-        reanchor_tolerance=math.inf if variant == "ternary_no_reanchor" else policy_config["reanchor_tolerance"],
-    )
+    changed = {"ternary_no_ema": {"ema_alpha": 0.0}, "ternary_no_reanchor": {"reanchor_tolerance": math.inf}}
+    return dataclasses.replace(executor_config(policy_config), **changed.get(variant, {}))
 
 
 def _lookahead(env, shadow, planner, horizon: int) -> np.ndarray:
@@ -80,7 +76,7 @@ def _scaled_tokenizer(tokenizer, factor: float):
     return TernaryActionTokenizer(TernaryCalibration.from_dict(calibration))
 
 
-def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, policy_config: dict) -> dict:
+def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, policy_config) -> dict:
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
     from lerobot_saivla.envs.model import CONTROL_FPS, STATE_NAMES
@@ -94,7 +90,7 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
     shadow.reset(seed=seed)  # same objects and pot; its state is overwritten from `env` before each plan
     expert = ScriptedExpert(env if variant == "expert" else shadow)
     expert.reset()
-    horizon = int(policy_config["chunk_size"])
+    horizon = int(policy_config.chunk_size)
     if variant == "ternary_half_step":
         tokenizer = _scaled_tokenizer(tokenizer, 0.5)
     executor = TernaryExecutor(tokenizer.step, _executor_config(policy_config, variant))
@@ -124,6 +120,7 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
 
 
 def main() -> None:
+    from lerobot_saivla import SaiVLAConfig
     from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -134,10 +131,11 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
     args = parser.parse_args()
-    policy_config = json.loads((args.policy_path / "config.json").read_text())
-    if policy_config.get("type") != "saivla" or not policy_config.get("tokenizer_calibration"):
+    saved = json.loads((args.policy_path / "config.json").read_text())
+    if saved.get("type") != "saivla" or not saved.get("tokenizer_calibration"):
         raise SystemExit(f"{args.policy_path} is not a saivla checkpoint with a calibrated tokenizer (config.json).")
-    tokenizer = TernaryActionTokenizer(TernaryCalibration.from_dict(policy_config["tokenizer_calibration"]))
+    policy_config = SaiVLAConfig.from_pretrained(args.policy_path)
+    tokenizer = TernaryActionTokenizer(TernaryCalibration.from_dict(policy_config.tokenizer_calibration))
     tasks = [(suite, int(t)) for part in args.tasks.split(";") for suite, ids in [part.split(":")]
              for t in ids.split(",")]  # fmt: skip
     start = time.perf_counter()
@@ -157,7 +155,7 @@ def main() -> None:
                          "jitter": statistics.mean(r["jitter"] for r in episodes),
                          "jerk": statistics.mean(r["jerk"] for r in episodes), "episodes": len(episodes)})  # fmt: skip
     report = {"command": command_line(), "policy_path": str(args.policy_path), "seeds": args.seeds,
-              "executor": {k: policy_config[k] for k in ("temperature_end", "hysteresis_up", "hysteresis_down",
+              "executor": {k: getattr(policy_config, k) for k in ("temperature_end", "hysteresis_up", "hysteresis_down",
                            "return_to_zero_margin", "ema_alpha", "entropy_cap", "reanchor_tolerance", "chunk_size")},
               "tokenizer_step": tokenizer.step.tolist(), "variants": VARIANTS, "rows": rows,
               "wall_s": time.perf_counter() - start}  # fmt: skip

@@ -59,6 +59,21 @@ def read_cerebrum_hidden_size(model_id: str, revision: str | None, trust_remote_
     return int(read_cerebrum_text_config(model_id, revision, trust_remote_code).hidden_size)
 
 
+def executor_config(config: SaiVLAConfig, conservative: bool = False) -> ExecutorConfig:
+    """A policy config's inference settings for the `TernaryExecutor`; ``conservative``: the low-ROI-confidence
+    fallback (higher τ, stronger hysteresis and EMA; paper §ROI)."""
+    return ExecutorConfig(
+        temperature=config.conservative_temperature if conservative else config.temperature_end,
+        hysteresis_up=config.conservative_hysteresis if conservative else config.hysteresis_up,
+        hysteresis_down=config.conservative_hysteresis if conservative else config.hysteresis_down,
+        return_to_zero_margin=config.return_to_zero_margin,
+        ema_alpha=config.conservative_ema_alpha if conservative else config.ema_alpha,
+        entropy_cap=config.entropy_cap,
+        reanchor_tolerance=config.reanchor_tolerance,
+        delta_actions=config.delta_actions,
+    )
+
+
 class SaiVLAPolicy(PreTrainedPolicy):
     """SaiVLA-0 (Cerebrum / Pons / Cerebellum with ParaCAT) for LeRobot."""
 
@@ -153,7 +168,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         else:
             self.text_encoder_trainable = text_encoder
         self.executor = TernaryExecutor(
-            self.tokenizer.step, self._executor_config(), conservative=self._executor_config(conservative=True)
+            self.tokenizer.step,
+            executor_config(self.config),
+            conservative=executor_config(self.config, conservative=True),
         )
         self.cerebrum_calls = 0
         self.reset()
@@ -207,21 +224,6 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 raise ValueError(f"SaiVLA undoes MEAN_STD, MIN_MAX or IDENTITY state normalization, not {mode}.")
         self.register_buffer("state_shift", shift)
         self.register_buffer("state_scale", scale)
-
-    def _executor_config(self, conservative: bool = False) -> ExecutorConfig:
-        """The inference settings; ``conservative``: the low-ROI-confidence fallback (higher τ, stronger
-        hysteresis and EMA; paper §ROI)."""
-        config = self.config
-        return ExecutorConfig(
-            temperature=config.conservative_temperature if conservative else config.temperature_end,
-            hysteresis_up=config.conservative_hysteresis if conservative else config.hysteresis_up,
-            hysteresis_down=config.conservative_hysteresis if conservative else config.hysteresis_down,
-            return_to_zero_margin=config.return_to_zero_margin,
-            ema_alpha=config.conservative_ema_alpha if conservative else config.ema_alpha,
-            entropy_cap=config.entropy_cap,
-            reanchor_tolerance=config.reanchor_tolerance,
-            delta_actions=config.delta_actions,
-        )
 
     def _resolve_roi(self, dataset_meta) -> bool:
         """Wrist ROIs are on when asked for, the state is the bimanual sim's 16-D one (forward kinematics) and the
@@ -444,7 +446,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         batch = dict(batch)
         self._validate_observation(batch)
         logits = self._chunk_logits(batch, self._context_tokens(batch))
-        executor = TernaryExecutor(self.tokenizer.step.to(logits.device), self._executor_config())
+        executor = TernaryExecutor(self.tokenizer.step.to(logits.device), executor_config(self.config))
         measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
         return executor.rollout_chunk(logits, measured)
 

@@ -31,7 +31,7 @@ from lerobot_saivla.envs.model import (
     ACTION_DIM,
     ACTION_HIGH,
     ACTION_LOW,
-    ARM_JOINTS,
+    ARM_JOINT_SLICES,
     ARMS,
     CONTROL_FPS,
     HOME_STATE,
@@ -55,7 +55,6 @@ MAX_TARGET_STEP = np.concatenate([JOINT_VELOCITY_LIMIT / CONTROL_FPS, [0.01]] * 
 WORKSPACE_LOW = np.array([-0.7, -0.65, 0.02])  # m: box for the grasp centre; z floor keeps the pads above the table
 WORKSPACE_HIGH = np.array([0.6, 0.65, 1.0])
 GUARD_BISECTIONS = 8  # the workspace guard keeps 1 - 2⁻⁸ of an arm's step at most short of the boundary
-ARM_STRIDE = len(ARM_JOINTS) + 1  # per arm in the state / action vector: 7 joints, then the hand
 DEFAULT_IMAGE_SIZE = (800, 1028)  # (H, W): the paper's main view, captured at 1028x800
 
 
@@ -324,10 +323,10 @@ class SaiVLABimanualEnv(gym.Env):
         if all(inside.values()):
             return target
         guarded = target.copy()
-        for index, arm in enumerate(ARMS):
+        for arm in ARMS:
             if inside[arm]:
                 continue
-            joints = slice(index * ARM_STRIDE, index * ARM_STRIDE + len(ARM_JOINTS))  # this arm's 7 joints
+            joints = ARM_JOINT_SLICES[arm]
             start, stop = self._target[joints].astype(np.float64), target[joints].astype(np.float64)
             low, high = 0.0, 1.0  # fraction of the step: `low` is inside, `high` outside
             for _ in range(GUARD_BISECTIONS):

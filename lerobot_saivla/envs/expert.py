@@ -18,7 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_saivla.envs.ik import ArmIK
-from lerobot_saivla.envs.model import ARMS, GRIPPER_CLOSED, GRIPPER_OPEN, JOINT_LOWER, JOINT_UPPER
+from lerobot_saivla.envs.model import (
+    ARM_JOINT_SLICES,
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
+    HAND_INDEX,
+    JOINT_LOWER,
+    JOINT_UPPER,
+)
 
 JOINT_STEP = math.radians(0.9)  # rad per control step
 GRIPPER_STEP = 0.0018  # m per control step
@@ -57,7 +64,7 @@ class _ArmController:
     def __init__(self, expert: ScriptedExpert, arm: str, phases: list[Phase], rotation: np.ndarray) -> None:
         model = expert.env.model
         self.expert, self.arm, self.phases, self.rotation = expert, arm, phases, rotation
-        self.offset = ARMS.index(arm) * 8  # slice of this arm in the 16-D action
+        self.joints, self.hand = ARM_JOINT_SLICES[arm], HAND_INDEX[arm]  # this arm's part of the 16-D action
         self.ik = ArmIK(model, expert.scratch, arm)
         self.phase_index, self.settle_left = 0, None
 
@@ -70,7 +77,7 @@ class _ArmController:
         if self.done:
             return
         phase = self.phases[self.phase_index]
-        sl = slice(self.offset, self.offset + 7)
+        sl = self.joints
         q = command[sl].astype(np.float64)
         tcp = self.expert._fk(self.ik, q)
         delta = phase.position - tcp
@@ -78,9 +85,9 @@ class _ArmController:
         carrot = tcp + delta * min(1.0, CARTESIAN_STEP / max(distance, 1e-9))
         q_goal = self.ik.solve(q, carrot, self.rotation)
         command[sl] = np.clip(q + np.clip(q_goal - q, -JOINT_STEP, JOINT_STEP), JOINT_LOWER, JOINT_UPPER)
-        gripper = command[self.offset + 7]
-        command[self.offset + 7] = gripper + np.clip(phase.gripper - gripper, -GRIPPER_STEP, GRIPPER_STEP)
-        reached = distance < phase.tolerance and abs(command[self.offset + 7] - phase.gripper) < 1e-6
+        gripper = command[self.hand]
+        command[self.hand] = gripper + np.clip(phase.gripper - gripper, -GRIPPER_STEP, GRIPPER_STEP)
+        reached = distance < phase.tolerance and abs(command[self.hand] - phase.gripper) < 1e-6
         if reached:
             self.settle_left = phase.settle if self.settle_left is None else self.settle_left - 1
             if self.settle_left <= 0:
@@ -165,9 +172,8 @@ class ScriptedExpert:
 
     def _home_rotation(self, arm: str, yaw: float) -> np.ndarray:
         """The home hand orientation (pointing down), turned by ``yaw`` about the world z axis."""
-        offset = ARMS.index(arm) * 8
         ik = ArmIK(self.env.model, self.scratch, arm)
-        self._fk(ik, self.env._target[offset : offset + 7].astype(np.float64))
+        self._fk(ik, self.env._target[ARM_JOINT_SLICES[arm]].astype(np.float64))
         return _rot_z(yaw) @ self.scratch.site_xmat[ik.site].reshape(3, 3).copy()
 
     # Execution.

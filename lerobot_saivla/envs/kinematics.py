@@ -11,7 +11,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from lerobot_saivla.envs.model import ACTION_DIM, ARMS, BimanualIndex, compile_bimanual_model
+from lerobot_saivla.envs.model import ACTION_DIM, ARMS, HAND_INDEX, BimanualIndex, compile_bimanual_model
 
 ROBOT_MODEL_ID = "saivla_bimanual_panda/v1"
 
@@ -44,11 +44,11 @@ class BimanualKinematics:
         for row in states:
             self.data.qpos[self.index.arm_qpos] = row
             self._mujoco.mj_kinematics(self.model, self.data)
-            for offset, arm in enumerate(ARMS):
+            for arm in ARMS:
                 site = self.index.tcp_sites[arm]
                 poses[arm]["position"].append(self.data.site_xpos[site].copy())
                 poses[arm]["rotation"].append(self.data.site_xmat[site].reshape(3, 3).copy())
-                poses[arm]["opening"].append(row[offset * 8 + 7])
+                poses[arm]["opening"].append(row[HAND_INDEX[arm]])
         result = {arm: {key: np.array(values) for key, values in pose.items()} for arm, pose in poses.items()}
         if single:
             result = {arm: {key: value[0] for key, value in pose.items()} for arm, pose in result.items()}

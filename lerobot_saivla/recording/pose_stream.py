@@ -19,7 +19,16 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-from lerobot_saivla.envs.model import ARMS, GRIPPER_CLOSED, GRIPPER_OPEN, HOME_STATE, JOINT_LOWER, JOINT_UPPER
+from lerobot_saivla.envs.model import (
+    ARM_JOINT_SLICES,
+    ARMS,
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
+    HAND_INDEX,
+    HOME_STATE,
+    JOINT_LOWER,
+    JOINT_UPPER,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -153,8 +162,8 @@ class PoseToJointMapper:
         self.ik = {arm: ArmIK(self.model, self.data, arm) for arm in ARMS}
         self.target = np.array(HOME_STATE if start is None else start, dtype=np.float64)  # (16,)
         self.goal = {}  # per arm: (position (3,), rotation (3, 3)) last commanded
-        for offset, arm in enumerate(ARMS):
-            self.goal[arm] = self.ik[arm].forward(self.target[offset * 8 : offset * 8 + 7])
+        for arm in ARMS:
+            self.goal[arm] = self.ik[arm].forward(self.target[ARM_JOINT_SLICES[arm]])
         self.events: Counter = Counter()
         self.steps = 0
 
@@ -200,7 +209,7 @@ class PoseToJointMapper:
             self._note("malformed", "both", f"expected a JSON object, got {type(message).__name__}")
             return self.target.astype(np.float32)
         config = self.config
-        for offset, arm in enumerate(ARMS):
+        for arm in ARMS:
             parsed = self._parse_arm(message, arm)
             if parsed is None:
                 continue
@@ -217,7 +226,7 @@ class PoseToJointMapper:
             rotation, turned = _limited_rotation(rotation, last_rotation, config.max_rotation_step)
             if turned:
                 self._note("rate_limited", arm, "rotation faster than max_rotation_step")
-            joints = slice(offset * 8, offset * 8 + 7)
+            joints = ARM_JOINT_SLICES[arm]
             q_previous = self.target[joints]
             q_goal = self.ik[arm].solve(q_previous, clamped, rotation, iterations=20)
             residual = float(np.linalg.norm(self.ik[arm].forward(q_goal)[0] - clamped))
@@ -230,7 +239,7 @@ class PoseToJointMapper:
             self.target[joints] = np.clip(q_previous + step, JOINT_LOWER, JOINT_UPPER)
             self.goal[arm] = (clamped, rotation)
             opening = GRIPPER_OPEN - float(np.clip(grip, 0.0, 1.0)) * (GRIPPER_OPEN - GRIPPER_CLOSED)
-            hand = offset * 8 + 7
+            hand = HAND_INDEX[arm]
             delta = np.clip(opening - self.target[hand], -config.max_gripper_step, config.max_gripper_step)
             self.target[hand] += delta
         return self.target.astype(np.float32)
