@@ -24,7 +24,7 @@ from lerobot_saivla.envs.model import (
     build_bimanual_spec,
     compile_bimanual_model,
 )
-from lerobot_saivla.envs.tasks import OBJECTS, TASKS
+from lerobot_saivla.envs.tasks import MOVE_TOLERANCE, OBJECTS, TASKS
 from tests.markers import marker_scene, render_marker_segmentation
 
 SIZE = 48
@@ -121,6 +121,16 @@ def test_observation_layout_and_task_text(env):
     assert env.task_description == info["task"] == "put the red cube into the pot"
     assert set(env.prompt_fields) == {"goal", "constraints", "objects", "failure_cases", "environment"}
     assert "camera_calibration" in info and set(info["camera_calibration"]["main"]) >= {"K", "R", "t"}
+
+
+def test_default_main_view_is_the_papers_1028x800_with_its_calibration():
+    env = SaiVLABimanualEnv("put_in_pot", 0)
+    observation, info = env.reset(seed=0)
+    assert observation["pixels"]["main"].shape == (800, 1028, 3)
+    calibration = info["camera_calibration"]["main"]
+    assert (calibration["width"], calibration["height"]) == (1028, 800)
+    np.testing.assert_allclose(np.asarray(calibration["K"])[:2, 2], [1028 / 2, 800 / 2], atol=1.0)  # centred
+    env.close()
 
 
 def test_wrist_cameras_are_optional_observations():
@@ -255,6 +265,8 @@ def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
         if terminated:
             break
     assert info["is_success"], info
+    if suite == "move_by_distance":  # the precision suite reports its position and orientation errors
+        assert 0.0 <= info["position_error"] <= MOVE_TOLERANCE and info["orientation_error"] >= 0.0
     steps = np.abs(np.diff(np.array(commands), axis=0))  # (T, 16)
     joint_dims = [i for i in range(16) if i % 8 != 7]
     assert steps[:, joint_dims].max() <= JOINT_STEP + 1e-6  # inside the ternary grid's 1° per step
