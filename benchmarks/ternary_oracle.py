@@ -9,6 +9,9 @@ vary one setting at a time against the raw expert (paper §Action Labeling, §Pa
 
     python benchmarks/ternary_oracle.py --policy-path <saivla checkpoint>/pretrained_model --seeds 10 \
         --output-dir benchmarks/results
+
+Resumable: every finished episode is appended to ``--episodes-file`` (JSON lines, keyed by row, task and seed) and
+skipped when the command runs again; the tables are rebuilt from that file (delete it after changing a row).
 """
 
 from __future__ import annotations
@@ -119,6 +122,31 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
             "jerk": jerk(path, 1.0 / CONTROL_FPS, joints)["mean_abs"]}  # fmt: skip
 
 
+def _finished_episodes(path: Path, policy_path: Path) -> dict[tuple, dict]:
+    """Episodes of earlier runs with the same checkpoint, keyed by (row, suite, task, seed)."""
+    done = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:  # the line a killed run was writing: that episode runs again
+                continue
+            if record["policy_path"] == str(policy_path):
+                done[(record["variant"], record["suite"], record["task_id"], record["seed"])] = record["result"]
+    return done
+
+
+def _append_episode(path: Path, policy_path: Path, key: tuple, result: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    variant, suite, task_id, seed = key
+    record = {"policy_path": str(policy_path), "variant": variant, "suite": suite, "task_id": task_id, "seed": seed,
+              "result": result}  # fmt: skip
+    with path.open("a") as handle:  # one line per episode: a killed run loses at most the episode it was in
+        handle.write(json.dumps(record) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
 def main() -> None:
     from lerobot_saivla import SaiVLAConfig
     from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
@@ -130,7 +158,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10, help="episodes per task and variant")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument(
+        "--episodes-file",
+        type=Path,
+        default=None,
+        help="finished episodes, JSON lines (default: <output-dir>/ternary_oracle_episodes.jsonl)",
+    )
     args = parser.parse_args()
+    episodes_file = args.episodes_file or args.output_dir / "ternary_oracle_episodes.jsonl"
     saved = json.loads((args.policy_path / "config.json").read_text())
     if saved.get("type") != "saivla" or not saved.get("tokenizer_calibration"):
         raise SystemExit(f"{args.policy_path} is not a saivla checkpoint with a calibrated tokenizer (config.json).")
@@ -139,6 +174,7 @@ def main() -> None:
     tasks = [(suite, int(t)) for part in args.tasks.split(";") for suite, ids in [part.split(":")]
              for t in ids.split(",")]  # fmt: skip
     start = time.perf_counter()
+    done = _finished_episodes(episodes_file, args.policy_path)
     rows = []
     jobs = [(v, s, t) for v in args.variants for s, t in tasks]
     with tqdm(total=len(jobs) * args.seeds, desc="oracle episodes") as bar:
@@ -146,7 +182,11 @@ def main() -> None:
             episodes = []
             for e in range(args.seeds):
                 seed = SEED_BASE + 1000 * task_id + e + (0 if suite == "put_in_pot" else 500)
-                episodes.append(run_episode(suite, task_id, seed, variant, tokenizer, policy_config))
+                key = (variant, suite, task_id, seed)
+                if key not in done:
+                    done[key] = run_episode(suite, task_id, seed, variant, tokenizer, policy_config)
+                    _append_episode(episodes_file, args.policy_path, key, done[key])
+                episodes.append(done[key])
                 bar.update()
             errors = [r["position_error"] for r in episodes if r["position_error"] is not None]
             rows.append({"variant": variant, "suite": suite, "task_id": task_id,

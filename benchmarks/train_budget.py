@@ -111,7 +111,8 @@ def train_command(args, name: str, variant: str, seed: int) -> list[str]:
     output = args.work_dir / "train" / name
     last = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.is_file():
-        return [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true"]
+        # A resumed run would keep its first launch's save_freq: a budget stop loses the steps since its last save.
+        return [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true", f"--save_freq={args.save_freq}"]
     command = [str(BIN / "lerobot-train"), *VARIANTS[variant](args), f"--dataset.repo_id={args.repo_id}",
             f"--dataset.root={args.dataset_root}", f"--output_dir={output}", f"--steps={args.max_steps}",
             f"--batch_size={args.batch_size}", "--num_workers=0", f"--save_freq={args.save_freq}", "--log_freq=50",
@@ -131,9 +132,21 @@ def _last_step(output: Path) -> int | None:
     return max(steps) if steps else None
 
 
+def _stop_on_sigterm(*_) -> None:
+    raise SystemExit("train_budget: SIGTERM (state saved; children stopped)")
+
+
+def _default_sigint() -> None:
+    """Child preexec: a driver started with ``&`` ignores SIGINT, and its children would inherit that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def train(args, state: dict) -> None:
-    """Every run to its CPU budget, ``--parallel`` at a time, one thread each (resumable)."""
+    """Every run to its CPU budget, ``--parallel`` at a time, one thread each (resumable: SIGTERM / SIGINT stop
+    the children and keep each run's CPU time; a stopped run continues from its last checkpoint)."""
     budget = 60 * args.budget_cpu_min
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     queue = [run for run in _runs(args) if not state["runs"].get(run[0], {}).get("trained")]
     running: dict[str, tuple[subprocess.Popen, float]] = {}
     try:
@@ -144,7 +157,8 @@ def train(args, state: dict) -> None:
                                                          "wall_s": 0.0, "launches": 0, "trained": False})  # fmt: skip
                 log = open(args.work_dir / f"train_{name}.log", "a")
                 process = subprocess.Popen(train_command(args, name, variant, seed), stdout=log,
-                                           stderr=subprocess.STDOUT, env={**os.environ, **ONE_THREAD})  # fmt: skip
+                                           stderr=subprocess.STDOUT, env={**os.environ, **ONE_THREAD},
+                                           preexec_fn=_default_sigint)  # fmt: skip
                 record["launches"] += 1
                 running[name] = (process, record["cpu_s"], record["wall_s"], time.perf_counter())
             time.sleep(5)
@@ -154,6 +168,9 @@ def train(args, state: dict) -> None:
                 if not finished:
                     record["cpu_s"] = cpu_before + cpu_seconds(process.pid)
                 record["wall_s"] = wall_before + time.perf_counter() - started
+                if finished and process.returncode != 0:
+                    raise RuntimeError(f"{name}: lerobot-train exited with {process.returncode}; see "
+                                       f"{args.work_dir}/train_{name}.log (rerun to resume)")  # fmt: skip
                 if finished or record["cpu_s"] >= budget:
                     if not finished:
                         process.send_signal(signal.SIGINT)
