@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import statistics
 import time
@@ -36,21 +35,39 @@ SEED_BASE = 7_000_000  # disjoint from the data generators' and the evaluation s
 ONE_HOT_LOGIT = 20.0  # a label's logit; the others 0: p(label) ≈ 1 at τ = 0.7
 VARIANTS = {
     "expert": "the scripted expert's own targets (no tokenizer, no executor)",
-    "ternary": "labels anchored on the measured state (as trained), the checkpoint's executor settings",
+    "ternary": "labels anchored on the measured state (as trained); this version's executor: the checkpoint's "
+    "τ / hysteresis / entropy cap / EMA, arm targets restart on the measured state and the EMA restarts at every "
+    "chunk, gripper targets clamped within 5δ of the measured opening",
     "ternary_no_ema": "as `ternary`, EMA off (ema_alpha 0)",
-    "ternary_no_reanchor": "as `ternary`, never re-anchor on the measured state (reanchor_tolerance inf)",
+    "ternary_ema_carry": "as `ternary`, the EMA state carried over between chunks (restart_ema false)",
+    "ternary_anchor_2": "as `ternary`, arm targets clamped within 2δ of the measured state (reanchor_tolerance 2): "
+    "a smaller jump back at chunk starts",
+    "ternary_lagged_anchor": "the previous executor: arm targets integrate on the last command within 5δ of the "
+    "measured state (reanchor_tolerance 5), EMA carried over",
+    "ternary_gripper_reset": "as `ternary`, gripper targets restart on the measured opening too "
+    "(gripper_reanchor_tolerance 0)",
     "ternary_command_anchor": "labels anchored on the last commanded target instead of the measured state",
     "ternary_half_step": "as `ternary` with half the tokenizer's steps δ and deadbands (0.5° joints)",
+}
+ANCHORING = ("reanchor_tolerance", "gripper_reanchor_tolerance", "restart_ema")  # ExecutorConfig defaults
+CHANGED = {  # row -> executor settings changed from `ternary`'s
+    "ternary_no_ema": {"ema_alpha": 0.0},
+    "ternary_ema_carry": {"restart_ema": False},
+    "ternary_anchor_2": {"reanchor_tolerance": 2.0},
+    "ternary_lagged_anchor": {"reanchor_tolerance": 5.0, "restart_ema": False},
+    "ternary_gripper_reset": {"gripper_reanchor_tolerance": 0.0},
 }
 
 
 def _executor_config(policy_config, variant: str):
-    """The checkpoint's own inference settings (`executor_config`, as the policy builds them), with one changed
-    for the ablation rows."""
+    """The checkpoint's inference settings (`executor_config`, as the policy builds them) with this version's
+    anchoring defaults (a checkpoint saved earlier stores the old ones), then one change for the ablation rows."""
+    from lerobot_saivla.executor import ExecutorConfig
     from lerobot_saivla.modeling_saivla import executor_config
 
-    changed = {"ternary_no_ema": {"ema_alpha": 0.0}, "ternary_no_reanchor": {"reanchor_tolerance": math.inf}}
-    return dataclasses.replace(executor_config(policy_config), **changed.get(variant, {}))
+    defaults = ExecutorConfig()
+    anchoring = {name: getattr(defaults, name) for name in ANCHORING}
+    return dataclasses.replace(executor_config(policy_config), **{**anchoring, **CHANGED.get(variant, {})})
 
 
 def _lookahead(env, shadow, planner, horizon: int) -> np.ndarray:
@@ -96,7 +113,8 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
     horizon = int(policy_config.chunk_size)
     if variant == "ternary_half_step":
         tokenizer = _scaled_tokenizer(tokenizer, 0.5)
-    executor = TernaryExecutor(tokenizer.step, _executor_config(policy_config, variant))
+    executor_settings = _executor_config(policy_config, variant)
+    executor = TernaryExecutor(tokenizer.step, executor_settings, dim_kinds=tokenizer.calibration.dim_kinds)
     path = [env._target.astype(np.float64)]  # commanded targets, for jitter and jerk as `saivla eval` measures them
     for _ in range(env.spec_task.max_steps):
         if variant == "expert":
@@ -149,6 +167,7 @@ def _append_episode(path: Path, policy_path: Path, key: tuple, result: dict) -> 
 
 def main() -> None:
     from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.executor import ExecutorConfig
     from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -196,7 +215,8 @@ def main() -> None:
                          "jerk": statistics.mean(r["jerk"] for r in episodes), "episodes": len(episodes)})  # fmt: skip
     report = {"command": command_line(), "policy_path": str(args.policy_path), "seeds": args.seeds,
               "executor": {k: getattr(policy_config, k) for k in ("temperature_end", "hysteresis_up", "hysteresis_down",
-                           "return_to_zero_margin", "ema_alpha", "entropy_cap", "reanchor_tolerance", "chunk_size")},
+                           "return_to_zero_margin", "ema_alpha", "entropy_cap", "chunk_size")},
+              "anchoring": {name: getattr(ExecutorConfig(), name) for name in ANCHORING},
               "tokenizer_step": tokenizer.step.tolist(), "variants": VARIANTS, "rows": rows,
               "wall_s": time.perf_counter() - start}  # fmt: skip
     write_report(args.output_dir, "ternary_oracle", report, to_markdown(report))
@@ -210,6 +230,8 @@ def to_markdown(report: dict) -> str:
         f"Command: `{report['command']}`  ",
         f"{report['seeds']} episodes per task and row, closed loop in the sim; executor settings of the checkpoint: "
         + ", ".join(f"{k} {v}" for k, v in report["executor"].items())
+        + "; anchoring (this version's defaults): "
+        + ", ".join(f"{k} {v}" for k, v in report["anchoring"].items())
         + f"; wall time {report['wall_s']:.0f} s.",
         "",
         "| row | " + " | ".join(f"{s}/{t}" for s, t in tasks) + " | mean success | jitter | jerk rad/s³ |",

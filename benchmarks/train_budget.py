@@ -201,6 +201,8 @@ def evaluate(args, state: dict) -> None:
                        "--episodes", str(args.episodes), "--batch-size", str(args.eval_batch_size)]  # fmt: skip
             if args.episode_length:
                 command += ["--episode-length", str(args.episode_length)]
+            if args.saivla_eval_override and state["runs"][name]["variant"] in NEEDS_CACHE:
+                command += ["--policy-override", *args.saivla_eval_override]
             log = open(args.work_dir / f"eval_{name}.log", "a")
             running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                                    env={**os.environ, **ONE_THREAD})))  # fmt: skip
@@ -254,7 +256,8 @@ def report(args, state: dict) -> None:
         f"batch {args.batch_size}; {budget_line}). "
         + (f"Stage-A cache built once in {state['cache']['wall_s'] / 60:.1f} min. " if state["cache"] else "")
         + f"Evaluation: {args.runs} runs × {args.episodes} episodes per task and seed, 256² main view; mean ± std "
-        "over (seed, run) pairs.",
+        "over (seed, run) pairs."
+        + (f" saivla inference overrides: {' '.join(args.saivla_eval_override)}." * bool(args.saivla_eval_override)),
         "",
         "| task | variant | seeds | success % | position error cm | jitter | jerk rad/s³ | f_fwd Hz | f_eff Hz "
         "| latency Cerebrum / Cerebellum ms | SR_cn |",
@@ -268,7 +271,8 @@ def report(args, state: dict) -> None:
             f"{format_mean_std(row['jerk'], 1, 1)} | {row['f_fwd']:.2f} | {row['f_eff']:.1f} | {latency} | "
             f"{format_mean_std(row['sr_cn'], 1, 3)} |"
         )
-    payload = {"command": command_line(), "budget_cpu_min": args.budget_cpu_min, "state": state, "rows": rows}
+    payload = {"command": command_line(), "budget_cpu_min": args.budget_cpu_min, "state": state, "rows": rows,
+               "saivla_eval_override": args.saivla_eval_override}  # fmt: skip
     write_report(args.output_dir, args.name, payload, "\n".join(lines) + "\n")
 
 
@@ -291,6 +295,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--eval-batch-size", type=int, default=5)
     parser.add_argument("--episode-length", type=int, default=None, help="Evaluation horizon override (smoke runs).")
+    parser.add_argument("--saivla-eval-override", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="Inference settings of the saivla variants' evaluation (saivla eval --policy-override), "
+                        "e.g. reanchor_tolerance=0 for a checkpoint trained before it was the default.")  # fmt: skip
     parser.add_argument("--stages", nargs="+", default=["cache", "train", "eval", "report"])
     parser.add_argument("--name", default="saivla_vs_act", help="Report file stem in --output-dir.")
     parser.add_argument("--output-dir", type=Path, default=REPO / "benchmarks" / "results")

@@ -286,7 +286,29 @@ def _add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
         "--rerun", type=Path, default=None, help="Save a Rerun .rrd of the first episode (main view, executed "
         "deltas, chunk boundaries, Cerebrum calls, saivla's per-dimension probabilities).",
     )  # fmt: skip
+    parser.add_argument(
+        "--policy-override", nargs="+", default=[], metavar="NAME=VALUE", help="Change fields of the checkpoint's "
+        "config before the policy is built, e.g. inference settings: reanchor_tolerance=0 ema_alpha=0.5 (values are "
+        "JSON; recorded in results.json). Like lerobot-eval's --policy.<name>=<value>.",
+    )  # fmt: skip
     parser.set_defaults(handler=_run_eval)
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    """``["ema_alpha=0.5", "restart_ema=false"]`` → ``{"ema_alpha": 0.5, "restart_ema": False}`` (JSON values,
+    else the text)."""
+    import json
+
+    overrides = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        if not sep or not name:
+            raise SystemExit(f"--policy-override expects NAME=VALUE (e.g. ema_alpha=0.5); got {pair!r}.")
+        try:
+            overrides[name] = json.loads(text)
+        except json.JSONDecodeError:
+            overrides[name] = text
+    return overrides
 
 
 def _add_ablate_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -359,6 +381,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         revision=args.revision,
         device=args.device,
         rerun_path=args.rerun,
+        policy_overrides=parse_overrides(args.policy_override),
     )
     results = evaluate(config)
     print((Path(args.output_dir) / "results.md").read_text())

@@ -110,8 +110,10 @@ class SaiVLAConfig(PreTrainedConfig):
             identically.
         return_to_zero_margin: our departure from the paper's hysteresis, which never returns to 0: the decision
             becomes 0 when p(0) − max(p(+1), p(−1)) exceeds this margin.
-        reanchor_tolerance: the executor integrates on its last commanded target and re-anchors on the measured
-            state where they differ by more than this many steps δ.
+        reanchor_tolerance: at every chunk the executor clamps each arm dimension's target to within this many
+            steps δ of the measured state (0: restart on it, as the labels are anchored; see executor.py).
+        gripper_reanchor_tolerance: the same for gripper dimensions (a holding hand keeps squeezing up to 5δ).
+        restart_ema: the EMA restarts at every chunk with the targets (the new labels include what it owed).
 
         optimizer_*: AdamW (paper: lr 1e-4, weight decay 0.05, gradient clipping 1.0).
         scheduler_*: linear warmup (paper: 2k steps) then cosine decay.
@@ -213,7 +215,9 @@ class SaiVLAConfig(PreTrainedConfig):
     hysteresis_down: float = 0.2  # θ↓ of the hysteresis rule (paper: 0.2)
     ema_alpha: float = 0.8  # α of the EMA on executed steps (paper: 0.8)
     return_to_zero_margin: float = 0.2  # our departure: 0 when p(0) - max(p(±1)) exceeds it
-    reanchor_tolerance: float = 5.0  # re-anchor on the measured state beyond this many δ of error
+    reanchor_tolerance: float = 0.0  # arm targets restart on the measured state at every chunk (labels' anchor)
+    gripper_reanchor_tolerance: float = 5.0  # gripper targets stay within 5δ of the measured opening
+    restart_ema: bool = True  # the EMA restarts at every chunk (the new chunk's labels include its debt)
     entropy_cap: float = 0.9  # Hmax in nats; higher-entropy steps are uncertain (paper: 0.9)
 
     # Training preset.

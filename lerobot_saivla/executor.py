@@ -14,11 +14,16 @@ without re-forwarding (execute-and-reuse) and turns the per-step class probabili
   α = 0.8) and leaves no final error once the decisions return to 0;
 - integration: absolute targets x_t = x_{t-1} + u_t (delta mode returns u_t, the per-step delta).
 
-Anchoring (DESIGN.md): anchoring the integration on the measured state at every chunk makes a robot that lags
-behind its targets drift backwards (each chunk restarts from where the robot is, not where it was told to
-go). The executor anchors on the measured state on the first chunk after `reset`, then keeps integrating from
-the last commanded target, and re-anchors a dimension on the measured state only when the two differ by
-more than ``reanchor_tolerance``·δ (a blocked or pushed arm).
+Anchoring (DESIGN.md): the labels are anchored on the measured state (`TernaryActionTokenizer.encode`), so a
+chunk's decisions say how to move from where the robot is. At every chunk the executor therefore brings each
+dimension's target back to within ``reanchor_tolerance``·δ of the measured state (a clamp, not a reset), and
+integrates from there. Arm joints use 0 by default: the target restarts on the measured state, as the labels do;
+integrating on the last command instead adds the tracking lag twice (the labels already catch it up), which the
+ternary oracle measures as the largest loss of the interface (`benchmarks/ternary_oracle.py`). Grippers use
+``gripper_reanchor_tolerance`` (5δ): a closed hand holding an object stays open by the object's width, and a reset
+would release the squeeze at every chunk; the clamp keeps up to 5δ of it and bounds the wind-up. The EMA restarts
+at every chunk too (``restart_ema``): the motion it still owed is in the new chunk's labels, which start from the
+measured state; carried over, it would be executed twice.
 
 Decision memory Δ̂, EMA state u and the commanded target persist across chunks within an episode; call
 `reset` between episodes. Class index c in {0, 1, 2} is the decision c - 1 in {-1, 0, +1}.
@@ -27,6 +32,7 @@ Decision memory Δ̂, EMA state u and the commanded target persist across chunks
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -46,8 +52,13 @@ class ExecutorConfig:
             gives the paper's literal rule, which never returns to 0).
         ema_alpha: α of the EMA on the executed step (paper: 0.8; 0 disables the EMA).
         entropy_cap: Hmax in nats; a step with a higher entropy holds (Δ̂ = 0). None disables the cap.
-        reanchor_tolerance: re-anchor a dimension on the measured state when it differs from the last
-            commanded target by more than this many steps δ (inf never re-anchors after the first chunk).
+        reanchor_tolerance: at every chunk, clamp each non-gripper dimension's target to within this many steps δ
+            of the measured state (0: restart on the measured state, as the labels do; inf: never after the first
+            chunk).
+        gripper_reanchor_tolerance: the same for gripper dimensions (`dim_kinds`), > 0 so that a hand holding
+            an object keeps squeezing it.
+        restart_ema: reset the EMA state u to 0 at every chunk (absolute mode), as the targets restart on the
+            measured state; False carries it over.
         delta_actions: output per-step deltas u_t instead of absolute targets (LIBERO-style datasets).
     """
 
@@ -57,7 +68,9 @@ class ExecutorConfig:
     return_to_zero_margin: float | None = 0.2
     ema_alpha: float = 0.8
     entropy_cap: float | None = 0.9
-    reanchor_tolerance: float = 5.0
+    reanchor_tolerance: float = 0.0
+    gripper_reanchor_tolerance: float = 5.0
+    restart_ema: bool = True
     delta_actions: bool = False
 
     def __post_init__(self) -> None:
@@ -82,13 +95,15 @@ class ExecutorConfig:
                 f"`entropy_cap` is in nats and must be in (0, ln 3 = {math.log(3):.4f}] (paper: 0.9), or None to "
                 f"disable it; got {self.entropy_cap!r}."
             )
-        if not self.reanchor_tolerance > 0:
-            raise ValueError(
-                "`reanchor_tolerance` is in steps δ and must be > 0 (math.inf never re-anchors); "
-                f"got {self.reanchor_tolerance!r}."
-            )
-        if not isinstance(self.delta_actions, bool):
-            raise ValueError(f"`delta_actions` must be a bool; got {self.delta_actions!r}.")
+        for name in ("reanchor_tolerance", "gripper_reanchor_tolerance"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(
+                    f"`{name}` is in steps δ and must be >= 0 (0: restart on the measured state at every chunk, "
+                    f"math.inf: never re-anchor); got {getattr(self, name)!r}."
+                )
+        for name in ("restart_ema", "delta_actions"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"`{name}` must be a bool; got {getattr(self, name)!r}.")
 
 
 class TernaryExecutor:
@@ -97,9 +112,18 @@ class TernaryExecutor:
     Args:
         step: (D,) ternary step δ per dimension in physical units (the tokenizer's `step`).
         config: the execution settings.
+        conservative: the settings for batch elements flagged by `set_conservative` (low ROI confidence).
+        dim_kinds: kind of every dimension (the tokenizer's ``calibration.dim_kinds``); gripper dimensions
+            re-anchor with ``gripper_reanchor_tolerance``. None: no dimension is a gripper.
     """
 
-    def __init__(self, step: Tensor, config: ExecutorConfig, conservative: ExecutorConfig | None = None) -> None:
+    def __init__(
+        self,
+        step: Tensor,
+        config: ExecutorConfig,
+        conservative: ExecutorConfig | None = None,
+        dim_kinds: Sequence[str] | None = None,
+    ) -> None:
         step = check_shape("step", step, "(D,)", (None,), "Pass the tokenizer's per-dimension step δ.")
         check_finite("step", step)
         if step.numel() == 0 or not bool((step > 0).all()):
@@ -111,6 +135,12 @@ class TernaryExecutor:
         # for the batch elements flagged by `set_conservative`.
         self.conservative_config = conservative
         self._step = step.detach().to(torch.float32).clone()  # (D,)
+        if dim_kinds is not None and len(dim_kinds) != step.numel():
+            raise ValueError(
+                f"`dim_kinds` must name the kind of each of the D={step.numel()} dimensions; got {len(dim_kinds)} "
+                f"({list(dim_kinds)}). Pass the tokenizer's calibration.dim_kinds."
+            )
+        self._gripper = torch.tensor([kind == "gripper" for kind in dim_kinds or [""] * step.numel()])  # (D,) bool
         self.conservative: Tensor | None = None  # (B,) bool, set by set_conservative; None: all normal
         self.reset()
 
@@ -211,13 +241,14 @@ class TernaryExecutor:
     def start_chunk(self, logits: Tensor, measured_state: Tensor | None) -> None:
         """Store a new chunk of logits (B, K, D, 3) and anchor the integration (absolute mode).
 
-        Steps left over from the previous chunk are dropped; the decision memory and the EMA carry over.
+        Steps left over from the previous chunk are dropped; the decision memory carries over, and the EMA
+        too unless ``restart_ema``.
 
         Args:
             logits: (B, K, D, 3) ParaCAT logits of one forward.
             measured_state: (B, D) unnormalized measured state, required in absolute mode (ignored in
                 delta mode). It anchors the first chunk after `reset`, and afterwards any dimension that
-                is more than ``reanchor_tolerance``·δ away from the last commanded target.
+                is brought back to within its re-anchor tolerance·δ of it (a clamp).
         """
         dim = self.action_dim
         logits = check_shape(
@@ -256,11 +287,21 @@ class TernaryExecutor:
                 self._target = state.clone()
             else:
                 target = self._target.to(device=device, dtype=dtype)  # (B, D)
-                diverged = (state - target).abs() > self.config.reanchor_tolerance * step  # (B, D)
-                self._target = torch.where(diverged, state, target)
+                config = self.config
+                tolerance = torch.where(
+                    self._gripper.to(device),
+                    torch.tensor(config.gripper_reanchor_tolerance, dtype=dtype, device=device),
+                    torch.tensor(config.reanchor_tolerance, dtype=dtype, device=device),
+                )  # (D,)
+                bound = tolerance * step  # (D,) inf never re-anchors
+                self._target = torch.maximum(torch.minimum(target, state + bound), state - bound)
+        restart = self.config.restart_ema and not self.config.delta_actions
         if self._decision is None or self._ema is None:
             self._decision = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D)
             self._ema = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D)
+        elif restart:
+            self._decision = self._decision.to(device=device, dtype=dtype)
+            self._ema = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D) the labels re-cover its debt
         else:
             self._decision = self._decision.to(device=device, dtype=dtype)
             self._ema = self._ema.to(device=device, dtype=dtype)

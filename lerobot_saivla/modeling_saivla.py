@@ -70,6 +70,8 @@ def executor_config(config: SaiVLAConfig, conservative: bool = False) -> Executo
         ema_alpha=config.conservative_ema_alpha if conservative else config.ema_alpha,
         entropy_cap=config.entropy_cap,
         reanchor_tolerance=config.reanchor_tolerance,
+        gripper_reanchor_tolerance=config.gripper_reanchor_tolerance,
+        restart_ema=config.restart_ema,
         delta_actions=config.delta_actions,
     )
 
@@ -171,6 +173,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             self.tokenizer.step,
             executor_config(self.config),
             conservative=executor_config(self.config, conservative=True),
+            dim_kinds=self.tokenizer.calibration.dim_kinds,
         )
         self.cerebrum_calls = 0
         self.reset()
@@ -446,7 +449,11 @@ class SaiVLAPolicy(PreTrainedPolicy):
         batch = dict(batch)
         self._validate_observation(batch)
         logits = self._chunk_logits(batch, self._context_tokens(batch))
-        executor = TernaryExecutor(self.tokenizer.step.to(logits.device), executor_config(self.config))
+        executor = TernaryExecutor(
+            self.tokenizer.step.to(logits.device),
+            executor_config(self.config),
+            dim_kinds=self.tokenizer.calibration.dim_kinds,
+        )
         measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
         return executor.rollout_chunk(logits, measured)
 

@@ -76,6 +76,26 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
     records = [json.loads(line) for line in (output / EPISODES_FILE).read_text().splitlines()[len(kept) :]]
     assert sorted((r["run"], r["episode"]) for r in records) == [(1, 0), (1, 1)]
 
+    # Resuming the folder with another inference setting would mix two evaluations: refused, nothing written.
+    before = (output / EPISODES_FILE).read_text()
+    mixed = subprocess.run([*command, "--policy-override", "ema_alpha=0.5"], capture_output=True, text=True,
+                           timeout=600, env=ENV)  # fmt: skip
+    assert mixed.returncode != 0 and "ema_alpha" in mixed.stderr and "another --output-dir" in mixed.stderr
+    assert (output / EPISODES_FILE).read_text() == before
+
+
+def test_policy_overrides_parse_as_json_values():
+    from lerobot_saivla.cli import parse_overrides
+
+    assert parse_overrides(["reanchor_tolerance=0", "restart_ema=false", "ema_alpha=0.5", "device=cpu"]) == {
+        "reanchor_tolerance": 0,
+        "restart_ema": False,
+        "ema_alpha": 0.5,
+        "device": "cpu",
+    }
+    with pytest.raises(SystemExit, match="NAME=VALUE"):
+        parse_overrides(["ema_alpha"])
+
 
 def test_the_same_harness_evaluates_lerobot_act(dataset, tmp_path):
     from lerobot.policies.act.configuration_act import ACTConfig
@@ -164,6 +184,18 @@ def test_evaluation_logs_a_rerun_recording(tiny_checkpoint, tmp_path):
     assert {f"{prefix}/events/cerebrum", f"{prefix}/events/cerebellum"} <= entities
     # The sim dataset is calibrated, so ROIs are on: boxes on the main view, confidences, the executor's mode.
     assert {f"{prefix}/main/rois", f"{prefix}/roi_confidence/left", f"{prefix}/executor/conservative"} <= entities
+
+
+def test_every_inference_ablation_point_is_a_valid_executor_setting():
+    from lerobot_saivla.eval.ablation import FACTORS
+    from lerobot_saivla.modeling_saivla import executor_config
+
+    for stage, points in FACTORS.values():
+        for overrides in points.values() if stage == "inference" else ():
+            settings = executor_config(SaiVLAConfig(**overrides))  # unknown fields or invalid values raise
+            for field, value in overrides.items():
+                if hasattr(settings, field):  # an executor setting reaches the executor unchanged
+                    assert getattr(settings, field) == value, (field, value)
 
 
 def test_the_stability_off_point_builds_a_valid_executor(tiny_checkpoint, tmp_path):

@@ -95,7 +95,7 @@ def test_chunked_execution_continues_where_the_last_chunk_ended(round_trip):
     """K = 20 chunks fed back-to-back (measured = commanded) reproduce the single-chunk rollout."""
     trajectory, tokenizer, encoded = round_trip
     logits = perfect_logits(encoded.labels)[:, :200]
-    config = ExecutorConfig(reanchor_tolerance=NO_REANCHOR)
+    config = ExecutorConfig(reanchor_tolerance=NO_REANCHOR, restart_ema=False)
     whole = TernaryExecutor(tokenizer.step, config).rollout_chunk(logits, trajectory[:1].float())
     executor = TernaryExecutor(tokenizer.step, config)
     state, pieces = trajectory[:1].float(), []
@@ -122,6 +122,18 @@ def test_ema_lags_constant_speed_by_alpha_over_one_minus_alpha_and_settles(alpha
     assert (executed[79] - executed[78]).item() / step.item() == pytest.approx(1.0, abs=1e-4)  # steady speed δ
     assert abs(lag[-1].item()) < 1e-3  # no final error after the labels return to 0
     assert abs((executed[-1] - executed[-2]).item()) / step.item() < 1e-4
+
+
+def test_the_ema_restarts_at_every_chunk_unless_told_to_carry_it_over():
+    step, alpha = torch.tensor([0.01]), 0.8
+    forward = perfect_logits(torch.ones(1, 20, 1).long())
+    for restart in (True, False):
+        executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=alpha, restart_ema=restart))
+        first = executor.rollout_chunk(forward, torch.zeros(1, 1))
+        second = executor.rollout_chunk(forward, first[:, -1])  # the robot tracks its command
+        owed = alpha * (1 - alpha**20) * 0.01  # the first chunk's EMA state u at its last step, times α
+        expected = (1 - alpha) * 0.01 if restart else owed + (1 - alpha) * 0.01
+        assert (second[0, 0, 0] - first[0, -1, 0]).item() == pytest.approx(expected, rel=1e-4)
 
 
 # Hysteresis, return to 0 and entropy cap.
@@ -215,20 +227,31 @@ def test_decide_is_vectorised_over_batch_and_dims():
 # Anchoring.
 
 
-def test_first_chunk_anchors_on_the_measured_state_then_integrates_the_commanded_target():
-    step = torch.tensor([0.01, 0.01])
-    executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.0, reanchor_tolerance=5.0))
-    forward = perfect_logits(torch.ones(1, 10, 2, dtype=torch.long))
-    first = executor.rollout_chunk(forward, torch.tensor([[1.0, 2.0]]))
-    assert torch.allclose(first[0, -1], torch.tensor([1.10, 2.10]))
-    # The robot lags by 3δ on dim 0 (within tolerance) and is blocked 20δ behind on dim 1 (re-anchors).
-    measured = torch.tensor([[1.07, 1.90]])
+def test_arm_targets_restart_on_the_measured_state_and_a_holding_gripper_keeps_its_squeeze():
+    step = torch.tensor([0.01, 0.01, 0.002])
+    kinds = ["joint", "joint", "gripper"]
+    executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.0), dim_kinds=kinds)  # defaults: arms 0, grippers 5
+    forward = perfect_logits(torch.tensor([[[1, 1, -1]]]).repeat(1, 10, 1))  # arms +δ, gripper closes
+    first = executor.rollout_chunk(forward, torch.tensor([[1.0, 2.0, 0.04]]))
+    assert torch.allclose(first[0, -1], torch.tensor([1.10, 2.10, 0.02]))
+    # The arm lags by 3δ on dim 0 and is blocked 20δ behind on dim 1; an object holds the hand open at 3.5 cm.
+    measured = torch.tensor([[1.07, 1.90, 0.035]])
     second = executor.rollout_chunk(forward, measured)
-    assert second[0, 0, 0].item() == pytest.approx(1.11)  # continues from the commanded 1.10, no backwards drift
-    assert second[0, 0, 1].item() == pytest.approx(1.91)  # restarts from the measured 1.90
+    assert second[0, 0, 0].item() == pytest.approx(1.08)  # restarts from the measured state, as the labels do
+    assert second[0, 0, 1].item() == pytest.approx(1.91)
+    assert second[0, 0, 2].item() == pytest.approx(0.025 - 0.002)  # clamped to 5δ inside the opening: squeezes
+    # A tolerance keeps integrating on the last command inside it and clamps beyond it (no jump to the state).
+    lagged = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.0, reanchor_tolerance=5.0), dim_kinds=kinds)
+    lagged.rollout_chunk(forward, torch.tensor([[1.0, 2.0, 0.04]]))
+    second = lagged.rollout_chunk(forward, measured)
+    assert second[0, 0, 0].item() == pytest.approx(1.11)  # 3δ behind: continues from the commanded 1.10
+    assert second[0, 0, 1].item() == pytest.approx(1.96)  # 20δ behind: clamped to 5δ ahead of 1.90
+    with pytest.raises(ValueError, match="dim_kinds"):
+        TernaryExecutor(step, ExecutorConfig(), dim_kinds=["joint", "gripper"])
     executor.reset()
     assert executor.needs_chunk
-    assert torch.allclose(executor.rollout_chunk(forward, measured)[0, 0], measured[0] + 0.01)
+    restarted = executor.rollout_chunk(forward, measured)[0, 0]
+    assert torch.allclose(restarted, measured[0] + step * torch.tensor([1, 1, -1]))
 
 
 # Delta mode.
@@ -289,7 +312,9 @@ def test_bad_chunk_inputs_name_the_argument_and_shapes():
         ("return_to_zero_margin", 1.5),
         ("ema_alpha", 1.0),
         ("entropy_cap", 1.2),
-        ("reanchor_tolerance", 0.0),
+        ("reanchor_tolerance", -1.0),
+        ("gripper_reanchor_tolerance", float("nan")),
+        ("restart_ema", "yes"),
     ],
 )
 def test_invalid_executor_config_names_the_field(field, value):

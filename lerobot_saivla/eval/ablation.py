@@ -28,6 +28,10 @@ FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
     "N": ("inference", {str(n): {"cerebrum_interval": n} for n in (3, 5, 10)}),
     "stability": ("inference", {"on": {}, "off": STABILITY_OFF}),
     "ema": ("inference", {str(a): {"ema_alpha": a} for a in (0.8, 0.5, 0.0)}),  # the executor's EMA alone
+    # Arm targets restart on the measured state (with the EMA) at every chunk, or integrate on the last command
+    # within 5δ of it, the EMA carried over (the executor before the ternary oracle measured both).
+    "anchor": ("inference", {"measured": {"reanchor_tolerance": 0.0, "restart_ema": True},
+                             "lagged": {"reanchor_tolerance": 5.0, "restart_ema": False}}),
     "K": ("train", {str(k): {"chunk_size": k, "n_action_steps": k} for k in (5, 10, 20)}),
     "Nc": ("train", {str(n): {"pons_num_context_tokens": n} for n in (8, 16, 24, 32)}),
     "layers": ("train", {"last": {"cerebrum_layer_fractions": [1.0]}, "1": {"cerebrum_layer_fractions": [0.5]},
@@ -40,7 +44,7 @@ FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
 @dataclass
 class AblationConfig:
     """Args:
-    factor: one of `FACTORS` (N, stability, ema, K, Nc, layers, roi).
+    factor: one of `FACTORS` (N, stability, ema, anchor, K, Nc, layers, roi).
     base: evaluation settings; ``base.policy_path`` is the checkpoint that inference-time factors override.
     output_dir: one sub-folder per value, plus ``ablation_<factor>.{json,md,png}``.
     values: labels of `FACTORS[factor]` to run (default: all); or ``points`` to give {label: overrides} directly.

@@ -33,6 +33,7 @@ from lerobot_saivla.eval.probe import PolicyProbe
 logger = logging.getLogger(__name__)
 
 EPISODES_FILE = "episodes.jsonl"
+SETTINGS_FILE = "eval_settings.json"  # what the episodes in EPISODES_FILE were produced with (checked on resume)
 JITTER_DEADBAND = 1e-4  # rad: executed deltas below this count as "holding still" (float noise is not jitter)
 
 
@@ -111,6 +112,27 @@ def read_episodes(path: Path) -> list[dict]:
         except json.JSONDecodeError:
             logger.warning("Ignoring a damaged line of %s (an interrupted write): %.60s", path, line)
     return records
+
+
+def _check_settings(config: EvalConfig) -> None:
+    """Refuse to resume ``output_dir`` with other settings than its episodes were produced with."""
+    from lerobot_saivla.recording.meta import atomic_write_json
+
+    settings = json.loads(json.dumps({"policy_path": str(config.policy_path), "revision": config.revision,
+                                      "policy_overrides": config.policy_overrides, "seed": config.seed,
+                                      "image_size": list(config.image_size),
+                                      "episode_length": config.episode_length}))  # fmt: skip
+    path = config.output_dir / SETTINGS_FILE
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        changed = {k: (saved.get(k), v) for k, v in settings.items() if saved.get(k) != v}
+        if changed and (config.output_dir / EPISODES_FILE).exists():
+            differences = "; ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in changed.items())
+            raise ValueError(
+                f"{config.output_dir} holds episodes evaluated with other settings ({differences}); a resume would "
+                f"mix them. Use another --output-dir, or delete {EPISODES_FILE} there to start over."
+            )
+    atomic_write_json(path, settings)
 
 
 def _repair(path: Path) -> list[dict]:
@@ -240,6 +262,7 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     config.output_dir.mkdir(parents=True, exist_ok=True)
     episodes_path = config.output_dir / EPISODES_FILE
+    _check_settings(config)
     done = {(r["suite"], r["task_id"], r["run"], r["episode"]) for r in _repair(episodes_path)}
     joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
     env_config = SaiVLABimanualEnvConfig(
