@@ -128,12 +128,17 @@ def cpu_seconds(pid: int) -> float:
 
 
 def _last_step(output: Path) -> int | None:
-    steps = [int(p.name) for p in (output / "checkpoints").glob("[0-9]*")]
-    return max(steps) if steps else None
+    """Step of the last complete checkpoint: lerobot-train points ``checkpoints/last`` at it once it is saved."""
+    last = output / "checkpoints" / "last"
+    return int(last.resolve().name) if last.is_symlink() and last.resolve().name.isdigit() else None
 
 
-def _stop_on_sigterm(*_) -> None:
-    raise SystemExit("train_budget: SIGTERM (state saved; children stopped)")
+_STOP = {"requested": False}  # set by SIGTERM: every training stops right after its next checkpoint
+
+
+def _request_stop(*_) -> None:
+    _STOP["requested"] = True
+    print("train_budget: SIGTERM — each training stops after its next checkpoint (SIGINT: at once)", flush=True)
 
 
 def _default_sigint() -> None:
@@ -142,16 +147,18 @@ def _default_sigint() -> None:
 
 
 def train(args, state: dict) -> None:
-    """Every run to its CPU budget, ``--parallel`` at a time, one thread each (resumable: SIGTERM / SIGINT stop
-    the children and keep each run's CPU time; a stopped run continues from its last checkpoint)."""
+    """Every run to its CPU budget, ``--parallel`` at a time, one thread each. Resumable: SIGTERM stops each
+    training right after its next checkpoint (no CPU spent on steps that are not saved), SIGINT stops them at
+    once; either way each run's CPU time is kept and a rerun continues from its last checkpoint."""
     budget = 60 * args.budget_cpu_min
-    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    signal.signal(signal.SIGTERM, _request_stop)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     queue = [run for run in _runs(args) if not state["runs"].get(run[0], {}).get("trained")]
     running: dict[str, tuple[subprocess.Popen, float]] = {}
+    stop_after: dict[str, int] = {}  # run -> its last checkpoint step when the stop was requested
     try:
         while queue or running:
-            while queue and len(running) < args.parallel:
+            while queue and len(running) < args.parallel and not _STOP["requested"]:
                 name, variant, seed = queue.pop(0)
                 record = state["runs"].setdefault(name, {"variant": variant, "seed": seed, "cpu_s": 0.0,
                                                          "wall_s": 0.0, "launches": 0, "trained": False})  # fmt: skip
@@ -168,6 +175,16 @@ def train(args, state: dict) -> None:
                 if not finished:
                     record["cpu_s"] = cpu_before + cpu_seconds(process.pid)
                 record["wall_s"] = wall_before + time.perf_counter() - started
+                if _STOP["requested"] and not finished:
+                    step = _last_step(args.work_dir / "train" / name) or 0
+                    if step > stop_after.setdefault(name, step):
+                        process.send_signal(signal.SIGINT)
+                        process.wait(timeout=120)
+                        del running[name]
+                        print(
+                            f"{name}: stopped after checkpoint {step}, {record['cpu_s'] / 60:.1f} CPU-min", flush=True
+                        )
+                        continue
                 if finished and process.returncode != 0:
                     raise RuntimeError(f"{name}: lerobot-train exited with {process.returncode}; see "
                                        f"{args.work_dir}/train_{name}.log (rerun to resume)")  # fmt: skip
@@ -181,6 +198,8 @@ def train(args, state: dict) -> None:
                     print(f"{name}: {record['cpu_s'] / 60:.1f} CPU-min ({record['wall_s'] / 60:.1f} min wall), "
                           f"last checkpoint at step {record['checkpoint_step']}", flush=True)  # fmt: skip
             _save_state(args.work_dir, state)
+            if _STOP["requested"] and not running:
+                return
     finally:
         for process, *_ in running.values():
             process.send_signal(signal.SIGINT)
