@@ -36,27 +36,35 @@ ONE_HOT_LOGIT = 20.0  # a label's logit; the others 0: p(label) ≈ 1 at τ = 0.
 VARIANTS = {
     "expert": "the scripted expert's own targets (no tokenizer, no executor)",
     "ternary": "labels anchored on the measured state (as trained); this version's executor: the checkpoint's "
-    "τ / hysteresis / entropy cap / EMA, arm targets restart on the measured state and the EMA restarts at every "
-    "chunk, gripper targets clamped within 5δ of the measured opening",
-    "ternary_no_ema": "as `ternary`, EMA off (ema_alpha 0)",
-    "ternary_ema_carry": "as `ternary`, the EMA state carried over between chunks (restart_ema false)",
-    "ternary_anchor_2": "as `ternary`, arm targets clamped within 2δ of the measured state (reanchor_tolerance 2): "
-    "a smaller jump back at chunk starts",
+    "τ / hysteresis / entropy cap / EMA; at every chunk arm targets re-anchor on the measured state and the EMA's "
+    "debt is cancelled, both paid over the first 10 steps (target and speed continuous); gripper targets clamped "
+    "within 5δ of the measured opening",
+    "ternary_at_once": "as `ternary`, the re-anchoring done at once: the target steps back to the measured state "
+    "and the EMA restarts (reanchor_steps 0)",
+    "ternary_no_ema": "as `ternary_at_once`, EMA off (ema_alpha 0)",
+    "ternary_ema_carry": "as `ternary_at_once`, the EMA state carried over between chunks (restart_ema false)",
+    "ternary_anchor_2": "as `ternary_at_once`, arm targets clamped within 2δ of the measured state "
+    "(reanchor_tolerance 2)",
     "ternary_lagged_anchor": "the previous executor: arm targets integrate on the last command within 5δ of the "
     "measured state (reanchor_tolerance 5), EMA carried over",
-    "ternary_gripper_reset": "as `ternary`, gripper targets restart on the measured opening too "
+    "ternary_gripper_reset": "as `ternary_at_once`, gripper targets restart on the measured opening too "
     "(gripper_reanchor_tolerance 0)",
-    "ternary_command_anchor": "labels anchored on the last commanded target instead of the measured state",
-    "ternary_half_step": "as `ternary` with half the tokenizer's steps δ and deadbands (0.5° joints)",
+    "ternary_command_anchor": "as `ternary_at_once`, labels anchored on the last commanded target instead of the "
+    "measured state",
+    "ternary_half_step": "as `ternary_at_once` with half the tokenizer's steps δ and deadbands (0.5° joints)",
 }
-ANCHORING = ("reanchor_tolerance", "gripper_reanchor_tolerance", "restart_ema")  # ExecutorConfig defaults
+AT_ONCE = {"reanchor_steps": 0}
 CHANGED = {  # row -> executor settings changed from `ternary`'s
-    "ternary_no_ema": {"ema_alpha": 0.0},
-    "ternary_ema_carry": {"restart_ema": False},
-    "ternary_anchor_2": {"reanchor_tolerance": 2.0},
-    "ternary_lagged_anchor": {"reanchor_tolerance": 5.0, "restart_ema": False},
-    "ternary_gripper_reset": {"gripper_reanchor_tolerance": 0.0},
+    "ternary_at_once": AT_ONCE,
+    "ternary_no_ema": {**AT_ONCE, "ema_alpha": 0.0},
+    "ternary_ema_carry": {**AT_ONCE, "restart_ema": False},
+    "ternary_anchor_2": {**AT_ONCE, "reanchor_tolerance": 2.0},
+    "ternary_lagged_anchor": {**AT_ONCE, "reanchor_tolerance": 5.0, "restart_ema": False},
+    "ternary_gripper_reset": {**AT_ONCE, "gripper_reanchor_tolerance": 0.0},
+    "ternary_command_anchor": AT_ONCE,
+    "ternary_half_step": AT_ONCE,
 }
+ANCHORING = ("reanchor_tolerance", "gripper_reanchor_tolerance", "restart_ema", "reanchor_steps")  # ExecutorConfig
 
 
 def _executor_config(policy_config, variant: str):
@@ -232,7 +240,7 @@ def to_markdown(report: dict) -> str:
         + ", ".join(f"{k} {v}" for k, v in report["executor"].items())
         + "; anchoring (this version's defaults): "
         + ", ".join(f"{k} {v}" for k, v in report["anchoring"].items())
-        + f"; wall time {report['wall_s']:.0f} s.",
+        + f"; wall time of the last invocation {report['wall_s']:.0f} s (finished episodes are reused).",
         "",
         "| row | " + " | ".join(f"{s}/{t}" for s, t in tasks) + " | mean success | jitter | jerk rad/s³ |",
         "| --- | " + " | ".join("---" for _ in tasks) + " | --- | --- | --- |",

@@ -114,6 +114,8 @@ class SaiVLAConfig(PreTrainedConfig):
             steps δ of the measured state (0: restart on it, as the labels are anchored; see executor.py).
         gripper_reanchor_tolerance: the same for gripper dimensions (a holding hand keeps squeezing up to 5δ).
         restart_ema: the EMA restarts at every chunk with the targets (the new labels include what it owed).
+        reanchor_steps: the re-anchoring is paid over the chunk's first M steps (target and speed continuous);
+            0 re-anchors at once.
 
         optimizer_*: AdamW (paper: lr 1e-4, weight decay 0.05, gradient clipping 1.0).
         scheduler_*: linear warmup (paper: 2k steps) then cosine decay.
@@ -218,6 +220,7 @@ class SaiVLAConfig(PreTrainedConfig):
     reanchor_tolerance: float = 0.0  # arm targets restart on the measured state at every chunk (labels' anchor)
     gripper_reanchor_tolerance: float = 5.0  # gripper targets stay within 5δ of the measured opening
     restart_ema: bool = True  # the EMA restarts at every chunk (the new chunk's labels include its debt)
+    reanchor_steps: int = 10  # pay the re-anchoring over the chunk's first M steps (0: at once, a step back)
     entropy_cap: float = 0.9  # Hmax in nats; higher-entropy steps are uncertain (paper: 0.9)
 
     # Training preset.

@@ -21,9 +21,11 @@ integrates from there. Arm joints use 0 by default: the target restarts on the m
 integrating on the last command instead adds the tracking lag twice (the labels already catch it up), which the
 ternary oracle measures as the largest loss of the interface (`benchmarks/ternary_oracle.py`). Grippers use
 ``gripper_reanchor_tolerance`` (5δ): a closed hand holding an object stays open by the object's width, and a reset
-would release the squeeze at every chunk; the clamp keeps up to 5δ of it and bounds the wind-up. The EMA restarts
-at every chunk too (``restart_ema``): the motion it still owed is in the new chunk's labels, which start from the
-measured state; carried over, it would be executed twice.
+would release the squeeze at every chunk; the clamp keeps up to 5δ of it and bounds the wind-up. The EMA's debt
+(the α/(1-α)·u it would still execute) is cancelled too (``restart_ema``): it is in the new chunk's labels, which
+start from the measured state; carried over, it would be executed twice. Rather than stepping the target back at
+once, both corrections are paid over the chunk's first ``reanchor_steps`` steps, so target and speed stay
+continuous.
 
 Decision memory Δ̂, EMA state u and the commanded target persist across chunks within an episode; call
 `reset` between episodes. Class index c in {0, 1, 2} is the decision c - 1 in {-1, 0, +1}.
@@ -57,8 +59,12 @@ class ExecutorConfig:
             chunk).
         gripper_reanchor_tolerance: the same for gripper dimensions (`dim_kinds`), > 0 so that a hand holding
             an object keeps squeezing it.
-        restart_ema: reset the EMA state u to 0 at every chunk (absolute mode), as the targets restart on the
-            measured state; False carries it over.
+        restart_ema: cancel the EMA's debt at every chunk (absolute mode; the new labels include it): u restarts
+            at 0, or with ``reanchor_steps`` the debt α/(1-α)·u is paid with the re-anchoring; False executes it
+            on top (the double count of the executor before this one).
+        reanchor_steps: M > 0 (default 10) keeps the target and the EMA continuous at a chunk start and pays the
+            correction in M equal parts over the chunk's first M steps; 0 moves the target to its re-anchored
+            value at once (a step back by the tracking lag at every chunk: 2.5× the jitter in the ternary oracle).
         delta_actions: output per-step deltas u_t instead of absolute targets (LIBERO-style datasets).
     """
 
@@ -71,6 +77,7 @@ class ExecutorConfig:
     reanchor_tolerance: float = 0.0
     gripper_reanchor_tolerance: float = 5.0
     restart_ema: bool = True
+    reanchor_steps: int = 10
     delta_actions: bool = False
 
     def __post_init__(self) -> None:
@@ -101,6 +108,10 @@ class ExecutorConfig:
                     f"`{name}` is in steps δ and must be >= 0 (0: restart on the measured state at every chunk, "
                     f"math.inf: never re-anchor); got {getattr(self, name)!r}."
                 )
+        if isinstance(self.reanchor_steps, bool) or not isinstance(self.reanchor_steps, int) or self.reanchor_steps < 0:
+            raise ValueError(
+                f"`reanchor_steps` must be an int >= 0 (0: re-anchor at once); got {self.reanchor_steps!r}."
+            )
         for name in ("restart_ema", "delta_actions"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be a bool; got {getattr(self, name)!r}.")
@@ -176,6 +187,8 @@ class TernaryExecutor:
         self._probs: Tensor | None = None  # (B, K, D, 3) probabilities of the current chunk
         self._chunk_step: Tensor | None = None  # (D,) δ on the chunk's device and dtype
         self._index = 0  # next step of the current chunk
+        self._correction: Tensor | None = None  # (B, D) per-step share of a spread re-anchoring
+        self._correction_left = 0  # steps of it still to pay
 
     @property
     def remaining(self) -> int:
@@ -241,8 +254,8 @@ class TernaryExecutor:
     def start_chunk(self, logits: Tensor, measured_state: Tensor | None) -> None:
         """Store a new chunk of logits (B, K, D, 3) and anchor the integration (absolute mode).
 
-        Steps left over from the previous chunk are dropped; the decision memory carries over, and the EMA
-        too unless ``restart_ema``.
+        Steps left over from the previous chunk are dropped; the decision memory carries over, the EMA too,
+        except that with ``restart_ema`` its debt is cancelled (u = 0, or paid with a spread re-anchoring).
 
         Args:
             logits: (B, K, D, 3) ParaCAT logits of one forward.
@@ -251,6 +264,7 @@ class TernaryExecutor:
                 is brought back to within its re-anchor tolerance·δ of it (a clamp).
         """
         dim = self.action_dim
+        correction = None  # (B, D) re-anchoring spread over `reanchor_steps` steps
         logits = check_shape(
             "logits",
             logits,
@@ -294,17 +308,25 @@ class TernaryExecutor:
                     torch.tensor(config.reanchor_tolerance, dtype=dtype, device=device),
                 )  # (D,)
                 bound = tolerance * step  # (D,) inf never re-anchors
-                self._target = torch.maximum(torch.minimum(target, state + bound), state - bound)
+                anchored = torch.maximum(torch.minimum(target, state + bound), state - bound)  # (B, D)
+                if self.config.reanchor_steps:
+                    correction = target - anchored  # (B, D) paid over the first reanchor_steps steps
+                else:
+                    self._target = anchored
         restart = self.config.restart_ema and not self.config.delta_actions
         if self._decision is None or self._ema is None:
             self._decision = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D)
             self._ema = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D)
-        elif restart:
-            self._decision = self._decision.to(device=device, dtype=dtype)
-            self._ema = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D) the labels re-cover its debt
         else:
             self._decision = self._decision.to(device=device, dtype=dtype)
             self._ema = self._ema.to(device=device, dtype=dtype)
+            if restart and correction is not None:  # the EMA's debt α/(1-α)·u, paid with the re-anchoring
+                alpha = self._per_sample("ema_alpha", batch, device, dtype)
+                correction = correction + self._ema * alpha / (1.0 - alpha)
+            elif restart:
+                self._ema = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D) the labels re-cover its debt
+        self._correction = None if correction is None else correction / self.config.reanchor_steps  # (B, D)
+        self._correction_left = 0 if correction is None else self.config.reanchor_steps
         self._probs = probs
         self._chunk_step = step
         self._index = 0
@@ -327,6 +349,9 @@ class TernaryExecutor:
         if self.config.delta_actions:
             return self._ema.clone()
         self._target = self._target + self._ema  # (B, D)
+        if self._correction_left > 0:
+            self._target = self._target - self._correction
+            self._correction_left -= 1
         return self._target.clone()
 
     def rollout_chunk(self, logits: Tensor, measured_state: Tensor | None) -> Tensor:

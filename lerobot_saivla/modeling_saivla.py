@@ -72,6 +72,7 @@ def executor_config(config: SaiVLAConfig, conservative: bool = False) -> Executo
         reanchor_tolerance=config.reanchor_tolerance,
         gripper_reanchor_tolerance=config.gripper_reanchor_tolerance,
         restart_ema=config.restart_ema,
+        reanchor_steps=config.reanchor_steps,
         delta_actions=config.delta_actions,
     )
 

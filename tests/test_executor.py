@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -124,11 +125,32 @@ def test_ema_lags_constant_speed_by_alpha_over_one_minus_alpha_and_settles(alpha
     assert abs((executed[-1] - executed[-2]).item()) / step.item() < 1e-4
 
 
+@pytest.mark.parametrize("alpha", [0.0, 0.5])
+def test_a_spread_reanchoring_never_steps_back_and_joins_the_immediate_one(alpha):
+    """A robot 3δ behind its command: re-anchoring at once steps the target back; spread over M steps the target
+    keeps moving forward and ends where the immediate re-anchoring (EMA restarted) goes."""
+    step, lagging = torch.tensor([0.01]), torch.tensor([[0.07]])
+    forward = perfect_logits(torch.ones(1, 20, 1).long())
+    paths = {}
+    for steps in (0, 3):
+        executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=alpha, reanchor_steps=steps))
+        first = executor.rollout_chunk(forward[:, :10], torch.zeros(1, 1))
+        assert first[0, -1, 0].item() == pytest.approx(0.10 - 0.01 * alpha / (1 - alpha) * (1 - alpha**10), abs=1e-6)
+        paths[steps] = torch.cat([first[0, -1:, 0], executor.rollout_chunk(forward, lagging)[0, :, 0]])  # (21,)
+    assert paths[0].diff()[0] < 0  # at once: a step back by the lag
+    assert (paths[3].diff() > -1e-3 * 0.01).all()  # spread: never backwards (holds while the lag is paid)
+    assert paths[3][-1].item() == pytest.approx(paths[0][-1].item(), abs=0.01 * 0.01)
+    if alpha == 0.0:
+        assert torch.allclose(paths[3][3:], paths[0][3:])  # equal once the M = 3 steps are paid
+    with pytest.raises(ValueError, match="reanchor_steps"):
+        ExecutorConfig(reanchor_steps=-1)
+
+
 def test_the_ema_restarts_at_every_chunk_unless_told_to_carry_it_over():
     step, alpha = torch.tensor([0.01]), 0.8
     forward = perfect_logits(torch.ones(1, 20, 1).long())
     for restart in (True, False):
-        executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=alpha, restart_ema=restart))
+        executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=alpha, restart_ema=restart, reanchor_steps=0))
         first = executor.rollout_chunk(forward, torch.zeros(1, 1))
         second = executor.rollout_chunk(forward, first[:, -1])  # the robot tracks its command
         owed = alpha * (1 - alpha**20) * 0.01  # the first chunk's EMA state u at its last step, times α
@@ -230,7 +252,8 @@ def test_decide_is_vectorised_over_batch_and_dims():
 def test_arm_targets_restart_on_the_measured_state_and_a_holding_gripper_keeps_its_squeeze():
     step = torch.tensor([0.01, 0.01, 0.002])
     kinds = ["joint", "joint", "gripper"]
-    executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.0), dim_kinds=kinds)  # defaults: arms 0, grippers 5
+    at_once = ExecutorConfig(ema_alpha=0.0, reanchor_steps=0)  # tolerances: the defaults (arms 0, grippers 5δ)
+    executor = TernaryExecutor(step, at_once, dim_kinds=kinds)
     forward = perfect_logits(torch.tensor([[[1, 1, -1]]]).repeat(1, 10, 1))  # arms +δ, gripper closes
     first = executor.rollout_chunk(forward, torch.tensor([[1.0, 2.0, 0.04]]))
     assert torch.allclose(first[0, -1], torch.tensor([1.10, 2.10, 0.02]))
@@ -241,7 +264,7 @@ def test_arm_targets_restart_on_the_measured_state_and_a_holding_gripper_keeps_i
     assert second[0, 0, 1].item() == pytest.approx(1.91)
     assert second[0, 0, 2].item() == pytest.approx(0.025 - 0.002)  # clamped to 5δ inside the opening: squeezes
     # A tolerance keeps integrating on the last command inside it and clamps beyond it (no jump to the state).
-    lagged = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.0, reanchor_tolerance=5.0), dim_kinds=kinds)
+    lagged = TernaryExecutor(step, replace(at_once, reanchor_tolerance=5.0), dim_kinds=kinds)
     lagged.rollout_chunk(forward, torch.tensor([[1.0, 2.0, 0.04]]))
     second = lagged.rollout_chunk(forward, measured)
     assert second[0, 0, 0].item() == pytest.approx(1.11)  # 3δ behind: continues from the commanded 1.10

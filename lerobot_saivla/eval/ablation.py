@@ -28,10 +28,13 @@ FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
     "N": ("inference", {str(n): {"cerebrum_interval": n} for n in (3, 5, 10)}),
     "stability": ("inference", {"on": {}, "off": STABILITY_OFF}),
     "ema": ("inference", {str(a): {"ema_alpha": a} for a in (0.8, 0.5, 0.0)}),  # the executor's EMA alone
-    # Arm targets restart on the measured state (with the EMA) at every chunk, or integrate on the last command
-    # within 5δ of it, the EMA carried over (the executor before the ternary oracle measured both).
-    "anchor": ("inference", {"measured": {"reanchor_tolerance": 0.0, "restart_ema": True},
-                             "lagged": {"reanchor_tolerance": 5.0, "restart_ema": False}}),
+    # Arm targets re-anchor on the measured state at every chunk with the EMA's debt cancelled, paid over 10 steps
+    # (this version) or at once; or they integrate on the last command within 5δ of it, the EMA carried over (the
+    # executor before the ternary oracle measured them).
+    "anchor": ("inference", {
+        "measured": {"reanchor_tolerance": 0.0, "restart_ema": True, "reanchor_steps": 10},
+        "at_once": {"reanchor_tolerance": 0.0, "restart_ema": True, "reanchor_steps": 0},
+        "lagged": {"reanchor_tolerance": 5.0, "restart_ema": False, "reanchor_steps": 0}}),
     "K": ("train", {str(k): {"chunk_size": k, "n_action_steps": k} for k in (5, 10, 20)}),
     "Nc": ("train", {str(n): {"pons_num_context_tokens": n} for n in (8, 16, 24, 32)}),
     "layers": ("train", {"last": {"cerebrum_layer_fractions": [1.0]}, "1": {"cerebrum_layer_fractions": [0.5]},
