@@ -313,42 +313,48 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         rerun.close()
     for env in envs_cache.values():
         env.close()
-    results = aggregate(config, policy, probe, CONTROL_FPS)
+    previous = config.output_dir / "results.json"
+    previous_compute = json.loads(previous.read_text())["compute"] if previous.is_file() else None
+    results = aggregate(config, policy, probe, CONTROL_FPS, previous_compute)
     results["probe_wall"] = timing
     write_reports(config.output_dir, results)
     return results
 
 
-def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int) -> dict:
+def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous_compute: dict | None = None) -> dict:
     """Per task and suite: mean ± std over runs of success, jitter, jerk, interventions, errors; latency, FLOPs,
-    f_fwd, f_eff, C and SR_cn."""
+    f_fwd, f_eff, C and SR_cn. FLOPs and latency are measured by ``probe`` on this invocation's forwards; when a
+    resumed evaluation had nothing left to run, they are ``previous_compute`` (the last report's)."""
     records = read_episodes(config.output_dir / EPISODES_FILE)
     records = [r for r in records if r["suite"] in config.suites and r["task_id"] in config.suites[r["suite"]]]
     policy_config = policy.config
     steps_per_forward = int(getattr(policy_config, "n_action_steps", 1) or 1)
     interval = int(policy_config.cerebrum_interval) if probe.is_saivla else None
     f_fwd = fps / steps_per_forward
-    flops_brain = float(probe.flops_per_sample["cerebrum"] or 0.0)
-    flops_cere = float(probe.flops_per_sample["cerebellum"] or 0.0)
-    budget = compute_budget(f_fwd, interval, flops_brain, flops_cere, fps)
-    latency = {
-        role: {
-            "median_ms_per_call": 1000 * statistics.median(values) if values else None,
-            "calls": probe.calls[role],
-            "batch": statistics.median(probe.batch[role]) if probe.batch[role] else None,
+    if previous_compute is not None and not any(probe.calls.values()):
+        compute = previous_compute  # every episode was already evaluated: nothing was measured now
+    else:
+        flops_brain = float(probe.flops_per_sample["cerebrum"] or 0.0)
+        flops_cere = float(probe.flops_per_sample["cerebellum"] or 0.0)
+        budget = compute_budget(f_fwd, interval, flops_brain, flops_cere, fps)
+        latency = {
+            role: {
+                "median_ms_per_call": 1000 * statistics.median(values) if values else None,
+                "calls": probe.calls[role],
+                "batch": statistics.median(probe.batch[role]) if probe.batch[role] else None,
+            }
+            for role, values in probe.latency_s.items()
         }
-        for role, values in probe.latency_s.items()
-    }
-    compute = {
-        "f_fwd": f_fwd,
-        "f_eff": steps_per_forward * f_fwd,
-        "steps_per_forward": steps_per_forward,
-        "cerebrum_interval": interval,
-        "flops_brain_once": flops_brain,
-        "flops_cere_per_fwd": flops_cere,
-        **budget,
-        "latency": latency,
-    }
+        compute = {
+            "f_fwd": f_fwd,
+            "f_eff": steps_per_forward * f_fwd,
+            "steps_per_forward": steps_per_forward,
+            "cerebrum_interval": interval,
+            "flops_brain_once": flops_brain,
+            "flops_cere_per_fwd": flops_cere,
+            **budget,
+            "latency": latency,
+        }
     tasks = {}
     for suite, ids in config.suites.items():
         for task_id in ids:
@@ -373,8 +379,11 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int) -> dict:
                                "orientation_error_median")
             }  # fmt: skip
             summary["error_distribution"] = _error_distribution(mine)
-            sr_cn = [compute_normalized_success(run["success"], budget["C_flops_per_s"]) for run in per_run.values()]
-            summary["sr_cn"] = mean_std(sr_cn) if budget["C_flops_per_s"] > 0 else mean_std([])
+            budget = compute["C_flops_per_s"]
+            sr_cn = (
+                [compute_normalized_success(run["success"], budget) for run in per_run.values()] if budget > 0 else []
+            )
+            summary["sr_cn"] = mean_std(sr_cn)
             tasks[f"{suite}/{task_id}"] = {"suite": suite, "task_id": task_id, "runs": per_run, "summary": summary}
     return {
         "policy": config.policy_path,
