@@ -11,7 +11,9 @@ CPU time stays fair when ``--parallel`` trainings or other jobs share the machin
 ``--save-freq`` steps) is evaluated. The Stage-A cache is built once, its cost reported separately.
 
 Resumable: ``<work-dir>/state.json`` holds each run's CPU seconds and status; a killed training continues from its last
-checkpoint with the rest of its budget, and the evaluation keeps finished episodes.
+checkpoint with the rest of its budget (SIGTERM stops each training right after its next checkpoint, so no CPU is
+spent on unsaved steps), and the evaluation keeps finished episodes. ``--saivla-eval-override`` sets inference
+settings of the saivla variants' evaluation (e.g. ``reanchor_tolerance=0`` for a checkpoint saved before that default).
 
     saivla generate --root /work/runs/standard_256 --repo-id local/saivla_standard --set standard --image-size 256 256
     python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/compare \
