@@ -151,7 +151,14 @@ class TernaryExecutor:
                 f"`dim_kinds` must name the kind of each of the D={step.numel()} dimensions; got {len(dim_kinds)} "
                 f"({list(dim_kinds)}). Pass the tokenizer's calibration.dim_kinds."
             )
-        self._gripper = torch.tensor([kind == "gripper" for kind in dim_kinds or [""] * step.numel()])  # (D,) bool
+        gripper = torch.tensor([kind == "gripper" for kind in dim_kinds or [""] * step.numel()])  # (D,) bool
+        # (D,) re-anchoring bound in physical units (inf never re-anchors); the settings are fixed per executor.
+        tolerance = torch.where(
+            gripper,
+            torch.tensor(config.gripper_reanchor_tolerance, dtype=torch.float64),
+            torch.tensor(config.reanchor_tolerance, dtype=torch.float64),
+        )
+        self._reanchor_bound = self._step.double() * tolerance  # float64: one rounding when cast to the chunk's dtype
         self.conservative: Tensor | None = None  # (B,) bool, set by set_conservative; None: all normal
         self.reset()
 
@@ -301,13 +308,7 @@ class TernaryExecutor:
                 self._target = state.clone()
             else:
                 target = self._target.to(device=device, dtype=dtype)  # (B, D)
-                config = self.config
-                tolerance = torch.where(
-                    self._gripper.to(device),
-                    torch.tensor(config.gripper_reanchor_tolerance, dtype=dtype, device=device),
-                    torch.tensor(config.reanchor_tolerance, dtype=dtype, device=device),
-                )  # (D,)
-                bound = tolerance * step  # (D,) inf never re-anchors
+                bound = self._reanchor_bound.to(device=device, dtype=dtype)  # (D,)
                 anchored = torch.maximum(torch.minimum(target, state + bound), state - bound)  # (B, D)
                 if self.config.reanchor_steps:
                     correction = target - anchored  # (B, D) paid over the first reanchor_steps steps
