@@ -13,7 +13,13 @@ CPU time stays fair when ``--parallel`` trainings or other jobs share the machin
 Resumable: ``<work-dir>/state.json`` holds each run's CPU seconds and status; a killed training continues from its last
 checkpoint with the rest of its budget (SIGTERM stops each training right after its next checkpoint, so no CPU is
 spent on unsaved steps), and the evaluation keeps finished episodes. ``--saivla-eval-override`` sets inference
-settings of the saivla variants' evaluation (e.g. ``reanchor_tolerance=0`` for a checkpoint saved before that default).
+settings of the saivla variants' evaluation (e.g. ``reanchor_tolerance=0`` for a checkpoint saved before that default),
+``--saivla-train-override`` their first training launch's (e.g. ``scheduler_decay_steps`` sized to a larger budget).
+Raising ``--budget-cpu-min`` continues trained runs from their last checkpoint.
+
+Learning curve (stage ``curve``): the driver records the CPU time of every checkpoint and keeps the first one after
+every ``--keep-every-cpu-min`` (deleting the others' files as it goes: ACT saves 0.6 GB per checkpoint); ``curve``
+evaluates those cheaply and plots success and position error against training CPU-minutes.
 
     saivla generate --root /work/runs/standard_256 --repo-id local/saivla_standard --set standard --image-size 256 256
     python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/compare \
@@ -28,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -119,14 +126,58 @@ def train_command(args, name: str, variant: str, seed: int) -> list[str]:
             f"--dataset.root={args.dataset_root}", f"--output_dir={output}", f"--steps={args.max_steps}",
             f"--batch_size={args.batch_size}", "--num_workers=0", f"--save_freq={args.save_freq}", "--log_freq=50",
             f"--seed={seed}", "--wandb.enable=false", f"--job_name={name}"]  # fmt: skip
+    if variant in NEEDS_CACHE:  # policy settings of a first launch; a resumed run keeps its saved config
+        command += [f"--policy.{field}={value}" for field, value in _pairs(args.saivla_train_override)]
     episodes = training_episodes(args)
     return command if episodes is None else [*command, f"--dataset.episodes={episodes}"]
+
+
+def _pairs(overrides: list[str]) -> list[tuple[str, str]]:
+    pairs = [item.split("=", 1) for item in overrides]
+    bad = [item for item, pair in zip(overrides, pairs, strict=True) if len(pair) != 2 or not pair[0]]
+    if bad:
+        raise SystemExit(f"Overrides must be NAME=VALUE (e.g. scheduler_decay_steps=20000); got {bad}.")
+    return [(name, value) for name, value in pairs]
 
 
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a running process (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _checkpoints(output: Path) -> dict[int, Path]:
+    """Step → folder of the saved checkpoints (lerobot-train pads the step to the digits of ``--steps``)."""
+    folder = output / "checkpoints"
+    if not folder.is_dir():
+        return {}
+    return {int(p.name): p for p in folder.iterdir() if p.name.isdigit() and not p.is_symlink()}
+
+
+def prune_checkpoints(output: Path, checkpoint_cpu_s: dict[str, float], keep_every_s: float) -> list[int]:
+    """Free the disk a long run would fill (ACT: 0.6 GB per checkpoint): delete every checkpoint but the last one
+    and, for the learning curve, the first one at or after each multiple of ``keep_every_s`` CPU seconds (of
+    those only ``pretrained_model`` stays: the optimizer state is needed to resume, and only the last one resumes).
+    Checkpoints without a recorded CPU time (saved before it was recorded) are left alone. Returns the deleted steps.
+    """
+    last = _last_step(output)
+    recorded = sorted((int(step), cpu) for step, cpu in checkpoint_cpu_s.items())
+    keep, mark = set(), 0.0
+    for step, cpu in recorded:
+        if keep_every_s > 0 and cpu >= mark:
+            keep.add(step)
+            mark = (cpu // keep_every_s + 1) * keep_every_s
+    deleted, folders = [], _checkpoints(output)
+    for step, _ in recorded:
+        folder = folders.get(step)
+        if step == last or folder is None:
+            continue
+        if step in keep:
+            shutil.rmtree(folder / "training_state", ignore_errors=True)
+        else:
+            shutil.rmtree(folder)
+            deleted.append(step)
+    return deleted
 
 
 def _last_step(output: Path) -> int | None:
@@ -148,6 +199,32 @@ def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+def needs_training(record: dict | None, budget_s: float, work_dir: Path) -> bool:
+    """Whether a run has budget left. A run trained to a smaller budget continues from its last checkpoint when
+    ``--budget-cpu-min`` is raised (its evaluation of the earlier checkpoint is kept as ``eval/<name>@<step>``);
+    one that reached ``--max-steps`` is done."""
+    if record is None or not record["trained"]:
+        return True
+    if record.get("reached_max_steps") or record["cpu_s"] >= budget_s:
+        return False
+    name = f"{record['variant']}_seed{record['seed']}"
+    evaluated = work_dir / "eval" / name
+    if evaluated.is_dir():
+        evaluated.rename(evaluated.with_name(f"{name}@{record.get('checkpoint_step')}"))
+    record["trained"] = False
+    return True
+
+
+def _record_checkpoint(args, name: str, record: dict) -> None:
+    """Note the CPU time at which each checkpoint appeared (the learning curve's x axis) and prune older ones."""
+    step = _last_step(args.work_dir / "train" / name)
+    checkpoint_cpu_s = record.setdefault("checkpoint_cpu_s", {})
+    if step is None or str(step) in checkpoint_cpu_s:
+        return
+    checkpoint_cpu_s[str(step)] = round(record["cpu_s"], 2)
+    prune_checkpoints(args.work_dir / "train" / name, checkpoint_cpu_s, 60 * args.keep_every_cpu_min)
+
+
 def train(args, state: dict) -> None:
     """Every run to its CPU budget, ``--parallel`` at a time, one thread each. Resumable: SIGTERM stops each
     training right after its next checkpoint (no CPU spent on steps that are not saved), SIGINT stops them at
@@ -155,7 +232,7 @@ def train(args, state: dict) -> None:
     budget = 60 * args.budget_cpu_min
     signal.signal(signal.SIGTERM, _request_stop)
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    queue = [run for run in _runs(args) if not state["runs"].get(run[0], {}).get("trained")]
+    queue = [run for run in _runs(args) if needs_training(state["runs"].get(run[0]), budget, args.work_dir)]
     running: dict[str, tuple[subprocess.Popen, float]] = {}
     stop_after: dict[str, int] = {}  # run -> its last checkpoint step when the stop was requested
     try:
@@ -177,6 +254,7 @@ def train(args, state: dict) -> None:
                 if not finished:
                     record["cpu_s"] = cpu_before + cpu_seconds(process.pid)
                 record["wall_s"] = wall_before + time.perf_counter() - started
+                _record_checkpoint(args, name, record)
                 if _STOP["requested"] and not finished:
                     step = _last_step(args.work_dir / "train" / name) or 0
                     if step > stop_after.setdefault(name, step):
@@ -194,7 +272,7 @@ def train(args, state: dict) -> None:
                     if not finished:
                         process.send_signal(signal.SIGINT)
                         process.wait(timeout=120)
-                    record["trained"] = True
+                    record["trained"], record["reached_max_steps"] = True, finished
                     record["checkpoint_step"] = _last_step(args.work_dir / "train" / name)
                     del running[name]
                     print(f"{name}: {record['cpu_s'] / 60:.1f} CPU-min ({record['wall_s'] / 60:.1f} min wall), "
@@ -209,30 +287,139 @@ def train(args, state: dict) -> None:
         _save_state(args.work_dir, state)
 
 
-def evaluate(args, state: dict) -> None:
-    """Every trained run through `saivla eval`, ``--parallel`` at a time (resumable: finished episodes are kept)."""
-    queue = [name for name, *_ in _runs(args)]
-    running = []
+def _eval_command(args, state: dict, name: str, checkpoint: Path, output: Path, runs: int, episodes: int) -> list:
+    command = [str(BIN / "saivla"), "eval", "--policy-path", str(checkpoint), "--output-dir", str(output),
+               "--tasks", *args.tasks, "--runs", str(runs), "--episodes", str(episodes),
+               "--batch-size", str(args.eval_batch_size)]  # fmt: skip
+    if args.episode_length:
+        command += ["--episode-length", str(args.episode_length)]
+    if args.saivla_eval_override and state["runs"][name]["variant"] in NEEDS_CACHE:
+        command += ["--policy-override", *args.saivla_eval_override]
+    return command
+
+
+def _run_all(args, jobs: list[tuple[str, list[str]]]) -> None:
+    """Run (log name, command) jobs ``--parallel`` at a time, one thread each; raise on the first failure."""
+    queue, running = list(jobs), []
     while queue or running:
         while queue and len(running) < args.parallel:
-            name = queue.pop(0)
-            checkpoint = args.work_dir / "train" / name / "checkpoints" / "last" / "pretrained_model"
-            command = [str(BIN / "saivla"), "eval", "--policy-path", str(checkpoint), "--output-dir",
-                       str(args.work_dir / "eval" / name), "--tasks", *args.tasks, "--runs", str(args.runs),
-                       "--episodes", str(args.episodes), "--batch-size", str(args.eval_batch_size)]  # fmt: skip
-            if args.episode_length:
-                command += ["--episode-length", str(args.episode_length)]
-            if args.saivla_eval_override and state["runs"][name]["variant"] in NEEDS_CACHE:
-                command += ["--policy-override", *args.saivla_eval_override]
-            log = open(args.work_dir / f"eval_{name}.log", "a")
-            running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
-                                                   env={**os.environ, **ONE_THREAD})))  # fmt: skip
+            log_name, command = queue.pop(0)
+            log = open(args.work_dir / f"{log_name}.log", "a")
+            running.append((log_name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
+                                                       env={**os.environ, **ONE_THREAD})))  # fmt: skip
         time.sleep(5)
-        for name, process in list(running):
+        for log_name, process in list(running):
             if process.poll() is not None:
-                running.remove((name, process))
+                running.remove((log_name, process))
                 if process.returncode != 0:
-                    raise RuntimeError(f"Evaluation of {name} failed; see {args.work_dir}/eval_{name}.log")
+                    raise RuntimeError(f"{log_name} failed; see {args.work_dir}/{log_name}.log")
+
+
+def evaluate(args, state: dict) -> None:
+    """Every trained run's last checkpoint through `saivla eval` (resumable: finished episodes are kept)."""
+    jobs = []
+    for name, *_ in _runs(args):
+        checkpoint = args.work_dir / "train" / name / "checkpoints" / "last" / "pretrained_model"
+        output = args.work_dir / "eval" / name
+        jobs.append((f"eval_{name}", _eval_command(args, state, name, checkpoint, output, args.runs, args.episodes)))
+    _run_all(args, jobs)
+
+
+def curve_points(output: Path, record: dict, every_s: float) -> list[dict]:
+    """The learning curve's checkpoints of one run: the first one at or after every multiple of ``every_s`` CPU
+    seconds, and the last one. Their CPU time is the recorded one; for checkpoints saved before it was recorded it is
+    estimated as step × (the run's CPU seconds / its last step) (``estimated``: true)."""
+    recorded = {int(step): cpu for step, cpu in record.get("checkpoint_cpu_s", {}).items()}
+    last = record.get("checkpoint_step")
+    available = sorted(step for step, folder in _checkpoints(output).items()
+                       if (folder / "pretrained_model" / "config.json").is_file())  # fmt: skip
+    points, mark = [], 0.0
+    for step in available:
+        estimated = step not in recorded
+        cpu = step * record["cpu_s"] / last if estimated else recorded[step]
+        if cpu >= mark or step == last:
+            points.append({"step": step, "cpu_s": round(cpu, 1), "estimated": estimated})
+            mark = (cpu // every_s + 1) * every_s if every_s > 0 else float("inf")
+    return points
+
+
+def curve(args, state: dict) -> None:
+    """Cheap evaluations (``--curve-runs`` × ``--curve-episodes`` per task) of every run's learning-curve
+    checkpoints, then ``<name>_curve.{json,md,png}``: success and position error against training CPU-minutes."""
+    every_s = 60 * (args.curve_every_cpu_min or args.keep_every_cpu_min)
+    points, jobs = {}, []
+    for name, *_ in _runs(args):
+        points[name] = curve_points(args.work_dir / "train" / name, state["runs"][name], every_s)
+        for point in points[name]:
+            checkpoint = _checkpoints(args.work_dir / "train" / name)[point["step"]] / "pretrained_model"
+            output = args.work_dir / "eval_curve" / name / str(point["step"])
+            command = _eval_command(args, state, name, checkpoint, output, args.curve_runs, args.curve_episodes)
+            jobs.append((f"eval_curve_{name}_{point['step']}", command))
+    _run_all(args, jobs)
+    rows = []
+    for name, variant, seed in _runs(args):
+        for point in points[name]:
+            result = json.loads((args.work_dir / "eval_curve" / name / str(point["step"]) / "results.json").read_text())
+            for suite in dict.fromkeys(task["suite"] for task in result["tasks"].values()):
+                runs = [
+                    run for task in result["tasks"].values() if task["suite"] == suite for run in task["runs"].values()
+                ]
+                row = {"variant": variant, "seed": seed, "suite": suite, **point, "cpu_min": point["cpu_s"] / 60}
+                for metric in ("success", "position_error_median", "jitter"):
+                    row[metric] = _pooled([run[metric] for run in runs if run[metric] is not None])
+                rows.append(row)
+    lines = [
+        f"# {args.name} learning curve: {' vs '.join(args.variants)} against training CPU-minutes",
+        "",
+        f"Command: `{command_line()}`  ",
+        f"Checkpoints: the first one after every {every_s / 60:g} CPU-minutes and the last one; each evaluated with "
+        f"{args.curve_runs} run(s) × {args.curve_episodes} episodes per task of {' '.join(args.tasks)} (256² main "
+        "view); mean ± std over the suite's (task, run) pairs. CPU-minutes marked * are estimated from the step (saved "
+        "before the driver recorded them).",
+        "",
+        "| suite | variant | seed | step | CPU-min | success % | position error cm | jitter |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    sys.path.insert(0, str(REPO))
+    from lerobot_saivla.eval.runner import format_mean_std
+
+    for row in sorted(rows, key=lambda r: (r["suite"], r["variant"], r["seed"], r["step"])):
+        lines.append(
+            f"| {row['suite']} | {row['variant']} | {row['seed']} | {row['step']} | "
+            f"{row['cpu_min']:.0f}{'*' * row['estimated']} | {format_mean_std(row['success'], 100, 1)} | "
+            f"{format_mean_std(row['position_error_median'], 100, 2)} | {format_mean_std(row['jitter'], 1, 3)} |"
+        )
+    stem = f"{args.name}_curve"
+    _plot_curve(rows, args.output_dir / f"{stem}.png")
+    lines += ["", f"![learning curve]({stem}.png)"]
+    write_report(
+        args.output_dir, stem, {"command": command_line(), "rows": rows, "state": state}, "\n".join(lines) + "\n"
+    )
+
+
+def _plot_curve(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suites = list(dict.fromkeys(row["suite"] for row in rows))
+    figure, axes = plt.subplots(2, len(suites), figsize=(5 * len(suites), 6), squeeze=False)
+    for column, suite in enumerate(suites):
+        for line in dict.fromkeys((row["variant"], row["seed"]) for row in rows):
+            points = sorted((r for r in rows if r["suite"] == suite and (r["variant"], r["seed"]) == line),
+                            key=lambda r: r["cpu_min"])  # fmt: skip
+            x = [r["cpu_min"] for r in points]
+            axes[0, column].plot(x, [100 * r["success"]["mean"] for r in points], "o-", label=f"{line[0]} s{line[1]}")
+            axes[1, column].plot(x, [100 * r["position_error_median"]["mean"] for r in points], "o-")
+        axes[0, column].set(title=suite, ylabel="success %", ylim=(-5, 105))
+        axes[1, column].set(xlabel="training CPU-minutes", ylabel="position error cm")
+        axes[0, column].legend()
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path.with_suffix(".tmp.png"), dpi=100)
+    path.with_suffix(".tmp.png").replace(path)
+    plt.close(figure)
 
 
 def _pooled(values: list[float]) -> dict:
@@ -278,7 +465,8 @@ def report(args, state: dict) -> None:
         + (f"Stage-A cache built once in {state['cache']['wall_s'] / 60:.1f} min. " if state["cache"] else "")
         + f"Evaluation: {args.runs} runs × {args.episodes} episodes per task and seed, 256² main view; mean ± std "
         "over (seed, run) pairs."
-        + (f" saivla inference overrides: {' '.join(args.saivla_eval_override)}." * bool(args.saivla_eval_override)),
+        + (f" saivla inference overrides: {' '.join(args.saivla_eval_override)}." * bool(args.saivla_eval_override))
+        + (f" saivla training overrides: {' '.join(args.saivla_train_override)}." * bool(args.saivla_train_override)),
         "",
         "| task | variant | seeds | success % | position error cm | jitter | jerk rad/s³ | f_fwd Hz | f_eff Hz "
         "| latency Cerebrum / Cerebellum ms | SR_cn |",
@@ -293,7 +481,8 @@ def report(args, state: dict) -> None:
             f"{format_mean_std(row['sr_cn'], 1, 3)} |"
         )
     payload = {"command": command_line(), "budget_cpu_min": args.budget_cpu_min, "state": state, "rows": rows,
-               "saivla_eval_override": args.saivla_eval_override}  # fmt: skip
+               "saivla_eval_override": args.saivla_eval_override,
+               "saivla_train_override": args.saivla_train_override}  # fmt: skip
     write_report(args.output_dir, args.name, payload, "\n".join(lines) + "\n")
 
 
@@ -319,13 +508,26 @@ def main() -> None:
     parser.add_argument("--saivla-eval-override", nargs="+", default=[], metavar="NAME=VALUE",
                         help="Inference settings of the saivla variants' evaluation (saivla eval --policy-override), "
                         "e.g. reanchor_tolerance=0 for a checkpoint trained before it was the default.")  # fmt: skip
-    parser.add_argument("--stages", nargs="+", default=["cache", "train", "eval", "report"])
+    parser.add_argument("--saivla-train-override", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="Policy settings of the saivla variants' first training launch (--policy.NAME=VALUE), "
+                        "e.g. scheduler_decay_steps=20000 to size the LR schedule to a larger budget.")  # fmt: skip
+    parser.add_argument("--keep-every-cpu-min", type=float, default=30.0,
+                        help="Keep the first checkpoint after every this many CPU-minutes (its pretrained_model, for "
+                        "the learning curve) and the last one; delete the others as training goes (0: keep only the "
+                        "last).")  # fmt: skip
+    parser.add_argument("--curve-every-cpu-min", type=float, default=None,
+                        help="Learning-curve spacing (default: --keep-every-cpu-min).")  # fmt: skip
+    parser.add_argument("--curve-runs", type=int, default=1)
+    parser.add_argument("--curve-episodes", type=int, default=5)
+    parser.add_argument("--stages", nargs="+", default=["cache", "train", "eval", "report"],
+                        choices=["cache", "train", "eval", "report", "curve"])  # fmt: skip
     parser.add_argument("--name", default="saivla_vs_act", help="Report file stem in --output-dir.")
     parser.add_argument("--output-dir", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args()
     args.work_dir.mkdir(parents=True, exist_ok=True)
     state = _load_state(args.work_dir)
-    for stage, run in (("cache", build_cache), ("train", train), ("eval", evaluate), ("report", report)):
+    stages = (("cache", build_cache), ("train", train), ("eval", evaluate), ("report", report), ("curve", curve))
+    for stage, run in stages:
         if stage in args.stages:
             print(f"[{stage}]", flush=True)
             run(args, state)

@@ -84,6 +84,33 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
     assert (output / EPISODES_FILE).read_text() == before
 
 
+def test_a_resume_follows_a_moved_checkpoints_last_link_and_refuses_the_new_checkpoint(tmp_path):
+    from lerobot_saivla.eval.runner import SETTINGS_FILE, EvalConfig, _check_settings
+
+    for step in ("000050", "000100"):
+        (tmp_path / "checkpoints" / step / "pretrained_model").mkdir(parents=True)
+    last = tmp_path / "checkpoints" / "last"
+    last.symlink_to("000050")
+    config = EvalConfig(policy_path=str(last / "pretrained_model"), output_dir=tmp_path / "eval")
+    config.output_dir.mkdir()
+    _check_settings(config)
+    saved = json.loads((config.output_dir / SETTINGS_FILE).read_text())
+    assert saved["policy_resolved"] == str((tmp_path / "checkpoints" / "000050" / "pretrained_model").resolve())
+    (config.output_dir / EPISODES_FILE).write_text("{}\n")
+    _check_settings(config)  # same checkpoint: resumes
+
+    last.unlink()  # training went on: the same path now names another checkpoint
+    last.symlink_to("000100")
+    with pytest.raises(ValueError, match=r"policy_resolved.*000050.*000100.*another --output-dir"):
+        _check_settings(config)
+
+    # A settings file written before `policy_resolved` was recorded is compared on what it holds.
+    (config.output_dir / SETTINGS_FILE).write_text(
+        json.dumps({k: v for k, v in saved.items() if k != "policy_resolved"})
+    )
+    _check_settings(config)
+
+
 def test_policy_overrides_parse_as_json_values():
     from lerobot_saivla.cli import parse_overrides
 

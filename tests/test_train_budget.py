@@ -11,12 +11,73 @@ import pytest
 
 from tests.tiny_dataset import make_sim_dataset
 
-pytestmark = pytest.mark.integration
-
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+sys.path.insert(0, str(REPO / "benchmarks"))
+import train_budget  # noqa: E402  (benchmarks/ is a script folder, not a package)
 
 
+def _checkpoint_tree(output: Path, steps: list[int], last: int) -> None:
+    """lerobot-train's layout: checkpoints/<step>/{pretrained_model,training_state} and a `last` link."""
+    for step in steps:
+        for part in ("pretrained_model", "training_state"):
+            (output / "checkpoints" / f"{step:06d}" / part).mkdir(parents=True)
+        (output / "checkpoints" / f"{step:06d}" / "pretrained_model" / "config.json").write_text("{}")
+    (output / "checkpoints" / "last").symlink_to(f"{last:06d}")
+
+
+def test_pruning_keeps_the_last_checkpoint_and_the_first_after_each_cpu_mark(tmp_path):
+    _checkpoint_tree(tmp_path, [50, 100, 150, 200, 250, 300], last=300)
+    cpu = {"50": 40.0, "100": 80.0, "150": 125.0, "200": 170.0, "250": 240.0, "300": 280.0}
+    deleted = train_budget.prune_checkpoints(tmp_path, cpu, keep_every_s=120.0)
+    # marks 0, 120, 240 s → 50, 150, 250 kept (model only); 300 is the last (resumable: its optimizer state stays)
+    assert deleted == [100, 200]
+    folders = train_budget._checkpoints(tmp_path)
+    assert sorted(folders) == [50, 150, 250, 300]
+    assert [(folders[s] / "training_state").exists() for s in (50, 150, 250, 300)] == [False, False, False, True]
+    assert all((folders[s] / "pretrained_model" / "config.json").is_file() for s in folders)
+
+    # A checkpoint without a recorded CPU time (saved before the driver recorded them) is left alone.
+    _checkpoint_tree(tmp_path / "old", [50, 100], last=100)
+    assert train_budget.prune_checkpoints(tmp_path / "old", {"100": 90.0}, keep_every_s=0) == []
+    assert sorted(train_budget._checkpoints(tmp_path / "old")) == [50, 100]
+
+
+def test_learning_curve_points_use_recorded_cpu_and_estimate_older_checkpoints(tmp_path):
+    _checkpoint_tree(tmp_path, [50, 100, 150, 200], last=200)
+    record = {"cpu_s": 400.0, "checkpoint_step": 200, "checkpoint_cpu_s": {"150": 330.0, "200": 400.0}}
+    points = train_budget.curve_points(tmp_path, record, every_s=150.0)
+    # 50 and 100 estimated from the step (2 CPU-s per step); marks 0, 150, 300 s → 50, 100, 150; and the last one
+    assert points == [
+        {"step": 50, "cpu_s": 100.0, "estimated": True},
+        {"step": 100, "cpu_s": 200.0, "estimated": True},
+        {"step": 150, "cpu_s": 330.0, "estimated": False},
+        {"step": 200, "cpu_s": 400.0, "estimated": False},
+    ]
+
+
+def test_a_raised_budget_continues_a_trained_run_and_keeps_its_earlier_evaluation(tmp_path):
+    record = {"variant": "act", "seed": 1000, "cpu_s": 600.0, "trained": True, "checkpoint_step": 300}
+    (tmp_path / "eval" / "act_seed1000").mkdir(parents=True)
+    assert not train_budget.needs_training(dict(record), budget_s=600.0, work_dir=tmp_path)
+    assert not train_budget.needs_training({**record, "reached_max_steps": True}, budget_s=1200.0, work_dir=tmp_path)
+    assert (tmp_path / "eval" / "act_seed1000").is_dir()  # nothing moved while the run is done
+
+    raised = dict(record)
+    assert train_budget.needs_training(raised, budget_s=1200.0, work_dir=tmp_path)
+    assert not raised["trained"]
+    assert not (tmp_path / "eval" / "act_seed1000").exists() and (tmp_path / "eval" / "act_seed1000@300").is_dir()
+    assert train_budget.needs_training(None, budget_s=1200.0, work_dir=tmp_path)
+
+
+def test_training_overrides_must_be_name_value_pairs():
+    assert train_budget._pairs(["scheduler_decay_steps=20000", "a=b=c"]) == [("scheduler_decay_steps", "20000"),
+                                                                            ("a", "b=c")]  # fmt: skip
+    with pytest.raises(SystemExit, match="NAME=VALUE"):
+        train_budget._pairs(["scheduler_decay_steps"])
+
+
+@pytest.mark.integration
 def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     root, work, results = tmp_path / "dataset", tmp_path / "work", tmp_path / "results"
     make_sim_dataset(root, suite="move_by_distance", task_id=1, num_episodes=1, episode_length=24)
@@ -25,6 +86,7 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
                "--budget-cpu-min", "30", "--max-steps", "2", "--save-freq", "1", "--batch-size", "2",
                "--tasks", "move_by_distance:1", "--runs", "1", "--episodes", "1", "--eval-batch-size", "1",
                "--episode-length", "4", "--saivla-eval-override", "reanchor_steps=0", "--name", "tiny",
+               "--saivla-train-override", "temperature_anneal_steps=7",
                "--output-dir", str(results)]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, timeout=1200, env=ENV)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -34,6 +96,10 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     for name in ("saivla_seed1000", "act_seed1000"):  # each reached --max-steps: trained, last checkpoint found
         run = state["runs"][name]
         assert run["trained"] and run["checkpoint_step"] == 2 and run["cpu_s"] > 0 and run["launches"] == 1
+        assert run["reached_max_steps"] and "2" in run["checkpoint_cpu_s"]
+    saved = json.loads((work / "train" / "saivla_seed1000" / "checkpoints" / "last" / "pretrained_model" /
+                        "config.json").read_text())  # fmt: skip
+    assert saved["temperature_anneal_steps"] == 7  # the training override reached saivla's first launch
     overrides = {name: json.loads((work / "eval" / name / "results.json").read_text())["policy_overrides"]
                  for name in ("saivla_seed1000", "act_seed1000")}  # fmt: skip
     assert overrides == {"saivla_seed1000": {"reanchor_steps": 0}, "act_seed1000": {}}  # the override is saivla's
@@ -53,3 +119,17 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     assert json.loads((work / "state.json").read_text())["runs"] == state["runs"]
     rewritten = json.loads((work / "eval" / "saivla_seed1000" / "results.json").read_text())
     assert rewritten["compute"] == compute and rewritten["compute"]["C_flops_per_s"] > 0
+
+    # The learning curve: both checkpoints of each run (the first after CPU mark 0 and the last) evaluated cheaply.
+    curve = subprocess.run([*command, "--stages", "curve"], capture_output=True, text=True, timeout=900, env=ENV)
+    assert curve.returncode == 0, curve.stdout[-3000:] + curve.stderr[-3000:]
+    rows = json.loads((results / "tiny_curve.json").read_text())["rows"]
+    assert sorted((row["variant"], row["step"]) for row in rows) == [
+        ("act", 1),
+        ("act", 2),
+        ("saivla", 1),
+        ("saivla", 2),
+    ]
+    assert all(row["suite"] == "move_by_distance" and row["success"]["n"] == 1 for row in rows)
+    assert all(row["cpu_min"] > 0 for row in rows) and (results / "tiny_curve.png").stat().st_size > 0
+    assert "| move_by_distance | saivla | 1000 | 2 |" in (results / "tiny_curve.md").read_text()

@@ -118,14 +118,18 @@ def _check_settings(config: EvalConfig) -> None:
     """Refuse to resume ``output_dir`` with other settings than its episodes were produced with."""
     from lerobot_saivla.recording.meta import atomic_write_json
 
-    settings = json.loads(json.dumps({"policy_path": str(config.policy_path), "revision": config.revision,
+    local = Path(config.policy_path)  # a local checkpoint by its real folder: `checkpoints/last` moves on
+    resolved = str(local.resolve()) if local.exists() else str(config.policy_path)
+    settings = json.loads(json.dumps({"policy_path": str(config.policy_path), "policy_resolved": resolved,
+                                      "revision": config.revision,
                                       "policy_overrides": config.policy_overrides, "seed": config.seed,
                                       "image_size": list(config.image_size),
                                       "episode_length": config.episode_length}))  # fmt: skip
     path = config.output_dir / SETTINGS_FILE
     if path.is_file():
         saved = json.loads(path.read_text())
-        changed = {k: (saved.get(k), v) for k, v in settings.items() if saved.get(k) != v}
+        # Settings a folder's file predates are not compared (it was written before they were recorded).
+        changed = {k: (saved[k], v) for k, v in settings.items() if k in saved and saved[k] != v}
         if changed and (config.output_dir / EPISODES_FILE).exists():
             differences = "; ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in changed.items())
             raise ValueError(
