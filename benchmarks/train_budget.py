@@ -365,8 +365,8 @@ def curve(args, state: dict) -> None:
                     run for task in result["tasks"].values() if task["suite"] == suite for run in task["runs"].values()
                 ]
                 row = {"variant": variant, "seed": seed, "suite": suite, **point, "cpu_min": point["cpu_s"] / 60}
-                for metric in ("success", "position_error_median", "jitter"):
-                    row[metric] = _pooled([run[metric] for run in runs if run[metric] is not None])
+                for metric in CURVE_METRICS:  # progress metrics are absent from evaluations made before them
+                    row[metric] = _pooled([run[metric] for run in runs if run.get(metric) is not None])
                 rows.append(row)
     lines = [
         f"# {args.name} learning curve: {' vs '.join(args.variants)} against training CPU-minutes",
@@ -377,8 +377,9 @@ def curve(args, state: dict) -> None:
         "view); mean ± std over the suite's (task, run) pairs. CPU-minutes marked * are estimated from the step (saved "
         "before the driver recorded them).",
         "",
-        "| suite | variant | seed | step | CPU-min | success % | position error cm | jitter |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| suite | variant | seed | step | CPU-min | success % | position error cm | closest approach cm "
+        "| object moved cm | object lifted cm | jitter |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     sys.path.insert(0, str(REPO))
     from lerobot_saivla.eval.runner import format_mean_std
@@ -387,7 +388,9 @@ def curve(args, state: dict) -> None:
         lines.append(
             f"| {row['suite']} | {row['variant']} | {row['seed']} | {row['step']} | "
             f"{row['cpu_min']:.0f}{'*' * row['estimated']} | {format_mean_std(row['success'], 100, 1)} | "
-            f"{format_mean_std(row['position_error_median'], 100, 2)} | {format_mean_std(row['jitter'], 1, 3)} |"
+            f"{format_mean_std(row['position_error_median'], 100, 2)} | "
+            + "".join(f"{format_mean_std(row[f'{name}_median'], 100, 1)} | " for name in PROGRESS)
+            + f"{format_mean_std(row['jitter'], 1, 3)} |"
         )
     stem = f"{args.name}_curve"
     _plot_curve(rows, args.output_dir / f"{stem}.png")
@@ -397,6 +400,10 @@ def curve(args, state: dict) -> None:
     )
 
 
+PROGRESS = ("closest_approach", "object_moved", "object_lifted")  # `saivla eval`'s progress short of success
+CURVE_METRICS = ("success", "position_error_median", *(f"{name}_median" for name in PROGRESS), "jitter")
+
+
 def _plot_curve(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -404,16 +411,20 @@ def _plot_curve(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     suites = list(dict.fromkeys(row["suite"] for row in rows))
-    figure, axes = plt.subplots(2, len(suites), figsize=(5 * len(suites), 6), squeeze=False)
+    panels = (("success", "success %"), ("closest_approach_median", "closest hand–object cm"),
+              ("object_moved_median", "object moved cm"))  # fmt: skip
+    figure, axes = plt.subplots(len(panels), len(suites), figsize=(5 * len(suites), 3 * len(panels)), squeeze=False)
     for column, suite in enumerate(suites):
         for line in dict.fromkeys((row["variant"], row["seed"]) for row in rows):
             points = sorted((r for r in rows if r["suite"] == suite and (r["variant"], r["seed"]) == line),
                             key=lambda r: r["cpu_min"])  # fmt: skip
-            x = [r["cpu_min"] for r in points]
-            axes[0, column].plot(x, [100 * r["success"]["mean"] for r in points], "o-", label=f"{line[0]} s{line[1]}")
-            axes[1, column].plot(x, [100 * r["position_error_median"]["mean"] for r in points], "o-")
-        axes[0, column].set(title=suite, ylabel="success %", ylim=(-5, 105))
-        axes[1, column].set(xlabel="training CPU-minutes", ylabel="position error cm")
+            for axis, (metric, _) in zip(axes[:, column], panels, strict=True):
+                axis.plot([r["cpu_min"] for r in points], [100 * r[metric]["mean"] for r in points], "o-",
+                          label=f"{line[0]} s{line[1]}")  # fmt: skip
+        for axis, (_, label) in zip(axes[:, column], panels, strict=True):
+            axis.set(ylabel=label)
+        axes[0, column].set(title=suite, ylim=(-5, 105))
+        axes[-1, column].set(xlabel="training CPU-minutes")
         axes[0, column].legend()
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

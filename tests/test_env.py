@@ -252,19 +252,28 @@ def test_forward_kinematics_from_state_matches_the_simulator(env):
 )
 def test_expert_solves_a_sample_of_tasks_smoothly(suite, task_id):
     env = SaiVLABimanualEnv(suite, task_id, 32, 32)
-    observation, _ = env.reset(seed=1_000_123)
+    observation, info = env.reset(seed=1_000_123)
+    # Progress at reset: the object rests where it settled, away from both hands.
+    assert info["object_displacement"] == 0.0 and info["object_lift"] == 0.0 and info["hand_object_distance"] > 0.1
     expert = ScriptedExpert(env)
     expert.reset()
     previous = observation["agent_pos"].copy()
     commands = [previous]
+    closest, lifted = info["hand_object_distance"], 0.0
     for _ in range(env.spec_task.max_steps):
         action = expert.act()
         commands.append(action)
         observation, _, terminated, _, info = env.step(action)
         assert not info["action_clamped"] and not info["workspace_violation"]
+        closest, lifted = min(closest, info["hand_object_distance"]), max(lifted, info["object_lift"])
         if terminated:
             break
     assert info["is_success"], info
+    assert closest < 0.03  # a grasp centre reached the object (cube half-size 2 cm)
+    if suite == "put_in_pot":  # carried over the rim and dropped in: lifted, then moved far from its start
+        assert lifted > 0.03 and info["object_displacement"] > 0.1
+    else:  # pushed or carried by the commanded distance
+        assert abs(info["object_displacement"] - np.linalg.norm(env.spec_task.displacement)) <= MOVE_TOLERANCE
     if suite == "move_by_distance":  # the precision suite reports its position and orientation errors
         assert 0.0 <= info["position_error"] <= MOVE_TOLERANCE and info["orientation_error"] >= 0.0
     steps = np.abs(np.diff(np.array(commands), axis=0))  # (T, 16)

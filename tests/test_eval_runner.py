@@ -66,6 +66,12 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
     assert "± " in (output / "results.md").read_text()
     seeds = [json.loads(line)["seed"] for line in (output / EPISODES_FILE).read_text().splitlines()]
     assert sorted(seeds) == [0, 1, 1000, 1001]  # run r, episode e → seed 1000 r + e, below the generators' range
+    # Progress short of success, per episode (m) and as medians over episodes, mean ± std over runs.
+    for record in map(json.loads, (output / EPISODES_FILE).read_text().splitlines()):
+        assert record["closest_approach"] > 0 and record["object_moved"] >= 0 and record["object_lifted"] > -0.01
+    assert all(task["summary"][f"{name}_median"]["n"] == 2 for name in ("closest_approach", "object_moved",
+                                                                         "object_lifted"))  # fmt: skip
+    assert "| move_by_distance/1 | " in (output / "results.md").read_text().split("closest approach cm")[1]
 
     # Interrupted after the first run: drop run 1's episodes; the rerun evaluates only those.
     lines = (output / EPISODES_FILE).read_text().splitlines()

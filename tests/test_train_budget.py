@@ -131,5 +131,6 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
         ("saivla", 2),
     ]
     assert all(row["suite"] == "move_by_distance" and row["success"]["n"] == 1 for row in rows)
+    assert all(row["closest_approach_median"]["n"] == 1 and row["closest_approach_median"]["mean"] > 0 for row in rows)
     assert all(row["cpu_min"] > 0 for row in rows) and (results / "tiny_curve.png").stat().st_size > 0
     assert "| move_by_distance | saivla | 1000 | 2 |" in (results / "tiny_curve.md").read_text()

@@ -16,6 +16,10 @@ divergence ends the episode with ``info["physics_diverged"]``.
 
 Camera calibration (intrinsics K, extrinsics R, t in the OpenCV convention) is exposed by `camera_calibration`
 and in ``info["camera_calibration"]`` at reset, not as per-frame observations.
+
+Besides ``is_success`` and the suite's error (``position_error`` / ``orientation_error``, ``pot_distance``,
+``fold_error``), object tasks report progress short of success (m): ``hand_object_distance`` (the closer grasp
+centre to the object), ``object_displacement`` (on the table, from where it settled at reset) and ``object_lift``.
 """
 
 from __future__ import annotations
@@ -230,6 +234,7 @@ class SaiVLABimanualEnv(gym.Env):
         self._target = HOME_STATE.copy()
         if task.obj is not None:
             self._start_xy = self.data.xpos[self._object_body][:2].copy()
+            self._start_z = float(self.data.xpos[self._object_body][2])
             self._start_yaw = self._object_yaw()
         info = self._info()
         info["camera_calibration"] = {name: self.camera_calibration(name) for name in self.camera_names()}
@@ -386,6 +391,12 @@ class SaiVLABimanualEnv(gym.Env):
         position = self.data.xpos[self._object_body]
         speed = float(np.linalg.norm(self.data.qvel[self._object_qvel : self._object_qvel + 3]))
         released = not self._touched_by_hand()
+        # Progress short of success (m): the closer grasp centre's distance to the object, how far the object moved
+        # on the table from where it settled at reset, and how high it is above that.
+        tips = [self.data.site_xpos[self.index.tcp_sites[arm]] for arm in ARMS]
+        info["hand_object_distance"] = float(min(np.linalg.norm(tip - position) for tip in tips))
+        info["object_displacement"] = float(np.linalg.norm(position[:2] - self._start_xy))
+        info["object_lift"] = float(position[2] - self._start_z)
         if task.suite == "put_in_pot":
             pot = self.data.mocap_pos[self.model.body("pot").mocapid[0]]
             radial = float(np.linalg.norm(position[:2] - pot[:2]))

@@ -205,6 +205,8 @@ def rollout_batch(
     targets = [[np.asarray(observation["agent_pos"][b], dtype=np.float64)] for b in range(n)]
     flags = [[] for _ in range(n)]
     final = [None] * n
+    progress = [{} for _ in range(n)]  # per env: the best progress short of success seen so far (PROGRESS_KEYS)
+    _track_progress(progress, info, np.zeros(n, dtype=bool))
     done = np.zeros(n, dtype=bool)
     max_steps = env.call("_max_episode_steps")[0]
     step = 0
@@ -223,6 +225,7 @@ def rollout_batch(
             rerun.log_step(step, image, action[0] - targets[0][-1], probe, policy, rois)
         observation, _, terminated, truncated, info = env.step(action)
         step += 1
+        _track_progress(progress, info, done)
         for b in range(n):
             if done[b]:
                 continue
@@ -247,9 +250,30 @@ def rollout_batch(
                 "jerk": jerk(path, 1.0 / fps, joint_dims),
                 "intervention_rate": intervention_rate(flags[b]),
                 **{k: end.get(k) for k in ("position_error", "orientation_error", "fold_error", "physics_diverged")},
+                **{name: progress[b].get(name) for name in PROGRESS_KEYS.values()},
             }
         )
     return records
+
+
+PROGRESS_KEYS = {  # env info key (m, every step) → episode record: min of the first, max of the others
+    "hand_object_distance": "closest_approach",
+    "object_displacement": "object_moved",
+    "object_lift": "object_lifted",
+}
+
+
+def _track_progress(progress: list[dict], info: dict, done: np.ndarray) -> None:
+    """Fold one step's progress info (object tasks only) into each running env's episode extremes."""
+    for key, name in PROGRESS_KEYS.items():
+        if key not in info:
+            continue
+        for b, value in enumerate(np.asarray(info[key], dtype=float)):
+            if done[b]:
+                continue
+            best = progress[b].get(name)
+            keep = min if key == "hand_object_distance" else max
+            progress[b][name] = float(value) if best is None else keep(best, float(value))
 
 
 def _item(value):
@@ -377,11 +401,12 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
                     "orientation_error_median": statistics.median(turns) if turns else None,
                     "episodes": len(episodes),
                 }
-            summary = {
-                metric: mean_std([run[metric] for run in per_run.values()])
-                for metric in ("success", "jitter", "jerk", "intervention_rate", "position_error_median",
-                               "orientation_error_median")
-            }  # fmt: skip
+                for name in PROGRESS_KEYS.values():  # median over episodes; None for tasks without an object
+                    values = [r[name] for r in episodes if r.get(name) is not None]
+                    per_run[run][f"{name}_median"] = statistics.median(values) if values else None
+            metrics = ["success", "jitter", "jerk", "intervention_rate", "position_error_median",
+                       "orientation_error_median", *(f"{name}_median" for name in PROGRESS_KEYS.values())]  # fmt: skip
+            summary = {metric: mean_std([run[metric] for run in per_run.values()]) for metric in metrics}
             summary["error_distribution"] = _error_distribution(mine)
             budget = compute["C_flops_per_s"]
             sr_cn = (
@@ -444,6 +469,17 @@ def write_reports(output_dir: Path, results: dict) -> None:
             format_mean_std(s["orientation_error_median"], 57.29578, 2),
             format_mean_std(s["sr_cn"], 1, 3),
         ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Progress short of success (medians over episodes, cm): the closer grasp centre's closest approach to the "
+        "object, how far the object moved on the table and how high it was lifted.",
+        "",
+        "| task | closest approach cm | object moved cm | object lifted cm |",
+        "| --- | --- | --- | --- |",
+    ]
+    for name, task in results["tasks"].items():
+        cells = [format_mean_std(task["summary"].get(f"{key}_median", {}), 100, 1) for key in PROGRESS_KEYS.values()]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     latency = compute["latency"]
 
