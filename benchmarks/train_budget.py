@@ -423,6 +423,7 @@ def _plot_curve(rows: list[dict], path: Path) -> None:
                           label=f"{line[0]} s{line[1]}")  # fmt: skip
         for axis, (_, label) in zip(axes[:, column], panels, strict=True):
             axis.set(ylabel=label)
+            axis.set_ylim(bottom=0, top=max(axis.get_ylim()[1], 5.0))  # cm panels: sub-mm noise reads as 0
         axes[0, column].set(title=suite, ylim=(-5, 105))
         axes[-1, column].set(xlabel="training CPU-minutes")
         axes[0, column].legend()
