@@ -19,7 +19,8 @@ Raising ``--budget-cpu-min`` continues trained runs from their last checkpoint.
 
 Learning curve (stage ``curve``): the driver records the CPU time of every checkpoint and keeps the first one after
 every ``--keep-every-cpu-min`` (deleting the others' files as it goes: ACT saves 0.6 GB per checkpoint); ``curve``
-evaluates those cheaply and plots success and position error against training CPU-minutes.
+evaluates those cheaply and tabulates success, position error and progress (closest hand–object approach, object
+moved / lifted) against training CPU-minutes, with a plot.
 
     saivla generate --root /work/runs/standard_256 --repo-id local/saivla_standard --set standard --image-size 256 256
     python benchmarks/train_budget.py --dataset-root /work/runs/standard_256 --work-dir /work/runs/compare \
@@ -345,7 +346,7 @@ def curve_points(output: Path, record: dict, every_s: float) -> list[dict]:
 
 def curve(args, state: dict) -> None:
     """Cheap evaluations (``--curve-runs`` × ``--curve-episodes`` per task) of every run's learning-curve
-    checkpoints, then ``<name>_curve.{json,md,png}``: success and position error against training CPU-minutes."""
+    checkpoints, then ``<name>_curve.{json,md,png}``: success and progress against training CPU-minutes."""
     every_s = 60 * (args.curve_every_cpu_min or args.keep_every_cpu_min)
     points, jobs = {}, []
     for name, *_ in _runs(args):

@@ -268,12 +268,11 @@ def _track_progress(progress: list[dict], info: dict, done: np.ndarray) -> None:
     for key, name in PROGRESS_KEYS.items():
         if key not in info:
             continue
+        keep = min if key == "hand_object_distance" else max
         for b, value in enumerate(np.asarray(info[key], dtype=float)):
-            if done[b]:
-                continue
-            best = progress[b].get(name)
-            keep = min if key == "hand_object_distance" else max
-            progress[b][name] = float(value) if best is None else keep(best, float(value))
+            if not done[b]:
+                best = progress[b].get(name)
+                progress[b][name] = float(value) if best is None else keep(best, float(value))
 
 
 def _item(value):
