@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import signal
@@ -155,6 +156,17 @@ def _checkpoints(output: Path) -> dict[int, Path]:
     return {int(p.name): p for p in folder.iterdir() if p.name.isdigit() and not p.is_symlink()}
 
 
+def first_after_each_mark(checkpoints: list[tuple[int, float]], every_s: float) -> list[int]:
+    """Steps of the first checkpoint at or after each multiple of ``every_s`` CPU seconds ((step, CPU s) in step
+    order; none for ``every_s`` 0): the learning curve's checkpoints, kept by pruning."""
+    steps, mark = [], 0.0
+    for step, cpu in checkpoints if every_s > 0 else ():
+        if cpu >= mark:
+            steps.append(step)
+            mark = (cpu // every_s + 1) * every_s
+    return steps
+
+
 def prune_checkpoints(output: Path, checkpoint_cpu_s: dict[str, float], keep_every_s: float) -> list[int]:
     """Free the disk a long run would fill (ACT: 0.6 GB per checkpoint): delete every checkpoint but the last one
     and, for the learning curve, the first one at or after each multiple of ``keep_every_s`` CPU seconds (of
@@ -163,11 +175,7 @@ def prune_checkpoints(output: Path, checkpoint_cpu_s: dict[str, float], keep_eve
     """
     last = _last_step(output)
     recorded = sorted((int(step), cpu) for step, cpu in checkpoint_cpu_s.items())
-    keep, mark = set(), 0.0
-    for step, cpu in recorded:
-        if keep_every_s > 0 and cpu >= mark:
-            keep.add(step)
-            mark = (cpu // keep_every_s + 1) * keep_every_s
+    keep = set(first_after_each_mark(recorded, keep_every_s))
     deleted, folders = [], _checkpoints(output)
     for step, _ in recorded:
         folder = folders.get(step)
@@ -334,25 +342,26 @@ def curve_points(output: Path, record: dict, every_s: float) -> list[dict]:
     last = record.get("checkpoint_step")
     available = sorted(step for step, folder in _checkpoints(output).items()
                        if (folder / "pretrained_model" / "config.json").is_file())  # fmt: skip
-    points, mark = [], 0.0
-    for step in available:
-        estimated = step not in recorded
-        cpu = step * record["cpu_s"] / last if estimated else recorded[step]
-        if cpu >= mark or step == last:
-            points.append({"step": step, "cpu_s": round(cpu, 1), "estimated": estimated})
-            mark = (cpu // every_s + 1) * every_s if every_s > 0 else float("inf")
-    return points
+    cpu = {step: recorded[step] if step in recorded else step * record["cpu_s"] / last for step in available}
+    chosen = set(first_after_each_mark(list(cpu.items()), every_s or math.inf)) | ({last} & set(available))
+    return [{"step": step, "cpu_s": round(cpu[step], 1), "estimated": step not in recorded}
+            for step in available if step in chosen]  # fmt: skip
 
 
 def curve(args, state: dict) -> None:
     """Cheap evaluations (``--curve-runs`` × ``--curve-episodes`` per task) of every run's learning-curve
     checkpoints, then ``<name>_curve.{json,md,png}``: success and progress against training CPU-minutes."""
+    sys.path.insert(0, str(REPO))
+    from lerobot_saivla.eval.runner import PROGRESS_KEYS, format_mean_std
+
+    progress = [name for name, _ in PROGRESS_KEYS.values()]  # `saivla eval`'s progress short of success
     every_s = 60 * (args.curve_every_cpu_min or args.keep_every_cpu_min)
     points, jobs = {}, []
     for name, *_ in _runs(args):
+        folders = _checkpoints(args.work_dir / "train" / name)
         points[name] = curve_points(args.work_dir / "train" / name, state["runs"][name], every_s)
         for point in points[name]:
-            checkpoint = _checkpoints(args.work_dir / "train" / name)[point["step"]] / "pretrained_model"
+            checkpoint = folders[point["step"]] / "pretrained_model"
             output = args.work_dir / "eval_curve" / name / str(point["step"])
             command = _eval_command(args, state, name, checkpoint, output, args.curve_runs, args.curve_episodes)
             jobs.append((f"eval_curve_{name}_{point['step']}", command))
@@ -366,7 +375,8 @@ def curve(args, state: dict) -> None:
                     run for task in result["tasks"].values() if task["suite"] == suite for run in task["runs"].values()
                 ]
                 row = {"variant": variant, "seed": seed, "suite": suite, **point, "cpu_min": point["cpu_s"] / 60}
-                for metric in CURVE_METRICS:  # progress metrics are absent from evaluations made before them
+                # progress metrics are absent from evaluations made before them
+                for metric in ("success", "position_error_median", *(f"{n}_median" for n in progress), "jitter"):
                     row[metric] = _pooled([run[metric] for run in runs if run.get(metric) is not None])
                 rows.append(row)
     lines = [
@@ -382,15 +392,12 @@ def curve(args, state: dict) -> None:
         "| object moved cm | object lifted cm | jitter |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    sys.path.insert(0, str(REPO))
-    from lerobot_saivla.eval.runner import format_mean_std
-
     for row in sorted(rows, key=lambda r: (r["suite"], r["variant"], r["seed"], r["step"])):
         lines.append(
             f"| {row['suite']} | {row['variant']} | {row['seed']} | {row['step']} | "
             f"{row['cpu_min']:.0f}{'*' * row['estimated']} | {format_mean_std(row['success'], 100, 1)} | "
             f"{format_mean_std(row['position_error_median'], 100, 2)} | "
-            + "".join(f"{format_mean_std(row[f'{name}_median'], 100, 1)} | " for name in PROGRESS)
+            + "".join(f"{format_mean_std(row[f'{name}_median'], 100, 1)} | " for name in progress)
             + f"{format_mean_std(row['jitter'], 1, 3)} |"
         )
     stem = f"{args.name}_curve"
@@ -399,10 +406,6 @@ def curve(args, state: dict) -> None:
     write_report(
         args.output_dir, stem, {"command": command_line(), "rows": rows, "state": state}, "\n".join(lines) + "\n"
     )
-
-
-PROGRESS = ("closest_approach", "object_moved", "object_lifted")  # `saivla eval`'s progress short of success
-CURVE_METRICS = ("success", "position_error_median", *(f"{name}_median" for name in PROGRESS), "jitter")
 
 
 def _plot_curve(rows: list[dict], path: Path) -> None:

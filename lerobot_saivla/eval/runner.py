@@ -250,25 +250,26 @@ def rollout_batch(
                 "jerk": jerk(path, 1.0 / fps, joint_dims),
                 "intervention_rate": intervention_rate(flags[b]),
                 **{k: end.get(k) for k in ("position_error", "orientation_error", "fold_error", "physics_diverged")},
-                **{name: progress[b].get(name) for name in PROGRESS_KEYS.values()},
+                **{name: progress[b].get(name) for name, _ in PROGRESS_KEYS.values()},
             }
         )
     return records
 
 
-PROGRESS_KEYS = {  # env info key (m, every step) → episode record: min of the first, max of the others
-    "hand_object_distance": "closest_approach",
-    "object_displacement": "object_moved",
-    "object_lift": "object_lifted",
+PROGRESS_KEYS = {  # env info key (m, every step) → (episode record, how the episode's steps fold into it)
+    "hand_object_distance": ("closest_approach", min),
+    "object_displacement": ("object_moved", max),
+    "object_lift": ("object_lifted", max),
 }
+# Per-episode values summarised as a median over each run's episodes (None where a task has none).
+MEDIAN_KEYS = ("position_error", "orientation_error", *(name for name, _ in PROGRESS_KEYS.values()))
 
 
 def _track_progress(progress: list[dict], info: dict, done: np.ndarray) -> None:
     """Fold one step's progress info (object tasks only) into each running env's episode extremes."""
-    for key, name in PROGRESS_KEYS.items():
+    for key, (name, keep) in PROGRESS_KEYS.items():
         if key not in info:
             continue
-        keep = min if key == "hand_object_distance" else max
         for b, value in enumerate(np.asarray(info[key], dtype=float)):
             if not done[b]:
                 best = progress[b].get(name)
@@ -389,22 +390,15 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
             per_run = {}
             for run in sorted({r["run"] for r in mine}):
                 episodes = [r for r in mine if r["run"] == run]
-                errors = [r["position_error"] for r in episodes if r.get("position_error") is not None]
-                turns = [r["orientation_error"] for r in episodes if r.get("orientation_error") is not None]
                 per_run[run] = {
                     "success": success_rate([r["success"] for r in episodes]),
                     "jitter": statistics.mean(r["jitter"] for r in episodes),
                     "jerk": statistics.mean(r["jerk"]["mean_abs"] for r in episodes),
                     "intervention_rate": statistics.mean(r["intervention_rate"] for r in episodes),
-                    "position_error_median": statistics.median(errors) if errors else None,
-                    "orientation_error_median": statistics.median(turns) if turns else None,
+                    **{f"{key}_median": _median(episodes, key) for key in MEDIAN_KEYS},
                     "episodes": len(episodes),
                 }
-                for name in PROGRESS_KEYS.values():  # median over episodes; None for tasks without an object
-                    values = [r[name] for r in episodes if r.get(name) is not None]
-                    per_run[run][f"{name}_median"] = statistics.median(values) if values else None
-            metrics = ["success", "jitter", "jerk", "intervention_rate", "position_error_median",
-                       "orientation_error_median", *(f"{name}_median" for name in PROGRESS_KEYS.values())]  # fmt: skip
+            metrics = ["success", "jitter", "jerk", "intervention_rate", *(f"{key}_median" for key in MEDIAN_KEYS)]
             summary = {metric: mean_std([run[metric] for run in per_run.values()]) for metric in metrics}
             summary["error_distribution"] = _error_distribution(mine)
             budget = compute["C_flops_per_s"]
@@ -422,6 +416,11 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
         "tasks": tasks,
         "jitter_per_episode": [r["jitter"] for r in records],
     }
+
+
+def _median(episodes: list[dict], key: str) -> float | None:
+    values = [r[key] for r in episodes if r.get(key) is not None]
+    return statistics.median(values) if values else None
 
 
 def _error_distribution(episodes: list[dict]) -> dict:
@@ -478,7 +477,9 @@ def write_reports(output_dir: Path, results: dict) -> None:
         "| --- | --- | --- | --- |",
     ]
     for name, task in results["tasks"].items():
-        cells = [format_mean_std(task["summary"].get(f"{key}_median", {}), 100, 1) for key in PROGRESS_KEYS.values()]
+        cells = [
+            format_mean_std(task["summary"].get(f"{name}_median", {}), 100, 1) for name, _ in PROGRESS_KEYS.values()
+        ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     latency = compute["latency"]
 
