@@ -33,6 +33,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 SEED_BASE = 7_000_000  # disjoint from the data generators' and the evaluation seeds
 ONE_HOT_LOGIT = 20.0  # a label's logit; the others 0: p(label) ≈ 1 at τ = 0.7
+PHASE_BLIND_WINDOW = 5  # steps averaged into the phase-blind head's probabilities
+PHASE_BLIND_FLOOR = 1e-3  # smallest class probability of the phase-blind head (keeps its logits finite)
 VARIANTS = {
     "expert": "the scripted expert's own targets (no tokenizer, no executor)",
     "ternary": "labels anchored on the measured state (as trained); this version's executor: the checkpoint's "
@@ -52,6 +54,13 @@ VARIANTS = {
     "ternary_command_anchor": "as `ternary_at_once`, labels anchored on the last commanded target instead of the "
     "measured state",
     "ternary_half_step": "as `ternary_at_once` with half the tokenizer's steps δ and deadbands (0.5° joints)",
+    "ternary_sigma_delta": "as `ternary`, decoded by the sigma-delta executor (decoding sigma_delta) instead of "
+    "hysteresis",
+    "ternary_phase_blind": "as `ternary`, the one-hot labels replaced by what a head that cannot see the labels' "
+    f"sigma-delta phase predicts: each step's class frequencies are the labels' mean over a centred window of "
+    f"{PHASE_BLIND_WINDOW} steps (their duty cycle), weighted by the checkpoint's loss class weights as the weighted "
+    "cross-entropy's optimum is; hysteresis decoding",
+    "ternary_phase_blind_sigma_delta": "as `ternary_phase_blind`, decoded by the sigma-delta executor",
 }
 AT_ONCE = {"reanchor_steps": 0}
 CHANGED = {  # row -> executor settings changed from `ternary`'s
@@ -63,6 +72,8 @@ CHANGED = {  # row -> executor settings changed from `ternary`'s
     "ternary_gripper_reset": {**AT_ONCE, "gripper_reanchor_tolerance": 0.0},
     "ternary_command_anchor": AT_ONCE,
     "ternary_half_step": AT_ONCE,
+    "ternary_sigma_delta": {"decoding": "sigma_delta"},
+    "ternary_phase_blind_sigma_delta": {"decoding": "sigma_delta"},
 }
 ANCHORING = ("reanchor_tolerance", "gripper_reanchor_tolerance", "restart_ema", "reanchor_steps")  # ExecutorConfig
 
@@ -104,6 +115,30 @@ def _scaled_tokenizer(tokenizer, factor: float):
     return TernaryActionTokenizer(TernaryCalibration.from_dict(calibration))
 
 
+def phase_blind_logits(
+    labels: torch.Tensor, temperature: float, class_weights: torch.Tensor, window: int = PHASE_BLIND_WINDOW
+) -> torch.Tensor:
+    """(B, K, D) ternary labels → (B, K, D, 3) logits of a head that knows the speed but not the phase.
+
+    A motion of a fraction f of δ per step is labelled as a ±1 / 0 pattern whose phase depends on sub-δ offsets a
+    trained head cannot resolve; the best it can predict is the pattern's duty cycle. Each step's frequencies are
+    the one-hot labels averaged over a centred window (edges replicated), floored at `PHASE_BLIND_FLOOR`; the
+    probabilities are those frequencies times the (D, 3) loss class weights, normalised (the optimum of the weighted
+    cross-entropy); the logits are τ·log p, so the executor's softmax(logits / τ) returns exactly those probabilities.
+    """
+    from lerobot_saivla.tokenizer import labels_to_classes
+
+    one_hot = torch.nn.functional.one_hot(labels_to_classes(labels), 3).double()  # (B, K, D, 3)
+    series = one_hot.permute(0, 2, 3, 1).flatten(0, 2)[:, None]  # (B·D·3, 1, K)
+    half = window // 2
+    padded = torch.nn.functional.pad(series, (half, window - 1 - half), mode="replicate")
+    mean = torch.nn.functional.avg_pool1d(padded, window, stride=1)  # (B·D·3, 1, K)
+    probs = mean.view(*one_hot.shape[:1], one_hot.shape[2], 3, -1).permute(0, 3, 1, 2)  # (B, K, D, 3)
+    probs = probs.clamp_min(PHASE_BLIND_FLOOR) * class_weights.double()
+    probs = probs / probs.sum(-1, keepdim=True)
+    return (temperature * probs.log()).float()
+
+
 def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, policy_config) -> dict:
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
@@ -122,7 +157,8 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
     if variant == "ternary_half_step":
         tokenizer = _scaled_tokenizer(tokenizer, 0.5)
     executor_settings = _executor_config(policy_config, variant)
-    executor = TernaryExecutor(tokenizer.step, executor_settings, dim_kinds=tokenizer.calibration.dim_kinds)
+    executor = TernaryExecutor(tokenizer.step, executor_settings, dim_kinds=tokenizer.calibration.dim_kinds,
+                               class_weights=tokenizer.class_weights)  # fmt: skip
     path = [env._target.astype(np.float64)]  # commanded targets, for jitter and jerk as `saivla eval` measures them
     for _ in range(env.spec_task.max_steps):
         if variant == "expert":
@@ -133,7 +169,10 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
                 measured = torch.as_tensor(observation["agent_pos"], dtype=torch.float64)[None]  # (1, 16)
                 anchor = torch.as_tensor(env._target, dtype=torch.float64)[None]
                 labels = tokenizer.encode(targets, anchor if variant == "ternary_command_anchor" else measured).labels
-                logits = ONE_HOT_LOGIT * torch.nn.functional.one_hot(labels_to_classes(labels), 3).float()
+                if variant.startswith("ternary_phase_blind"):
+                    logits = phase_blind_logits(labels, executor_settings.temperature, tokenizer.class_weights)
+                else:
+                    logits = ONE_HOT_LOGIT * torch.nn.functional.one_hot(labels_to_classes(labels), 3).float()
                 executor.start_chunk(logits, measured.float())
             action = executor.step()[0].numpy()
         observation, _, terminated, truncated, info = env.step(action)
@@ -223,7 +262,7 @@ def main() -> None:
                          "jerk": statistics.mean(r["jerk"] for r in episodes), "episodes": len(episodes)})  # fmt: skip
     report = {"command": command_line(), "policy_path": str(args.policy_path), "seeds": args.seeds,
               "executor": {k: getattr(policy_config, k) for k in ("temperature_end", "hysteresis_up", "hysteresis_down",
-                           "return_to_zero_margin", "ema_alpha", "entropy_cap", "chunk_size")},
+                           "return_to_zero_margin", "ema_alpha", "entropy_cap", "chunk_size", "decoding")},
               "anchoring": {name: getattr(ExecutorConfig(), name) for name in ANCHORING},
               "tokenizer_step": tokenizer.step.tolist(), "variants": VARIANTS, "rows": rows,
               "wall_s": time.perf_counter() - start}  # fmt: skip

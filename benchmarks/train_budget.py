@@ -307,6 +307,17 @@ def _eval_command(args, state: dict, name: str, checkpoint: Path, output: Path, 
     return command
 
 
+def _eval_root(args, kind: str) -> Path:
+    """``work_dir/eval`` or ``work_dir/eval_curve``; with ``--eval-tag T`` ``eval@T`` / ``eval_curve@T``, so the same
+    checkpoints can be evaluated again under other inference settings without mixing the results."""
+    return args.work_dir / (f"{kind}@{args.eval_tag}" if args.eval_tag else kind)
+
+
+def _label(args, variant: str) -> str:
+    """A variant's name in the tables and plots: ``saivla``, or ``saivla@T`` with ``--eval-tag T``."""
+    return f"{variant}@{args.eval_tag}" if args.eval_tag else variant
+
+
 def _run_all(args, jobs: list[tuple[str, list[str]]]) -> None:
     """Run (log name, command) jobs ``--parallel`` at a time, one thread each; raise on the first failure."""
     queue, running = list(jobs), []
@@ -329,7 +340,7 @@ def evaluate(args, state: dict) -> None:
     jobs = []
     for name, *_ in _runs(args):
         checkpoint = args.work_dir / "train" / name / "checkpoints" / "last" / "pretrained_model"
-        output = args.work_dir / "eval" / name
+        output = _eval_root(args, "eval") / name
         jobs.append((f"eval_{name}", _eval_command(args, state, name, checkpoint, output, args.runs, args.episodes)))
     _run_all(args, jobs)
 
@@ -362,31 +373,44 @@ def curve(args, state: dict) -> None:
         points[name] = curve_points(args.work_dir / "train" / name, state["runs"][name], every_s)
         for point in points[name]:
             checkpoint = folders[point["step"]] / "pretrained_model"
-            output = args.work_dir / "eval_curve" / name / str(point["step"])
+            output = _eval_root(args, "eval_curve") / name / str(point["step"])
             command = _eval_command(args, state, name, checkpoint, output, args.curve_runs, args.curve_episodes)
             jobs.append((f"eval_curve_{name}_{point['step']}", command))
     _run_all(args, jobs)
     rows = []
     for name, variant, seed in _runs(args):
         for point in points[name]:
-            result = json.loads((args.work_dir / "eval_curve" / name / str(point["step"]) / "results.json").read_text())
+            result = json.loads(
+                (_eval_root(args, "eval_curve") / name / str(point["step"]) / "results.json").read_text()
+            )
             for suite in dict.fromkeys(task["suite"] for task in result["tasks"].values()):
                 runs = [
                     run for task in result["tasks"].values() if task["suite"] == suite for run in task["runs"].values()
                 ]
-                row = {"variant": variant, "seed": seed, "suite": suite, **point, "cpu_min": point["cpu_s"] / 60}
+                row = {"variant": _label(args, variant), "seed": seed, "suite": suite, **point,
+                       "cpu_min": point["cpu_s"] / 60}  # fmt: skip
                 # progress metrics are absent from evaluations made before them
                 for metric in ("success", "position_error_median", *(f"{n}_median" for n in progress), "jitter"):
                     row[metric] = _pooled([run[metric] for run in runs if run.get(metric) is not None])
                 rows.append(row)
+    own = len(rows)
+    for path in args.curve_include:  # earlier curves on the same axes, labelled with their report's name
+        source = path.stem.removesuffix("_curve")
+        rows += [{**row, "variant": f"{row['variant']} ({source})"} for row in json.loads(path.read_text())["rows"]]
+    labels = list(dict.fromkeys(row["variant"] for row in rows))
     lines = [
-        f"# {args.name} learning curve: {' vs '.join(args.variants)} against training CPU-minutes",
+        f"# {args.name} learning curve: {' vs '.join(labels)} against training CPU-minutes",
         "",
         f"Command: `{command_line()}`  ",
         f"Checkpoints: the first one after every {every_s / 60:g} CPU-minutes and the last one; each evaluated with "
         f"{args.curve_runs} run(s) × {args.curve_episodes} episodes per task of {' '.join(args.tasks)} (256² main "
         "view); mean ± std over the suite's (task, run) pairs. CPU-minutes marked * are estimated from the step (saved "
-        "before the driver recorded them).",
+        "before the driver recorded them)."
+        + (f" saivla inference overrides: {' '.join(args.saivla_eval_override)}." * bool(args.saivla_eval_override))
+        + (
+            f" Rows of earlier curves (their own commands, in their reports): "
+            f"{', '.join(str(path) for path in args.curve_include)}; {len(rows) - own} rows." * bool(args.curve_include)
+        ),
         "",
         "| suite | variant | seed | step | CPU-min | success % | position error cm | closest approach cm "
         "| object moved cm | object lifted cm | jitter |",
@@ -403,9 +427,9 @@ def curve(args, state: dict) -> None:
     stem = f"{args.name}_curve"
     _plot_curve(rows, args.output_dir / f"{stem}.png")
     lines += ["", f"![learning curve]({stem}.png)"]
-    write_report(
-        args.output_dir, stem, {"command": command_line(), "rows": rows, "state": state}, "\n".join(lines) + "\n"
-    )
+    payload = {"command": command_line(), "rows": rows[:own], "included_rows": rows[own:], "state": state,
+               "saivla_eval_override": args.saivla_eval_override, "eval_tag": args.eval_tag}  # fmt: skip
+    write_report(args.output_dir, stem, payload, "\n".join(lines) + "\n")
 
 
 def _plot_curve(rows: list[dict], path: Path) -> None:
@@ -448,7 +472,7 @@ def report(args, state: dict) -> None:
     from lerobot_saivla.eval.runner import format_mean_std
 
     results = {
-        name: json.loads((args.work_dir / "eval" / name / "results.json").read_text()) for name, *_ in _runs(args)
+        name: json.loads((_eval_root(args, "eval") / name / "results.json").read_text()) for name, *_ in _runs(args)
     }
     first = next(iter(results.values()))
     rows = []
@@ -463,7 +487,7 @@ def report(args, state: dict) -> None:
             compute = results[names[0]]["compute"]
             latency = {role: compute["latency"][role]["median_ms_per_call"] for role in ("cerebrum", "cerebellum")}
             sr_cn = [results[n]["tasks"][task]["summary"]["sr_cn"]["mean"] for n in names]
-            row = {"task": task, "variant": variant, "seeds": [state["runs"][n]["seed"] for n in names]}
+            row = {"task": task, "variant": _label(args, variant), "seeds": [state["runs"][n]["seed"] for n in names]}
             for metric in ("success", "position_error_median", "jitter", "jerk"):
                 row[metric] = _pooled(per_run(metric))
             row["sr_cn"] = _pooled([value for value in sr_cn if value == value])
@@ -533,6 +557,12 @@ def main() -> None:
                         "last).")  # fmt: skip
     parser.add_argument("--curve-every-cpu-min", type=float, default=None,
                         help="Learning-curve spacing (default: --keep-every-cpu-min).")  # fmt: skip
+    parser.add_argument("--curve-include", type=Path, nargs="+", default=[], metavar="CURVE_JSON",
+                        help="Earlier <name>_curve.json reports whose rows join this curve's table and plot, labelled "
+                        "with their report's name (e.g. a baseline's curve at the same CPU-minutes).")  # fmt: skip
+    parser.add_argument("--eval-tag", default=None,
+                        help="Evaluate into eval@TAG / eval_curve@TAG and label the rows variant@TAG: the same "
+                        "checkpoints under other inference settings (with --saivla-eval-override).")  # fmt: skip
     parser.add_argument("--curve-runs", type=int, default=1)
     parser.add_argument("--curve-episodes", type=int, default=5)
     parser.add_argument("--stages", nargs="+", default=["cache", "train", "eval", "report"],

@@ -324,6 +324,9 @@ def _add_ablate_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--factor", required=True, choices=sorted(FACTORS))
     parser.add_argument("--values", nargs="*", default=None, help="Subset of the factor's grid values.")
     parser.add_argument("--policy-path", default=None, help="Base checkpoint (inference-time factors).")
+    parser.add_argument("--policy-override", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="Settings of the base checkpoint changed for every point before the factor's own "
+                        "(e.g. reanchor_tolerance=0); inference-time factors only.")  # fmt: skip
     parser.add_argument("--train-args", default="", help="lerobot-train arguments shared by training-time points.")
     parser.add_argument("--output-dir", required=True, type=Path)
     parser.add_argument("--tasks", nargs="+", default=["put_in_pot:0"])
@@ -351,6 +354,7 @@ def _run_ablate(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         image_size=tuple(args.image_size),
         episode_length=args.episode_length,
+        policy_overrides=parse_overrides(args.policy_override),
     )
     config = AblationConfig(
         factor=args.factor, base=base, output_dir=args.output_dir, values=args.values,
@@ -358,6 +362,11 @@ def _run_ablate(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if config.stage == "inference" and not args.policy_path:
         raise ValueError(f"Factor {args.factor} is applied at inference: give the base checkpoint (--policy-path).")
+    if config.stage == "train" and args.policy_override:
+        raise ValueError(
+            f"--policy-override changes the base checkpoint of inference-time factors; factor {args.factor} trains "
+            "its points: put the settings in --train-args as --policy.NAME=VALUE instead."
+        )
     run_ablation(config)
     print((args.output_dir / f"ablation_{args.factor}.md").read_text())
     return 0

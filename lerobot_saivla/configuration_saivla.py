@@ -15,6 +15,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
+from lerobot_saivla.executor import DECODINGS
 
 DEFAULT_CEREBRUM_ID = "Qwen/Qwen3-VL-2B-Instruct"
 """Real default for users (the paper uses Qwen-VL 8B; 4B/32B in scaling studies). Needs the Hub or a local copy."""
@@ -116,6 +117,9 @@ class SaiVLAConfig(PreTrainedConfig):
         restart_ema: the EMA restarts at every chunk with the targets (the new labels include what it owed).
         reanchor_steps: the re-anchoring is paid over the chunk's first M steps (target and speed continuous);
             0 re-anchors at once.
+        decoding: how the executor reads a step's probabilities: "hysteresis" (paper) or "sigma_delta" (our
+            departure: error-feedback re-modulation of p(+1) − p(−1), which keeps motions slower than δ/2 per step
+            that hysteresis reads as rest; see executor.py).
 
         optimizer_*: AdamW (paper: lr 1e-4, weight decay 0.05, gradient clipping 1.0).
         scheduler_*: linear warmup (paper: 2k steps) then cosine decay.
@@ -222,6 +226,7 @@ class SaiVLAConfig(PreTrainedConfig):
     restart_ema: bool = True  # the EMA restarts at every chunk (the new chunk's labels include its debt)
     reanchor_steps: int = 10  # pay the re-anchoring over the chunk's first M steps (0: at once, a step back)
     entropy_cap: float = 0.9  # Hmax in nats; higher-entropy steps are uncertain (paper: 0.9)
+    decoding: str = "hysteresis"  # "hysteresis" (paper) or "sigma_delta" (re-modulates p(+1) - p(-1))
 
     # Training preset.
     optimizer_lr: float = 1e-4  # AdamW learning rate (paper: 1e-4)
@@ -301,6 +306,11 @@ class SaiVLAConfig(PreTrainedConfig):
             )
         if self.temperature_start <= 0 or self.temperature_end <= 0:
             raise ValueError(f"Temperatures must be > 0. Got {self.temperature_start=} and {self.temperature_end=}")
+        if self.decoding not in DECODINGS:
+            raise ValueError(
+                f"`decoding` must be one of {list(DECODINGS)} (hysteresis: the paper's rule; sigma_delta: "
+                f"error-feedback re-modulation of p(+1) - p(-1)). Got {self.decoding=}"
+            )
         if not 0.0 < self.entropy_cap <= math.log(3):
             raise ValueError(
                 f"`entropy_cap` is in nats and must be in (0, ln 3 = {math.log(3):.4f}]. Got {self.entropy_cap=}"

@@ -14,6 +14,20 @@ without re-forwarding (execute-and-reuse) and turns the per-step class probabili
   α = 0.8) and leaves no final error once the decisions return to 0;
 - integration: absolute targets x_t = x_{t-1} + u_t (delta mode returns u_t, the per-step delta).
 
+Decoding (``decoding``): "hysteresis" is the paper's rule above. "sigma_delta" (our departure) demodulates
+instead: the labels are sigma-delta encoded (`tokenizer.py`: a motion of a fraction f of δ per step is a
+pattern of ±1 and 0 whose mean is f), and a trained head cannot know the pattern's phase, so it predicts the
+duty cycle, p(+1) ≈ f. Hysteresis and argmax read such a step as "rest" whenever f < ½, so every motion slower
+than δ/2 per step is lost. The sigma-delta decoder keeps the expected decision e_t = p(+1) − p(−1) and re-
+modulates it with error feedback: r_t = r_{t−1} + e_t, Δ̂_t = +1 if r_t ≥ ½, −1 if r_t ≤ −½, else 0, and
+r_t −= Δ̂_t. The decisions stay ternary and deterministic, their mean is the predicted speed, and a sign flip
+needs the expectation itself to flip (the anti-flicker that hysteresis buys). The entropy cap still holds
+uncertain steps (e_t = 0); θ↑ / θ↓ and the return-to-0 margin are not used. The residual r restarts at every
+chunk in absolute mode (the new chunk's labels start from the measured state). A head trained with the loss's
+class weights w (`loss.py`) predicts p ∝ w ⊙ (the label frequencies), which overstates motion wherever moving
+classes are up-weighted; given the weights, the decoder divides them out (q ∝ p / w) before taking e_t. (Label
+smoothing ε leaves e_t scaled by 1 − ε; the re-anchoring on the measured state absorbs that 5 %.)
+
 Anchoring (DESIGN.md): the labels are anchored on the measured state (`TernaryActionTokenizer.encode`), so a
 chunk's decisions say how to move from where the robot is. At every chunk the executor therefore brings each
 dimension's target back to within ``reanchor_tolerance``·δ of the measured state (a clamp, not a reset), and
@@ -42,6 +56,9 @@ from torch import Tensor
 
 from lerobot_saivla.validation import check_finite, check_shape
 
+DECODINGS: tuple[str, ...] = ("hysteresis", "sigma_delta")
+"""Ways `TernaryExecutor` turns a step's class probabilities into a decision (see the module docstring)."""
+
 
 @dataclass
 class ExecutorConfig:
@@ -66,6 +83,8 @@ class ExecutorConfig:
             correction in M equal parts over the chunk's first M steps; 0 moves the target to its re-anchored
             value at once (a step back by the tracking lag at every chunk: 2.5× the jitter in the ternary oracle).
         delta_actions: output per-step deltas u_t instead of absolute targets (LIBERO-style datasets).
+        decoding: "hysteresis" (the paper's rule) or "sigma_delta" (re-modulate the expected decision
+            p(+1) − p(−1) with error feedback, so motions slower than δ/2 per step are executed; see above).
     """
 
     temperature: float = 0.7
@@ -79,8 +98,14 @@ class ExecutorConfig:
     restart_ema: bool = True
     reanchor_steps: int = 10
     delta_actions: bool = False
+    decoding: str = "hysteresis"
 
     def __post_init__(self) -> None:
+        if self.decoding not in DECODINGS:
+            raise ValueError(
+                f'`decoding` must be one of {list(DECODINGS)} ("hysteresis": the paper\'s rule; "sigma_delta": '
+                f"error-feedback re-modulation of p(+1) - p(-1)); got {self.decoding!r}."
+            )
         if not (self.temperature > 0 and math.isfinite(self.temperature)):
             raise ValueError(f"`temperature` must be finite and > 0 (paper: 0.7); got {self.temperature!r}.")
         for name in ("hysteresis_up", "hysteresis_down"):
@@ -126,6 +151,8 @@ class TernaryExecutor:
         conservative: the settings for batch elements flagged by `set_conservative` (low ROI confidence).
         dim_kinds: kind of every dimension (the tokenizer's ``calibration.dim_kinds``); gripper dimensions
             re-anchor with ``gripper_reanchor_tolerance``. None: no dimension is a gripper.
+        class_weights: (D, 3) the training loss's class weights (the tokenizer's `class_weights`); sigma-delta
+            decoding divides them out of the probabilities. None: the head's probabilities are taken as they are.
     """
 
     def __init__(
@@ -134,9 +161,20 @@ class TernaryExecutor:
         config: ExecutorConfig,
         conservative: ExecutorConfig | None = None,
         dim_kinds: Sequence[str] | None = None,
+        class_weights: Tensor | None = None,
     ) -> None:
         step = check_shape("step", step, "(D,)", (None,), "Pass the tokenizer's per-dimension step δ.")
         check_finite("step", step)
+        if class_weights is not None:
+            class_weights = check_shape(
+                "class_weights", class_weights, f"(D={step.numel()}, 3)", (step.numel(), 3),
+                "Pass the tokenizer's class_weights (one weight per dimension and class -1 / 0 / +1), or None.",
+            )  # fmt: skip
+            check_finite("class_weights", class_weights)
+            if not bool((class_weights > 0).all()):
+                raise ValueError(f"`class_weights` must be > 0 (loss weights); got {class_weights.tolist()}.")
+            class_weights = class_weights.detach().to(torch.float32).clone()
+        self._class_weights = class_weights  # (D, 3) or None
         if step.numel() == 0 or not bool((step > 0).all()):
             raise ValueError(f"`step` must hold D >= 1 steps δ > 0 in physical units; got {step.tolist()}.")
         if not isinstance(config, ExecutorConfig):
@@ -196,6 +234,7 @@ class TernaryExecutor:
         self._index = 0  # next step of the current chunk
         self._correction: Tensor | None = None  # (B, D) per-step share of a spread re-anchoring
         self._correction_left = 0  # steps of it still to pay
+        self._residual: Tensor | None = None  # (B, D) sigma-delta decoding: expected decisions not yet executed
 
     @property
     def remaining(self) -> int:
@@ -229,7 +268,8 @@ class TernaryExecutor:
         Hysteresis (paper): +1 if p(+1) - p(0) > θ↑; -1 if p(-1) - p(0) > θ↓; otherwise keep `prev`.
         Return to 0 (our departure): 0 if p(0) - max(p(+1), p(-1)) > return_to_zero_margin.
         Entropy cap: where the entropy of p exceeds Hmax the step is uncertain and the executor holds (0),
-        whatever the hysteresis memory says.
+        whatever the hysteresis memory says. With ``decoding="sigma_delta"`` the decision re-modulates the expected
+        decision p(+1) − p(−1) instead (`prev` is not used; the residual is the executor's state).
         """
         probs = check_shape(
             "probs", probs, f"(B, D={self.action_dim}, 3)", (None, self.action_dim, 3), "Pass one step's probabilities."
@@ -242,6 +282,8 @@ class TernaryExecutor:
             "Pass Δ̂ of the last step.",
         )
         config = self.config
+        if config.decoding == "sigma_delta":
+            return self._sigma_delta_decide(probs)
         batch, device, dtype = probs.shape[0], probs.device, probs.dtype
         up = self._per_sample("hysteresis_up", batch, device, dtype)
         down = self._per_sample("hysteresis_down", batch, device, dtype)
@@ -256,6 +298,22 @@ class TernaryExecutor:
         if config.entropy_cap is not None:
             entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
             decision = torch.where(entropy > config.entropy_cap, 0.0, decision)
+        return decision
+
+    def _sigma_delta_decide(self, probs: Tensor) -> Tensor:
+        """Sigma-delta decoding of one step. (B, D, 3) → (B, D) in {-1, 0, +1}; updates the residual r."""
+        frequencies = probs
+        if self._class_weights is not None:  # the weighted loss's optimum is p ∝ w ⊙ frequency: divide w out
+            frequencies = probs / self._class_weights.to(probs)
+            frequencies = frequencies / frequencies.sum(-1, keepdim=True)  # (B, D, 3)
+        p_neg, _, p_pos = frequencies.unbind(-1)  # each (B, D)
+        expected = p_pos - p_neg  # (B, D) in [-1, 1]: the predicted speed in steps δ
+        if self.config.entropy_cap is not None:  # on the head's own probabilities, as with hysteresis
+            entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
+            expected = torch.where(entropy > self.config.entropy_cap, 0.0, expected)
+        residual = expected if self._residual is None else self._residual.to(expected) + expected  # (B, D)
+        decision = torch.where(residual >= 0.5, 1.0, torch.where(residual <= -0.5, -1.0, 0.0))  # (B, D)
+        self._residual = residual - decision
         return decision
 
     def start_chunk(self, logits: Tensor, measured_state: Tensor | None) -> None:
@@ -328,6 +386,8 @@ class TernaryExecutor:
                 self._ema = torch.zeros(batch, dim, dtype=dtype, device=device)  # (B, D) the labels re-cover its debt
         self._correction = None if correction is None else correction / self.config.reanchor_steps  # (B, D)
         self._correction_left = 0 if correction is None else self.config.reanchor_steps
+        if not self.config.delta_actions:
+            self._residual = None  # sigma-delta decoding restarts with the chunk's anchor (the measured state)
         self._probs = probs
         self._chunk_step = step
         self._index = 0

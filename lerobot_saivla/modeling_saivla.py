@@ -74,6 +74,7 @@ def executor_config(config: SaiVLAConfig, conservative: bool = False) -> Executo
         restart_ema=config.restart_ema,
         reanchor_steps=config.reanchor_steps,
         delta_actions=config.delta_actions,
+        decoding=config.decoding,
     )
 
 
@@ -175,6 +176,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             executor_config(self.config),
             conservative=executor_config(self.config, conservative=True),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
+            class_weights=self.tokenizer.class_weights,
         )
         self.cerebrum_calls = 0
         self.reset()
@@ -454,6 +456,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             self.tokenizer.step.to(logits.device),
             executor_config(self.config),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
+            class_weights=self.tokenizer.class_weights.to(logits.device),
         )
         measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
         return executor.rollout_chunk(logits, measured)

@@ -57,6 +57,7 @@ def test_optimizer_and_scheduler_presets_follow_the_paper():
         ({"class_weight_min": 3.0}, "class_weight_min"),
         ({"temperature_end": 0.0}, "Temperatures"),
         ({"n_obs_steps": 2}, "n_obs_steps"),
+        ({"decoding": "argmax"}, "sigma_delta"),
     ],
 )
 def test_bad_values_name_the_field_and_the_value(overrides, message):

@@ -253,6 +253,34 @@ def test_the_ema_ablation_evaluates_each_alpha_with_its_own_executor(tiny_checkp
     assert (tmp_path / "ablation_ema.md").exists()
 
 
+def test_the_decoding_ablation_cli_applies_the_base_override_to_every_point(tiny_checkpoint, tmp_path, capsys):
+    """`saivla ablate --factor decoding --policy-override ...`: each point evaluates the checkpoint with the shared
+    override and its own decoding, and the table reports the object task's progress next to success."""
+    from lerobot_saivla.cli import main
+
+    code = main(["ablate", "--factor", "decoding", "--policy-path", str(tiny_checkpoint), "--policy-override",
+                 "ema_alpha=0.5", "--output-dir", str(tmp_path), "--tasks", "put_in_pot:1", "--runs", "1",
+                 "--episodes", "1", "--batch-size", "1", "--image-size", "32", "32",
+                 "--episode-length", "12"])  # fmt: skip
+    assert code == 0
+    report = json.loads((tmp_path / "ablation_decoding.json").read_text())
+    assert [row["value"] for row in report["rows"]] == ["hysteresis", "sigma_delta"]
+    for value in ("hysteresis", "sigma_delta"):
+        results = json.loads((tmp_path / value / "eval" / "results.json").read_text())
+        assert results["policy_overrides"] == {"ema_alpha": 0.5, "decoding": value}
+    for row in report["rows"]:
+        assert 0.0 < row["closest_approach"]["mean"] < 2.0  # metres: the hands' closest approach to the cube
+        assert row["position_error"]["mean"] != row["position_error"]["mean"]  # NaN: put_in_pot has no target
+    table = capsys.readouterr().out
+    assert "closest approach cm" in table and table.count("\n| sigma_delta |") == 1
+    hysteresis_row = next(line for line in table.splitlines() if line.startswith("| hysteresis |"))
+    assert hysteresis_row.split(" | ")[3] == "–"  # no position error on put_in_pot
+    code = main(["ablate", "--factor", "K", "--train-args=--steps=1", "--policy-override", "ema_alpha=0.5",
+                 "--output-dir", str(tmp_path / "k")])  # fmt: skip
+    assert code == 2 and "put the settings in --train-args" in capsys.readouterr().err
+    assert not (tmp_path / "k").exists()  # refused before training anything
+
+
 def test_roi_visibility_is_rendered_only_where_the_policy_decodes_and_changes_nothing(
     tiny_checkpoint, monkeypatch, tmp_path
 ):

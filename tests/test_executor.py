@@ -338,8 +338,94 @@ def test_bad_chunk_inputs_name_the_argument_and_shapes():
         ("reanchor_tolerance", -1.0),
         ("gripper_reanchor_tolerance", float("nan")),
         ("restart_ema", "yes"),
+        ("decoding", "argmax"),
     ],
 )
 def test_invalid_executor_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         ExecutorConfig(**{field: value})
+
+
+# Sigma-delta decoding.
+
+
+def duty_cycle_logits(fractions: list[float], steps: int) -> torch.Tensor:
+    """(1, K, D, 3) logits of a head that predicts p(+1) = f, p(0) = 1 − f for a motion of f·δ per step (f < 0:
+    the same downwards): the duty cycle of the labels' sigma-delta pattern, at every step (τ = 1)."""
+    f = torch.tensor(fractions, dtype=torch.float64)
+    probs = torch.stack([(-f).clamp_min(0.0), 1.0 - f.abs(), f.clamp_min(0.0)], -1).clamp_min(1e-6)  # (D, 3)
+    return logits_of(probs / probs.sum(-1, keepdim=True)).float()[None, None].expand(1, steps, -1, -1)
+
+
+def test_sigma_delta_executes_the_predicted_speed_where_hysteresis_rests():
+    """A phase-blind head predicts the duty cycle of slow motion; hysteresis reads every f < 1/2 as rest, the
+    sigma-delta decoder moves f·δ per step on average, with ternary decisions and no sign flips."""
+    fractions = [0.3, -0.45, 0.1, 0.0, 0.8]
+    steps = 40
+    logits = duty_cycle_logits(fractions, steps)
+    step = torch.tensor([math.radians(1.0), math.radians(1.0), 0.005, GRIPPER_STEP, math.radians(1.0)])
+    start = torch.zeros(1, len(fractions))
+    settings = {"temperature": 1.0, "ema_alpha": 0.0, "entropy_cap": None}
+    hysteresis = TernaryExecutor(step, ExecutorConfig(**settings)).rollout_chunk(logits, start)[0]  # (K, D)
+    sigma_delta = TernaryExecutor(step, ExecutorConfig(**settings, decoding="sigma_delta"))
+    executed = sigma_delta.rollout_chunk(logits, start)[0]  # (K, D)
+
+    travelled = executed[-1] / step  # (D,) in steps δ
+    expected = torch.tensor(fractions) * steps
+    assert (travelled - expected).abs().max() <= 1.0 + 1e-4, f"{travelled.tolist()} vs {expected.tolist()}"
+    decisions = torch.cat([executed[:1], executed.diff(dim=0)]) / step  # (K, D)
+    assert torch.allclose(decisions, decisions.round(), atol=1e-4)  # every step is -1, 0 or +1 of δ
+    assert set(decisions.round().unique().tolist()) <= {-1.0, 0.0, 1.0}
+    assert ((decisions.round() * torch.tensor(fractions).sign()) >= 0).all()  # never against the motion
+    # Hysteresis: only the fast dimension (f = 0.8 > 1/2) moves at all.
+    assert hysteresis[-1, :4].abs().max() == 0.0
+    assert hysteresis[-1, 4] / step[4] == pytest.approx(steps, abs=1e-3)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.8])
+def test_sigma_delta_decodes_a_perfect_classifier_exactly(round_trip, alpha):
+    """One-hot probabilities: the expected decision is the label and the residual stays below 1/2, so the
+    sigma-delta decoder executes the labels themselves, like hysteresis."""
+    trajectory, tokenizer, encoded = round_trip
+    logits = perfect_logits(encoded.labels)
+    config = ExecutorConfig(ema_alpha=alpha, reanchor_tolerance=NO_REANCHOR)
+    hysteresis = TernaryExecutor(tokenizer.step, config).rollout_chunk(logits, trajectory[:1].float())
+    sigma_delta = TernaryExecutor(tokenizer.step, replace(config, decoding="sigma_delta"))
+    assert torch.allclose(sigma_delta.rollout_chunk(logits, trajectory[:1].float()), hysteresis, atol=1e-6)
+
+
+def test_sigma_delta_holds_uncertain_steps_and_restarts_its_residual_every_chunk():
+    step = torch.tensor([math.radians(1.0)])
+    config = ExecutorConfig(temperature=1.0, ema_alpha=0.0, decoding="sigma_delta", entropy_cap=0.9)
+    executor = TernaryExecutor(step, config)
+    uniform = torch.zeros(1, 10, 1, 3)  # p = 1/3 each: entropy ln 3 > cap
+    assert executor.rollout_chunk(uniform, torch.zeros(1, 1)).abs().max() == 0.0
+    # f = 0.4: the residual reaches 0.4 after one step, 0.8 → +1 after two. A new chunk forgets the 0.4 left over
+    # from an odd-length chunk, so three one-step chunks never move, and one three-step chunk moves once.
+    slow = duty_cycle_logits([0.4], 3)
+    executor = TernaryExecutor(step, replace(config, entropy_cap=None))
+    state = torch.zeros(1, 1)
+    for _ in range(3):
+        state = executor.rollout_chunk(slow[:, :1], state)[:, -1]
+    assert state.abs().max() == 0.0
+    executor.reset()
+    assert executor.rollout_chunk(slow, torch.zeros(1, 1))[0, :, 0].div(step).round().tolist() == [0.0, 1.0, 1.0]
+
+
+def test_sigma_delta_divides_out_the_loss_class_weights():
+    """The weighted cross-entropy's optimum is p ∝ w ⊙ frequency: with up-weighted moving classes a head reports a
+    30 % duty cycle as p(+1) ≈ 0.5. Given the weights the decoder executes the 30 %; without them it overshoots."""
+    step = torch.tensor([math.radians(1.0)])
+    weights = torch.tensor([[2.0, 0.8, 2.0]])  # (D, 3): moving classes up-weighted, as calibrated from the data
+    frequencies = torch.tensor([0.0, 0.7, 0.3])
+    probs = frequencies * weights[0] / (frequencies * weights[0]).sum()  # p(+1) = 0.6 / 1.16 ≈ 0.52
+    logits = logits_of(probs.clamp_min(1e-6))[None, None, None].expand(1, 50, 1, 3)
+    config = ExecutorConfig(temperature=1.0, ema_alpha=0.0, entropy_cap=None, decoding="sigma_delta")
+    weighted = TernaryExecutor(step, config, class_weights=weights).rollout_chunk(logits, torch.zeros(1, 1))
+    raw = TernaryExecutor(step, config).rollout_chunk(logits, torch.zeros(1, 1))
+    assert weighted[0, -1, 0] / step[0] == pytest.approx(0.3 * 50, abs=1.0)
+    assert raw[0, -1, 0] / step[0] == pytest.approx(float(probs[2] - probs[0]) * 50, abs=1.0)  # ≈ 26 of 15
+    with pytest.raises(ValueError, match="class_weights"):
+        TernaryExecutor(step, config, class_weights=torch.ones(2, 3))
+    with pytest.raises(ValueError, match="> 0"):
+        TernaryExecutor(step, config, class_weights=torch.tensor([[1.0, 0.0, 1.0]]))

@@ -134,3 +134,28 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     assert all(row["closest_approach_median"]["n"] == 1 and row["closest_approach_median"]["mean"] > 0 for row in rows)
     assert all(row["cpu_min"] > 0 for row in rows) and (results / "tiny_curve.png").stat().st_size > 0
     assert "| move_by_distance | saivla | 1000 | 2 |" in (results / "tiny_curve.md").read_text()
+
+    # The same saivla checkpoints under another decoding (--eval-tag), on one plot with the first curve's rows.
+    untagged = (work / "eval_curve" / "saivla_seed1000" / "2" / "results.json").read_text()
+    tagged = [*command[: command.index("--variants") + 1], "saivla", *command[command.index("--budget-cpu-min") :]]
+    tagged[tagged.index("reanchor_steps=0")] = "decoding=sigma_delta"
+    tagged[tagged.index("tiny")] = "tiny_sd"
+    tagged += ["--stages", "curve", "--eval-tag", "sd", "--curve-include", str(results / "tiny_curve.json")]
+    curve = subprocess.run(tagged, capture_output=True, text=True, timeout=900, env=ENV)
+    assert curve.returncode == 0, curve.stdout[-3000:] + curve.stderr[-3000:]
+    report = json.loads((results / "tiny_sd_curve.json").read_text())
+    assert sorted((row["variant"], row["step"]) for row in report["rows"]) == [("saivla@sd", 1), ("saivla@sd", 2)]
+    assert sorted((row["variant"], row["step"]) for row in report["included_rows"]) == [
+        ("act (tiny)", 1),
+        ("act (tiny)", 2),
+        ("saivla (tiny)", 1),
+        ("saivla (tiny)", 2),
+    ]
+    sigma_delta = json.loads((work / "eval_curve@sd" / "saivla_seed1000" / "2" / "results.json").read_text())
+    assert sigma_delta["policy_overrides"] == {"decoding": "sigma_delta"}
+    assert (work / "eval_curve" / "saivla_seed1000" / "2" / "results.json").read_text() == untagged  # untouched
+    table = (results / "tiny_sd_curve.md").read_text()
+    assert (
+        "| move_by_distance | saivla@sd | 1000 | 2 |" in table
+        and "| move_by_distance | act (tiny) | 1000 | 2 |" in table
+    )

@@ -23,6 +23,10 @@ from lerobot_saivla.eval.runner import EvalConfig, evaluate
 STABILITY_OFF = {"hysteresis_up": 0.0, "hysteresis_down": 0.0, "ema_alpha": 0.0, "entropy_cap": math.log(3),
                  "return_to_zero_margin": None}  # fmt: skip
 
+# Per-episode distances (m) tabulated next to success when the tasks have them: the move tasks' position error and
+# the object tasks' progress short of success (`runner.PROGRESS_KEYS`).
+DISTANCE_METRICS = ("position_error", "closest_approach", "object_moved")
+
 # factor -> (stage, {value label: policy overrides}); the paper's grid.
 FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
     "N": ("inference", {str(n): {"cerebrum_interval": n} for n in (3, 5, 10)}),
@@ -35,6 +39,9 @@ FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
         "measured": {"reanchor_tolerance": 0.0, "restart_ema": True, "reanchor_steps": 10},
         "at_once": {"reanchor_tolerance": 0.0, "restart_ema": True, "reanchor_steps": 0},
         "lagged": {"reanchor_tolerance": 5.0, "restart_ema": False, "reanchor_steps": 0}}),
+    # How the executor reads the head's probabilities: the paper's hysteresis, or sigma-delta re-modulation of
+    # p(+1) - p(-1), which executes the duty cycle a phase-blind head predicts for motions slower than δ/2 per step.
+    "decoding": ("inference", {"hysteresis": {"decoding": "hysteresis"}, "sigma_delta": {"decoding": "sigma_delta"}}),
     "K": ("train", {str(k): {"chunk_size": k, "n_action_steps": k} for k in (5, 10, 20)}),
     "Nc": ("train", {str(n): {"pons_num_context_tokens": n} for n in (8, 16, 24, 32)}),
     "layers": ("train", {"last": {"cerebrum_layer_fractions": [1.0]}, "1": {"cerebrum_layer_fractions": [0.5]},
@@ -47,7 +54,7 @@ FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
 @dataclass
 class AblationConfig:
     """Args:
-    factor: one of `FACTORS` (N, stability, ema, anchor, K, Nc, layers, roi).
+    factor: one of `FACTORS` (N, stability, ema, anchor, decoding, K, Nc, layers, roi).
     base: evaluation settings; ``base.policy_path`` is the checkpoint that inference-time factors override.
     output_dir: one sub-folder per value, plus ``ablation_<factor>.{json,md,png}``.
     values: labels of `FACTORS[factor]` to run (default: all); or ``points`` to give {label: overrides} directly.
@@ -118,6 +125,7 @@ def run_ablation(config: AblationConfig, progress: bool = True) -> dict:
                 "jitter": _mean_of(summaries, "jitter"),
                 "jerk": _mean_of(summaries, "jerk"),
                 "sr_cn": _mean_of(summaries, "sr_cn"),
+                **{metric: _mean_of(summaries, f"{metric}_median") for metric in DISTANCE_METRICS},
                 "f_fwd": compute["f_fwd"],
                 "C_flops_per_s": compute["C_flops_per_s"],
                 "cerebellum_ms": compute["latency"]["cerebellum"]["median_ms_per_call"],
@@ -131,8 +139,9 @@ def run_ablation(config: AblationConfig, progress: bool = True) -> dict:
 
 def _mean_of(summaries: list[dict], metric: str) -> dict:
     """Mean over tasks of the per-task mean ± std over runs (std: root-mean-square of the per-task stds)."""
-    means = [s[metric]["mean"] for s in summaries if s[metric].get("n")]
-    stds = [s[metric]["std"] for s in summaries if s[metric].get("n")]
+    present = [s[metric] for s in summaries if metric in s and s[metric].get("n")]
+    means = [stat["mean"] for stat in present]
+    stds = [stat["std"] for stat in present]
     if not means:
         return {"mean": float("nan"), "std": float("nan")}
     return {"mean": sum(means) / len(means), "std": math.sqrt(sum(v * v for v in stds) / len(stds))}
@@ -151,13 +160,15 @@ def write_ablation_report(output_dir: Path, report: dict) -> None:
     lines = [
         f"# Ablation: {factor} ({report['stage']}-time factor), one factor at a time",
         "",
-        "| value | overrides | success % | jitter | jerk rad/s³ | f_fwd Hz | C GFLOP/s | SR_cn per TFLOP/s "
-        "| Cerebellum ms | Cerebrum ms |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| value | overrides | success % | position error cm | closest approach cm | object moved cm | jitter "
+        "| jerk rad/s³ | f_fwd Hz | C GFLOP/s | SR_cn per TFLOP/s | Cerebellum ms | Cerebrum ms |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in report["rows"]:
 
         def fmt(stat, scale=1.0, digits=2):
+            if stat is None or math.isnan(stat["mean"]):  # a metric these tasks do not have (or an older report)
+                return "–"
             return f"{scale * stat['mean']:.{digits}f} ± {scale * stat['std']:.{digits}f}"
 
         def ms(value):
@@ -165,7 +176,8 @@ def write_ablation_report(output_dir: Path, report: dict) -> None:
 
         lines.append(
             f"| {row['value']} | `{json.dumps(row['overrides'])}` | {fmt(row['success'], 100, 1)} | "
-            f"{fmt(row['jitter'], 1, 3)} | {fmt(row['jerk'], 1, 1)} | {row['f_fwd']:.2f} | "
+            + "".join(f"{fmt(row.get(metric), 100, 1)} | " for metric in DISTANCE_METRICS)
+            + f"{fmt(row['jitter'], 1, 3)} | {fmt(row['jerk'], 1, 1)} | {row['f_fwd']:.2f} | "
             f"{row['C_flops_per_s'] / 1e9:.3f} | {fmt(row['sr_cn'], 1, 3)} | {ms(row['cerebellum_ms'])} | "
             f"{ms(row['cerebrum_ms'])} |"
         )
