@@ -224,14 +224,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10, help="episodes per task and variant")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--name", default="ternary_oracle", help="report file stem in --output-dir")
     parser.add_argument(
         "--episodes-file",
         type=Path,
         default=None,
-        help="finished episodes, JSON lines (default: <output-dir>/ternary_oracle_episodes.jsonl)",
+        help="finished episodes, JSON lines (default: <output-dir>/<name>_episodes.jsonl)",
     )
     args = parser.parse_args()
-    episodes_file = args.episodes_file or args.output_dir / "ternary_oracle_episodes.jsonl"
+    episodes_file = args.episodes_file or args.output_dir / f"{args.name}_episodes.jsonl"
     saved = json.loads((args.policy_path / "config.json").read_text())
     if saved.get("type") != "saivla" or not saved.get("tokenizer_calibration"):
         raise SystemExit(f"{args.policy_path} is not a saivla checkpoint with a calibrated tokenizer (config.json).")
@@ -266,7 +267,7 @@ def main() -> None:
               "anchoring": {name: getattr(ExecutorConfig(), name) for name in ANCHORING},
               "tokenizer_step": tokenizer.step.tolist(), "variants": VARIANTS, "rows": rows,
               "wall_s": time.perf_counter() - start}  # fmt: skip
-    write_report(args.output_dir, "ternary_oracle", report, to_markdown(report))
+    write_report(args.output_dir, args.name, report, to_markdown(report))
 
 
 def to_markdown(report: dict) -> str:

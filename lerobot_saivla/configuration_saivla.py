@@ -118,8 +118,8 @@ class SaiVLAConfig(PreTrainedConfig):
         reanchor_steps: the re-anchoring is paid over the chunk's first M steps (target and speed continuous);
             0 re-anchors at once.
         decoding: how the executor reads a step's probabilities: "hysteresis" (paper) or "sigma_delta" (our
-            departure: error-feedback re-modulation of p(+1) − p(−1), which keeps motions slower than δ/2 per step
-            that hysteresis reads as rest; see executor.py).
+            departure: error-feedback re-modulation of p(+1) − p(−1) with the loss's class weights divided out,
+            which executes the predicted speed where hysteresis is bang-bang; see executor.py).
 
         optimizer_*: AdamW (paper: lr 1e-4, weight decay 0.05, gradient clipping 1.0).
         scheduler_*: linear warmup (paper: 2k steps) then cosine decay.

@@ -15,18 +15,20 @@ without re-forwarding (execute-and-reuse) and turns the per-step class probabili
 - integration: absolute targets x_t = x_{t-1} + u_t (delta mode returns u_t, the per-step delta).
 
 Decoding (``decoding``): "hysteresis" is the paper's rule above. "sigma_delta" (our departure) demodulates
-instead: the labels are sigma-delta encoded (`tokenizer.py`: a motion of a fraction f of δ per step is a
-pattern of ±1 and 0 whose mean is f), and a trained head cannot know the pattern's phase, so it predicts the
-duty cycle, p(+1) ≈ f. Hysteresis and argmax read such a step as "rest" whenever f < ½, so every motion slower
-than δ/2 per step is lost. The sigma-delta decoder keeps the expected decision e_t = p(+1) − p(−1) and re-
-modulates it with error feedback: r_t = r_{t−1} + e_t, Δ̂_t = +1 if r_t ≥ ½, −1 if r_t ≤ −½, else 0, and
-r_t −= Δ̂_t. The decisions stay ternary and deterministic, their mean is the predicted speed, and a sign flip
+instead: the labels are sigma-delta encoded (`tokenizer.py`: a motion of a fraction f of δ per step is a pattern
+of ±1 and 0 whose mean is f), and a trained head cannot know the pattern's phase, so it predicts the duty cycle,
+p(+1) ≈ f. Hysteresis and argmax are bang-bang on such probabilities: a dimension rests or moves a full δ every
+step depending on whether p(+1) beats p(0), so every speed between 0 and δ per step is executed as one of the two
+(which one depends on the class weights, below). The sigma-delta decoder keeps the expected decision e_t = p(+1) −
+p(−1) and re-modulates it with error feedback: r_t = r_{t−1} + e_t, Δ̂_t = +1 if r_t ≥ ½, −1 if r_t ≤ −½, else 0,
+and r_t −= Δ̂_t. The decisions stay ternary and deterministic, their mean is the predicted speed, and a sign flip
 needs the expectation itself to flip (the anti-flicker that hysteresis buys). The entropy cap still holds
-uncertain steps (e_t = 0); θ↑ / θ↓ and the return-to-0 margin are not used. The residual r restarts at every
-chunk in absolute mode (the new chunk's labels start from the measured state). A head trained with the loss's
-class weights w (`loss.py`) predicts p ∝ w ⊙ (the label frequencies), which overstates motion wherever moving
-classes are up-weighted; given the weights, the decoder divides them out (q ∝ p / w) before taking e_t. (Label
-smoothing ε leaves e_t scaled by 1 − ε; the re-anchoring on the measured state absorbs that 5 %.)
+uncertain steps (e_t = 0); θ↑ / θ↓ and the return-to-0 margin are not used (under low ROI confidence only the
+conservative τ and EMA apply). The residual r restarts at every chunk in absolute mode (the new chunk's labels
+start from the measured state). A head trained with the loss's class weights w (`loss.py`) predicts p ∝ w ⊙ (the
+label frequencies), which overstates motion wherever moving classes are up-weighted; given the weights, the
+decoder divides them out (q ∝ p / w) before taking e_t. (Label smoothing ε leaves e_t scaled by 1 − ε; the
+re-anchoring on the measured state absorbs that 5 %.)
 
 Anchoring (DESIGN.md): the labels are anchored on the measured state (`TernaryActionTokenizer.encode`), so a
 chunk's decisions say how to move from where the robot is. At every chunk the executor therefore brings each
@@ -84,7 +86,8 @@ class ExecutorConfig:
             value at once (a step back by the tracking lag at every chunk: 2.5× the jitter in the ternary oracle).
         delta_actions: output per-step deltas u_t instead of absolute targets (LIBERO-style datasets).
         decoding: "hysteresis" (the paper's rule) or "sigma_delta" (re-modulate the expected decision
-            p(+1) − p(−1) with error feedback, so motions slower than δ/2 per step are executed; see above).
+            p(+1) − p(−1) with error feedback, so speeds between 0 and δ per step are executed as predicted; see
+            above).
     """
 
     temperature: float = 0.7
@@ -269,7 +272,8 @@ class TernaryExecutor:
         Return to 0 (our departure): 0 if p(0) - max(p(+1), p(-1)) > return_to_zero_margin.
         Entropy cap: where the entropy of p exceeds Hmax the step is uncertain and the executor holds (0),
         whatever the hysteresis memory says. With ``decoding="sigma_delta"`` the decision re-modulates the expected
-        decision p(+1) − p(−1) instead (`prev` is not used; the residual is the executor's state).
+        decision p(+1) − p(−1) instead (`prev` is not used; each call advances the executor's residual, so call it
+        once per executed step).
         """
         probs = check_shape(
             "probs", probs, f"(B, D={self.action_dim}, 3)", (None, self.action_dim, 3), "Pass one step's probabilities."
