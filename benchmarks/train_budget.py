@@ -341,7 +341,8 @@ def evaluate(args, state: dict) -> None:
     for name, *_ in _runs(args):
         checkpoint = args.work_dir / "train" / name / "checkpoints" / "last" / "pretrained_model"
         output = _eval_root(args, "eval") / name
-        jobs.append((f"eval_{name}", _eval_command(args, state, name, checkpoint, output, args.runs, args.episodes)))
+        command = _eval_command(args, state, name, checkpoint, output, args.runs, args.episodes)
+        jobs.append((f"{output.parent.name}_{name}", command))  # log eval[@TAG]_<name>.log
     _run_all(args, jobs)
 
 
@@ -375,7 +376,7 @@ def curve(args, state: dict) -> None:
             checkpoint = folders[point["step"]] / "pretrained_model"
             output = _eval_root(args, "eval_curve") / name / str(point["step"])
             command = _eval_command(args, state, name, checkpoint, output, args.curve_runs, args.curve_episodes)
-            jobs.append((f"eval_curve_{name}_{point['step']}", command))
+            jobs.append((f"{output.parent.parent.name}_{name}_{point['step']}", command))  # eval_curve[@TAG]_…
     _run_all(args, jobs)
     rows = []
     for name, variant, seed in _runs(args):

@@ -117,9 +117,10 @@ class SaiVLAConfig(PreTrainedConfig):
         restart_ema: the EMA restarts at every chunk with the targets (the new labels include what it owed).
         reanchor_steps: the re-anchoring is paid over the chunk's first M steps (target and speed continuous);
             0 re-anchors at once.
-        decoding: how the executor reads a step's probabilities: "hysteresis" (paper) or "sigma_delta" (our
-            departure: error-feedback re-modulation of p(+1) − p(−1) with the loss's class weights divided out,
-            which executes the predicted speed where hysteresis is bang-bang; see executor.py).
+        decoding: how the executor reads a step's probabilities: "sigma_delta" (default, our departure:
+            error-feedback re-modulation of p(+1) − p(−1) with the loss's class weights divided out, which executes
+            the predicted speed where hysteresis is bang-bang; see executor.py) or "hysteresis" (the paper's rule,
+            with θ↑ / θ↓ and the return-to-0 margin). A checkpoint saved before this field decodes with the default.
 
         optimizer_*: AdamW (paper: lr 1e-4, weight decay 0.05, gradient clipping 1.0).
         scheduler_*: linear warmup (paper: 2k steps) then cosine decay.
@@ -226,7 +227,7 @@ class SaiVLAConfig(PreTrainedConfig):
     restart_ema: bool = True  # the EMA restarts at every chunk (the new chunk's labels include its debt)
     reanchor_steps: int = 10  # pay the re-anchoring over the chunk's first M steps (0: at once, a step back)
     entropy_cap: float = 0.9  # Hmax in nats; higher-entropy steps are uncertain (paper: 0.9)
-    decoding: str = "hysteresis"  # "hysteresis" (paper) or "sigma_delta" (re-modulates p(+1) - p(-1))
+    decoding: str = "sigma_delta"  # our departure (README "Decoding"); "hysteresis": the paper's rule
 
     # Training preset.
     optimizer_lr: float = 1e-4  # AdamW learning rate (paper: 1e-4)

@@ -54,6 +54,9 @@ def test_factory_resolves_policy_class_and_calibrates_from_the_dataset(policy):
     assert not any(k.startswith(("cerebrum", "_frozen", "text_encoder")) or ".vlm." in k for k in keys)
     assert "optimizer_step" in keys and "class_weights" in keys
     assert policy.executor.config.temperature == policy.config.temperature_end  # inference uses the annealed τ
+    # Sigma-delta decoding by default, dividing out the class weights the loss trains the head with.
+    assert policy.config.decoding == policy.executor.config.decoding == "sigma_delta"
+    assert torch.equal(policy.executor._class_weights, policy.class_weights)
 
 
 def test_forward_returns_a_finite_loss_and_leaves_the_batch_unchanged(policy, dataset):

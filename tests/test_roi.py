@@ -95,7 +95,8 @@ def test_low_roi_confidence_switches_the_policy_to_conservative_decoding_and_bac
     from tests.tiny_models import TINY_POLICY_OVERRIDES
 
     dataset = make_tiny_dataset(tmp_path / "dataset", num_episodes=1, episode_length=12)
-    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta)
+    # The paper's hysteresis decoding, whose thresholds the conservative settings raise.
+    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES, decoding="hysteresis"), ds_meta=dataset.meta)
     executor = policy.executor
     assert executor.conservative is None
     in_view = roi_confidence(roi_geometry(np.stack([HOME_STATE] * 2), _camera(t=(0.0, 0.0, 0.5))))

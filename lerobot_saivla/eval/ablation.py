@@ -39,8 +39,8 @@ FACTORS: dict[str, tuple[str, dict[str, dict]]] = {
         "measured": {"reanchor_tolerance": 0.0, "restart_ema": True, "reanchor_steps": 10},
         "at_once": {"reanchor_tolerance": 0.0, "restart_ema": True, "reanchor_steps": 0},
         "lagged": {"reanchor_tolerance": 5.0, "restart_ema": False, "reanchor_steps": 0}}),
-    # How the executor reads the head's probabilities: the paper's hysteresis, or sigma-delta re-modulation of
-    # p(+1) - p(-1), which executes the duty cycle a phase-blind head predicts for motions slower than δ/2 per step.
+    # How the executor reads the head's probabilities: the paper's hysteresis (bang-bang on a predicted duty cycle:
+    # rest or δ every step), or sigma-delta re-modulation of p(+1) - p(-1), which executes the predicted speed.
     "decoding": ("inference", {"hysteresis": {"decoding": "hysteresis"}, "sigma_delta": {"decoding": "sigma_delta"}}),
     "K": ("train", {str(k): {"chunk_size": k, "n_action_steps": k} for k in (5, 10, 20)}),
     "Nc": ("train", {str(n): {"pons_num_context_tokens": n} for n in (8, 16, 24, 32)}),
