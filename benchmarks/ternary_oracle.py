@@ -57,7 +57,7 @@ VARIANTS = {
     "ternary_sigma_delta": "as `ternary`, decoded by the sigma-delta executor (decoding sigma_delta) instead of "
     "hysteresis",
     "ternary_phase_blind": "as `ternary`, the one-hot labels replaced by what a head that cannot see the labels' "
-    f"sigma-delta phase predicts: each step's class frequencies are the labels' mean over a centred window of "
+    "sigma-delta phase predicts: each step's class frequencies are the labels' mean over a centred window of "
     f"{PHASE_BLIND_WINDOW} steps (their duty cycle), weighted by the checkpoint's loss class weights as the weighted "
     "cross-entropy's optimum is; hysteresis decoding",
     "ternary_phase_blind_sigma_delta": "as `ternary_phase_blind`, decoded by the sigma-delta executor",
@@ -129,11 +129,10 @@ def phase_blind_logits(
     from lerobot_saivla.tokenizer import labels_to_classes
 
     one_hot = torch.nn.functional.one_hot(labels_to_classes(labels), 3).double()  # (B, K, D, 3)
-    series = one_hot.permute(0, 2, 3, 1).flatten(0, 2)[:, None]  # (B·D·3, 1, K)
-    half = window // 2
-    padded = torch.nn.functional.pad(series, (half, window - 1 - half), mode="replicate")
-    mean = torch.nn.functional.avg_pool1d(padded, window, stride=1)  # (B·D·3, 1, K)
-    probs = mean.view(*one_hot.shape[:1], one_hot.shape[2], 3, -1).permute(0, 3, 1, 2)  # (B, K, D, 3)
+    before, after = window // 2, window - 1 - window // 2
+    padded = torch.cat([one_hot[:, :1].expand(-1, before, -1, -1), one_hot, one_hot[:, -1:].expand(-1, after, -1, -1)],
+                       dim=1)  # (B, K + window - 1, D, 3), edges replicated  # fmt: skip
+    probs = padded.unfold(1, window, 1).mean(-1)  # (B, K, D, 3): the labels' mean over the window
     probs = probs.clamp_min(PHASE_BLIND_FLOOR) * class_weights.double()
     probs = probs / probs.sum(-1, keepdim=True)
     return (temperature * probs.log()).float()

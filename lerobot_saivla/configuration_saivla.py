@@ -15,7 +15,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
-from lerobot_saivla.executor import DECODINGS
+from lerobot_saivla.executor import check_decoding
 
 DEFAULT_CEREBRUM_ID = "Qwen/Qwen3-VL-2B-Instruct"
 """Real default for users (the paper uses Qwen-VL 8B; 4B/32B in scaling studies). Needs the Hub or a local copy."""
@@ -307,11 +307,7 @@ class SaiVLAConfig(PreTrainedConfig):
             )
         if self.temperature_start <= 0 or self.temperature_end <= 0:
             raise ValueError(f"Temperatures must be > 0. Got {self.temperature_start=} and {self.temperature_end=}")
-        if self.decoding not in DECODINGS:
-            raise ValueError(
-                f"`decoding` must be one of {list(DECODINGS)} (hysteresis: the paper's rule; sigma_delta: "
-                f"error-feedback re-modulation of p(+1) - p(-1)). Got {self.decoding=}"
-            )
+        check_decoding(self.decoding)
         if not 0.0 < self.entropy_cap <= math.log(3):
             raise ValueError(
                 f"`entropy_cap` is in nats and must be in (0, ln 3 = {math.log(3):.4f}]. Got {self.entropy_cap=}"

@@ -62,6 +62,15 @@ DECODINGS: tuple[str, ...] = ("hysteresis", "sigma_delta")
 """Ways `TernaryExecutor` turns a step's class probabilities into a decision (see the module docstring)."""
 
 
+def check_decoding(decoding: str) -> None:
+    """Raise a ValueError naming the choices unless ``decoding`` is one of `DECODINGS`."""
+    if decoding not in DECODINGS:
+        raise ValueError(
+            f'`decoding` must be one of {list(DECODINGS)} ("hysteresis": the paper\'s rule; "sigma_delta": '
+            f"error-feedback re-modulation of p(+1) - p(-1)); got {decoding!r}."
+        )
+
+
 @dataclass
 class ExecutorConfig:
     """Settings of `TernaryExecutor` (defaults: the paper's inference settings).
@@ -104,11 +113,7 @@ class ExecutorConfig:
     decoding: str = "hysteresis"
 
     def __post_init__(self) -> None:
-        if self.decoding not in DECODINGS:
-            raise ValueError(
-                f'`decoding` must be one of {list(DECODINGS)} ("hysteresis": the paper\'s rule; "sigma_delta": '
-                f"error-feedback re-modulation of p(+1) - p(-1)); got {self.decoding!r}."
-            )
+        check_decoding(self.decoding)
         if not (self.temperature > 0 and math.isfinite(self.temperature)):
             raise ValueError(f"`temperature` must be finite and > 0 (paper: 0.7); got {self.temperature!r}.")
         for name in ("hysteresis_up", "hysteresis_down"):
@@ -299,10 +304,14 @@ class TernaryExecutor:
         )  # (B, D)
         if config.return_to_zero_margin is not None:
             decision = torch.where(p_zero - torch.maximum(p_pos, p_neg) > config.return_to_zero_margin, 0.0, decision)
-        if config.entropy_cap is not None:
-            entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
-            decision = torch.where(entropy > config.entropy_cap, 0.0, decision)
-        return decision
+        return self._hold_uncertain(probs, decision)
+
+    def _hold_uncertain(self, probs: Tensor, values: Tensor) -> Tensor:
+        """Entropy cap: 0 where the entropy of the head's probabilities exceeds Hmax. (B, D, 3), (B, D) → (B, D)."""
+        if self.config.entropy_cap is None:
+            return values
+        entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
+        return torch.where(entropy > self.config.entropy_cap, 0.0, values)
 
     def _sigma_delta_decide(self, probs: Tensor) -> Tensor:
         """Sigma-delta decoding of one step. (B, D, 3) → (B, D) in {-1, 0, +1}; updates the residual r."""
@@ -311,10 +320,8 @@ class TernaryExecutor:
             frequencies = probs / self._class_weights.to(probs)
             frequencies = frequencies / frequencies.sum(-1, keepdim=True)  # (B, D, 3)
         p_neg, _, p_pos = frequencies.unbind(-1)  # each (B, D)
-        expected = p_pos - p_neg  # (B, D) in [-1, 1]: the predicted speed in steps δ
-        if self.config.entropy_cap is not None:  # on the head's own probabilities, as with hysteresis
-            entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
-            expected = torch.where(entropy > self.config.entropy_cap, 0.0, expected)
+        # (B, D) in [-1, 1]: the predicted speed in steps δ; the cap reads the head's own probabilities
+        expected = self._hold_uncertain(probs, p_pos - p_neg)
         residual = expected if self._residual is None else self._residual.to(expected) + expected  # (B, D)
         decision = torch.where(residual >= 0.5, 1.0, torch.where(residual <= -0.5, -1.0, 0.0))  # (B, D)
         self._residual = residual - decision

@@ -176,7 +176,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             executor_config(self.config),
             conservative=executor_config(self.config, conservative=True),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
-            class_weights=self.tokenizer.class_weights,
+            class_weights=self.class_weights,  # the loss's weights (buffer above)
         )
         self.cerebrum_calls = 0
         self.reset()
@@ -456,7 +456,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             self.tokenizer.step.to(logits.device),
             executor_config(self.config),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
-            class_weights=self.tokenizer.class_weights.to(logits.device),
+            class_weights=self.class_weights,  # already on the logits' device
         )
         measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
         return executor.rollout_chunk(logits, measured)
