@@ -3,7 +3,9 @@ the same dataset, each stopped at the same CPU budget, all evaluated by the same
 episodes per task at the 256² main view), and one side-by-side table.
 
 Variants (`VARIANTS`): ``saivla`` (CPU preset, Stage B on its Stage-A cache, wrist ROIs on), ``saivla_roi_off``
-(the same with ``--policy.use_roi=false``: ablation A2) and ``act`` (LeRobot ACT, no pretrained backbone download).
+(the same with ``--policy.use_roi=false``: ablation A2), ``saivla_soft_labels`` (``--policy.label_window=5``: the
+duty cycle of the ternary labels over 5 steps as the cross-entropy's target) and ``act`` (LeRobot ACT, no
+pretrained backbone download).
 
 Fairness: every training runs with one CPU thread (OMP_NUM_THREADS=1, no dataloader workers) and is stopped when its
 process has used ``--budget-cpu-min`` minutes of CPU time (on an otherwise idle core that is the same wall clock;
@@ -61,6 +63,7 @@ def _saivla(args, extra=()) -> list[str]:
 VARIANTS = {
     "saivla": lambda args: _saivla(args),
     "saivla_roi_off": lambda args: _saivla(args, ["--policy.use_roi=false"]),
+    "saivla_soft_labels": lambda args: _saivla(args, ["--policy.label_window=5"]),
     "act": lambda args: [
         "--policy.type=act",
         "--policy.device=cpu",
@@ -68,7 +71,7 @@ VARIANTS = {
         "--policy.pretrained_backbone_weights=null",
     ],
 }
-NEEDS_CACHE = {"saivla", "saivla_roi_off"}
+NEEDS_CACHE = {"saivla", "saivla_roi_off", "saivla_soft_labels"}
 
 
 def _load_state(work_dir: Path) -> dict:

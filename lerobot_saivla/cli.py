@@ -117,6 +117,11 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="Simulation processes.")
     parser.add_argument("--resume", action="store_true", help="Continue an interrupted or smaller dataset.")
     parser.add_argument("--rerun", type=Path, default=None, help="Save a Rerun .rrd of the first episode written.")
+    parser.add_argument("--push-deg", type=float, default=0.0,
+                        help="DART-style pushes: std (degrees) of each arm joint's push; the expert recovers and its "
+                        "clean action is recorded (0: clean demonstrations).")  # fmt: skip
+    parser.add_argument("--push-every", type=int, default=60, help="Mean control steps between two pushes.")
+    parser.add_argument("--push-steps", type=int, default=10, help="Control steps each push is spread over.")
     parser.set_defaults(handler=_run_generate)
 
 
@@ -141,6 +146,9 @@ def _run_generate(args: argparse.Namespace) -> int:
         workers=args.workers,
         resume=args.resume,
         rerun_path=args.rerun,
+        push_deg=args.push_deg,
+        push_every=args.push_every,
+        push_steps=args.push_steps,
     )
     meta = generate_dataset(config, command=" ".join(["saivla", *sys.argv[1:]]))
     generator = meta["generator"]

@@ -16,6 +16,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
 from lerobot_saivla.executor import check_decoding
+from lerobot_saivla.loss import check_label_window
 
 DEFAULT_CEREBRUM_ID = "Qwen/Qwen3-VL-2B-Instruct"
 """Real default for users (the paper uses Qwen-VL 8B; 4B/32B in scaling studies). Needs the Hub or a local copy."""
@@ -83,6 +84,9 @@ class SaiVLAConfig(PreTrainedConfig):
         cartesian_step_mm: δp, the ternary step of Cartesian position dimensions, in millimetres (paper: 5 mm).
 
         label_smoothing: ε of the cross-entropy label smoothing (paper: 0.05).
+        label_window: temporal label smoothing (departure): the one-hot labels averaged over a centred window of
+            this many steps along K, so the target at every step is the duty cycle of the error-feedback pattern
+            (its phase is not predictable); odd, 1 = the paper's one-hot labels. See `loss.paracat_loss`.
         class_weight_min / class_weight_max: clip range of the inverse-frequency class weights (paper: [0.5, 2]).
         entropy_weight: λ_H of the entropy regulariser (paper range 1e-3..5e-3).
         temporal_kl_weight: λ_T of the temporal KL between step k and stop-grad(step k-1) (paper range 1e-3..5e-3).
@@ -209,6 +213,7 @@ class SaiVLAConfig(PreTrainedConfig):
 
     # Loss.
     label_smoothing: float = 0.05  # ε of the label smoothing (paper: 0.05)
+    label_window: int = 1  # temporal label smoothing: one-hot labels averaged over this many steps (1: paper)
     class_weight_min: float = 0.5  # lower clip of inverse-frequency class weights (paper: 0.5)
     class_weight_max: float = 2.0  # upper clip of inverse-frequency class weights (paper: 2.0)
     entropy_weight: float = 1e-3  # λ_H entropy regulariser (paper: 1e-3..5e-3)
@@ -308,6 +313,7 @@ class SaiVLAConfig(PreTrainedConfig):
         if self.temperature_start <= 0 or self.temperature_end <= 0:
             raise ValueError(f"Temperatures must be > 0. Got {self.temperature_start=} and {self.temperature_end=}")
         check_decoding(self.decoding)
+        check_label_window(self.label_window)
         if not 0.0 < self.entropy_cap <= math.log(3):
             raise ValueError(
                 f"`entropy_cap` is in nats and must be in (0, ln 3 = {math.log(3):.4f}]. Got {self.entropy_cap=}"

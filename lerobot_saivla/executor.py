@@ -313,15 +313,20 @@ class TernaryExecutor:
         entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
         return torch.where(entropy > self.config.entropy_cap, 0.0, values)
 
+    def expected_decision(self, probs: Tensor) -> Tensor:
+        """The predicted speed in steps δ that sigma-delta decoding executes: p(+1) − p(−1) after dividing the
+        class weights out (the weighted loss's optimum is p ∝ w ⊙ frequency), 0 where the entropy cap holds (the
+        cap reads the head's own probabilities). (..., D, 3) → (..., D) in [-1, 1]."""
+        frequencies = probs
+        if self._class_weights is not None:
+            frequencies = probs / self._class_weights.to(probs)
+            frequencies = frequencies / frequencies.sum(-1, keepdim=True)  # (..., D, 3)
+        p_neg, _, p_pos = frequencies.unbind(-1)  # each (..., D)
+        return self._hold_uncertain(probs, p_pos - p_neg)
+
     def _sigma_delta_decide(self, probs: Tensor) -> Tensor:
         """Sigma-delta decoding of one step. (B, D, 3) → (B, D) in {-1, 0, +1}; updates the residual r."""
-        frequencies = probs
-        if self._class_weights is not None:  # the weighted loss's optimum is p ∝ w ⊙ frequency: divide w out
-            frequencies = probs / self._class_weights.to(probs)
-            frequencies = frequencies / frequencies.sum(-1, keepdim=True)  # (B, D, 3)
-        p_neg, _, p_pos = frequencies.unbind(-1)  # each (B, D)
-        # (B, D) in [-1, 1]: the predicted speed in steps δ; the cap reads the head's own probabilities
-        expected = self._hold_uncertain(probs, p_pos - p_neg)
+        expected = self.expected_decision(probs)  # (B, D)
         residual = expected if self._residual is None else self._residual.to(expected) + expected  # (B, D)
         decision = torch.where(residual >= 0.5, 1.0, torch.where(residual <= -0.5, -1.0, 0.0))  # (B, D)
         self._residual = residual - decision

@@ -9,6 +9,13 @@ so the loss scale does not depend on K, D or the padding.
 
 The entropy term enters with a plus sign as written in the paper, so λ_H > 0 penalises uncertainty
 (sharpens p); pass a negative λ_H for the opposite, maximum-entropy regulariser.
+
+Temporal label smoothing (``label_window`` > 1, a departure from the paper): the error-feedback labels encode a
+speed below δ per step as a ±1 / 0 pattern whose phase the inputs do not determine, so a one-hot target is noisy
+where it matters (the optimum of the cross-entropy is the pattern's duty cycle anyway). Averaging the one-hot labels
+over a centred window along K gives that duty cycle as a soft target at every step; the class weights then weight
+each class's share (−Σ_c w_c t_c log p_c, optimum p ∝ w ⊙ t, which the sigma-delta decoder divides out). Window 1
+is the paper's loss exactly.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from lerobot_saivla.tokenizer import classes_to_labels, labels_to_classes
+from lerobot_saivla.tokenizer import classes_to_labels, labels_to_classes, moving_average
 
 
 @dataclass
@@ -41,12 +48,15 @@ def paracat_loss(
     label_smoothing: float = 0.05,
     entropy_weight: float = 1e-3,
     temporal_kl_weight: float = 1e-3,
+    label_window: int = 1,
 ) -> ParaCATLossOutput:
     """Args:
     logits: (B, K, D, 3) ParaCAT logits. labels: (B, K, D) in {-1, 0, +1}.
     class_weights: (D, 3) per-dimension class weights. frame_weights: (B, K) robust weights in (0, 1].
     action_is_pad: (B, K) bool, True on padded steps beyond the episode end.
+    label_window: odd window (steps) of the temporal label smoothing; 1 = one-hot labels (paper).
     """
+    check_label_window(label_window)
     batch, chunk, dims, _ = logits.shape
     valid = torch.ones(batch, chunk, dtype=torch.bool, device=logits.device)
     if action_is_pad is not None:
@@ -57,12 +67,19 @@ def paracat_loss(
     log_p = torch.log_softmax(logits.float() / temperature, dim=-1)  # (B, K, D, 3)
     p = log_p.exp()
     classes = labels_to_classes(labels)  # (B, K, D) in {0, 1, 2}
-    target = torch.full_like(log_p, label_smoothing / 3.0)
-    target.scatter_(-1, classes[..., None], 1.0 - label_smoothing + label_smoothing / 3.0)
-    weight = class_weights.to(log_p)[torch.arange(dims, device=logits.device)[None, None, :], classes]  # (B, K, D)
+    class_weights = class_weights.to(log_p)  # (D, 3)
+    if label_window == 1:
+        target = torch.full_like(log_p, label_smoothing / 3.0)
+        target.scatter_(-1, classes[..., None], 1.0 - label_smoothing + label_smoothing / 3.0)
+        weight = class_weights[torch.arange(dims, device=logits.device)[None, None, :], classes]  # (B, K, D)
+        cell_cross_entropy = -(target * log_p).sum(-1) * weight  # (B, K, D)
+    else:
+        duty = soft_labels(classes, label_window)  # (B, K, D, 3)
+        target = (1.0 - label_smoothing) * duty + label_smoothing / 3.0
+        cell_cross_entropy = -(class_weights * target * log_p).sum(-1)  # (B, K, D)
     if frame_weights is not None:
-        weight = weight * frame_weights.to(log_p)[..., None]
-    cross_entropy = (-(target * log_p).sum(-1) * weight * cell_mask).sum() / cells
+        cell_cross_entropy = cell_cross_entropy * frame_weights.to(log_p)[..., None]
+    cross_entropy = (cell_cross_entropy * cell_mask).sum() / cells
 
     entropy = (-(p * log_p).sum(-1) * cell_mask).sum() / cells
 
@@ -81,6 +98,22 @@ def paracat_loss(
             f"temporal KL {temporal_kl.item()}); check the inputs for NaN/inf and lower the learning rate."
         )
     return ParaCATLossOutput(loss, cross_entropy, entropy, temporal_kl, _decoding_stats(logits, labels, cell_mask))
+
+
+def check_label_window(label_window: int) -> None:
+    if not isinstance(label_window, int) or isinstance(label_window, bool) or label_window < 1 or label_window % 2 == 0:
+        raise ValueError(
+            f"`label_window` must be an odd integer >= 1 (1: one-hot labels, the paper's loss; 5: the duty cycle over "
+            f"5 steps); got {label_window!r}."
+        )
+
+
+def soft_labels(classes: Tensor, window: int) -> Tensor:
+    """One-hot classes averaged over a centred window of ``window`` steps along K (edges replicated): the duty
+    cycle of each class around every step. (B, K, D) class indices → (B, K, D, 3), rows summing to 1."""
+    batch, chunk, dims = classes.shape
+    one_hot = torch.nn.functional.one_hot(classes, 3).float().reshape(batch, chunk, dims * 3)  # (B, K, D·3)
+    return moving_average(one_hot, window).reshape(batch, chunk, dims, 3)
 
 
 @torch.no_grad()

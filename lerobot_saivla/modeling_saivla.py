@@ -435,6 +435,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             label_smoothing=self.config.label_smoothing,
             entropy_weight=self.config.entropy_weight,
             temporal_kl_weight=self.config.temporal_kl_weight,
+            label_window=self.config.label_window,
         )
         info = {
             "cross_entropy": output.cross_entropy.item(),

@@ -299,7 +299,7 @@ class TernaryLabels:
     reconstruction: Tensor
 
 
-def _moving_average(values: Tensor, window: int) -> Tensor:
+def moving_average(values: Tensor, window: int) -> Tensor:
     """Centred moving average along K with edge replication. (B, K, D) → (B, K, D)."""
     half = window // 2
     padded = F.pad(values.transpose(1, 2), (half, half), mode="replicate")  # (B, D, K + 2·half)
@@ -401,7 +401,7 @@ class TernaryActionTokenizer:
             target = actions  # (B, K, D)
             per_step = torch.diff(actions, dim=1, prepend=base[:, None])  # (B, K, D)
         if self.calibration.smoothing_window > 1:
-            target = _moving_average(target, self.calibration.smoothing_window)
+            target = moving_average(target, self.calibration.smoothing_window)
 
         step = self._step.to(device=device, dtype=dtype)  # (D,)
         threshold = (self._deadband + _TIE_TOLERANCE * self._step).to(device=device, dtype=dtype)  # (D,)

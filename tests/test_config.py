@@ -21,6 +21,7 @@ def test_defaults_are_the_papers():
     assert (config.joint_step_deg, config.cartesian_step_mm) == (1.0, 5.0)
     assert (config.temperature_start, config.temperature_end) == (1.5, 0.7)
     assert (config.hysteresis_up, config.hysteresis_down, config.ema_alpha, config.entropy_cap) == (0.2, 0.2, 0.8, 0.9)
+    assert config.label_window == 1  # one-hot labels; > 1 is the temporal label smoothing departure
     assert config.label_smoothing == 0.05 and (config.class_weight_min, config.class_weight_max) == (0.5, 2.0)
     assert 1e-3 <= config.entropy_weight <= 5e-3 and 1e-3 <= config.temporal_kl_weight <= 5e-3
     assert config.prompt_template == "json" and config.prompt_shuffle_prob == 0.5
@@ -58,6 +59,7 @@ def test_optimizer_and_scheduler_presets_follow_the_paper():
         ({"temperature_end": 0.0}, "Temperatures"),
         ({"n_obs_steps": 2}, "n_obs_steps"),
         ({"decoding": "argmax"}, "sigma_delta"),
+        ({"label_window": 4}, "label_window"),
     ],
 )
 def test_bad_values_name_the_field_and_the_value(overrides, message):

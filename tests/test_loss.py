@@ -74,3 +74,55 @@ def test_non_finite_loss_raises_instead_of_training_on_nan():
     logits = torch.full((1, 2, 1, 3), float("nan"))
     with pytest.raises(FloatingPointError, match="not finite"):
         paracat_loss(logits, labels, class_weights=torch.ones(1, 3))
+
+
+def _sigma_delta_pattern(duty: float, steps: int) -> torch.Tensor:
+    """The error-feedback labels of a ramp at `duty`·δ per step (the tokenizer's rule with deadband δ/2)."""
+    labels, count = [], 0
+    for k in range(1, steps + 1):
+        label = int(duty * k - count > 0.5)
+        labels.append(label)
+        count += label
+    return torch.tensor(labels)
+
+
+def test_label_window_one_is_the_papers_loss_and_bad_windows_are_refused():
+    labels = torch.randint(-1, 2, (2, 6, 3))
+    logits = torch.randn(2, 6, 3, 3)
+    weights = torch.rand(3, 3) + 0.5
+    paper = paracat_loss(logits, labels, class_weights=weights)
+    window_one = paracat_loss(logits, labels, class_weights=weights, label_window=1)
+    assert window_one.loss.item() == paper.loss.item()
+    for bad in (0, 4, -3, 2.0):
+        with pytest.raises(ValueError, match="label_window"):
+            paracat_loss(logits, labels, class_weights=weights, label_window=bad)
+
+
+def test_soft_labels_are_the_duty_cycle_of_the_error_feedback_pattern():
+    from lerobot_saivla.loss import soft_labels
+
+    pattern = _sigma_delta_pattern(0.4, 40)  # +1 on 40 % of the steps, in a phase no input determines
+    classes = (pattern + 1)[None, :, None]  # (B=1, K=40, D=1)
+    duty = soft_labels(classes, 5)  # (1, 40, 1, 3)
+    assert torch.allclose(duty.sum(-1), torch.ones(1, 40, 1))
+    interior = duty[0, 2:-2, 0]  # every 5-step window of a 0.4 duty pattern holds exactly two +1
+    assert torch.allclose(interior[:, 2], torch.full((36,), 0.4))
+    assert torch.allclose(interior[:, 0], torch.zeros(36))  # never a -1 where the pattern has none
+    assert pattern.float().mean().item() == pytest.approx(0.4)
+
+
+def test_the_soft_target_loss_is_minimal_where_p_is_the_weighted_duty_cycle():
+    # The optimum of -Σ_c w_c t_c log p_c is p ∝ w ⊙ t, which the sigma-delta decoder divides the weights out of.
+    pattern = _sigma_delta_pattern(0.4, 20)
+    labels = pattern[None, :, None]  # (1, K=20, D=1)
+    weights = torch.tensor([[2.0, 0.6, 1.5]])
+    duty = torch.tensor([0.0, 0.6, 0.4])
+    optimum = weights[0] * duty / (weights[0] * duty).sum()
+    kwargs = dict(class_weights=weights, label_smoothing=0.0, entropy_weight=0, temporal_kl_weight=0, label_window=5)
+    interior = slice(2, 18)
+    logits = torch.log(optimum.clamp_min(1e-6)).expand(1, 20, 1, 3).clone().requires_grad_(True)
+    paracat_loss(logits, labels, **kwargs).loss.backward()
+    assert logits.grad[0, interior].abs().max().item() < 1e-6
+    unweighted = duty.expand(1, 20, 1, 3).clamp_min(1e-6).log().clone().requires_grad_(True)
+    paracat_loss(unweighted, labels, **kwargs).loss.backward()  # p = t is not the optimum under class weights
+    assert unweighted.grad[0, interior].abs().max().item() > 1e-3

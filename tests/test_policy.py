@@ -97,6 +97,21 @@ def test_only_pons_and_cerebellum_train_and_the_loss_decreases_on_one_batch(data
     assert policy.training_temperature == pytest.approx(policy.config.temperature_end)
 
 
+def test_label_window_reaches_the_loss(policy, dataset):
+    # The duty-cycle target replaces the one-hot labels inside the policy's loss; window 1 is the paper's loss.
+    batch = _batch(dataset, policy)
+    policy.eval()  # no dropout: the same logits for both windows
+    with torch.no_grad():
+        _, one_hot = policy.forward(batch)
+        policy.config.label_window = 3
+        try:
+            _, duty = policy.forward(batch)
+        finally:
+            policy.config.label_window = 1
+    assert one_hot["accuracy"] == duty["accuracy"]  # same logits and labels
+    assert duty["cross_entropy"] != pytest.approx(one_hot["cross_entropy"], rel=1e-4)
+
+
 def test_select_action_chunks_and_cerebrum_cadence(policy, dataset):
     policy.eval()
     batch = _batch(dataset, policy)

@@ -252,3 +252,62 @@ def test_generator_rerun_recording_draws_the_end_effectors_on_the_main_view(gene
     assert {"/cameras/main", "/cameras/main/end_effector/left", "/cameras/main/end_effector/right"} <= entities
     assert "/cameras/main/rois" in entities  # the wrist-ROI boxes with their confidences
     assert "/state/left_joint_1" in entities and "/action/right_gripper" in entities
+
+
+def test_push_schedule_moves_arm_joints_only_in_seeded_spread_out_pushes():
+    from lerobot_saivla.envs.model import STATE_NAMES
+    from lerobot_saivla.recording.generate import push_schedule
+
+    joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    grippers = [i for i, name in enumerate(STATE_NAMES) if "gripper" in name]
+    assert not push_schedule(1_000_000, 300, None, joints).any()  # clean demonstrations
+    offsets = push_schedule(1_000_000, 300, (6.0, 60, 10), joints)  # (300, 16)
+    assert offsets.shape == (300, 16) and not offsets[:, grippers].any()
+    pushing = np.flatnonzero(np.abs(offsets).sum(1) > 0)
+    starts = pushing[np.diff(pushing, prepend=-10) > 1]
+    assert len(starts) >= 2 and all(30 <= gap - 10 <= 90 for gap in np.diff(starts))  # ½–1½ push_every apart
+    assert all(np.allclose(offsets[s : s + 10], offsets[s]) for s in starts)  # each spread evenly over 10 steps
+    assert np.array_equal(offsets, push_schedule(1_000_000, 300, (6.0, 60, 10), joints))  # seeded by the episode
+    assert not np.array_equal(offsets, push_schedule(1_000_001, 300, (6.0, 60, 10), joints))
+    totals = []  # every push's total per arm joint, over 40 episodes
+    for episode_seed in range(1_000_000, 1_000_040):
+        schedule = push_schedule(episode_seed, 300, (6.0, 60, 10), joints)
+        moving = np.flatnonzero(np.abs(schedule).sum(1) > 0)
+        totals += [10 * schedule[start, joints] for start in moving[np.diff(moving, prepend=-10) > 1]]
+    totals = np.concatenate(totals)
+    assert np.degrees(totals.std()) == pytest.approx(6.0, rel=0.15)  # std push_deg per joint
+
+
+def test_pushed_demonstrations_record_the_experts_clean_recovery(tmp_path):
+    from lerobot_saivla.envs.expert import JOINT_STEP
+    from lerobot_saivla.envs.model import STATE_NAMES
+    from lerobot_saivla.recording.generate import push_schedule, run_demonstration
+
+    joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    seed = 1_000_000
+    clean = run_demonstration(("move_by_distance", 0, seed, (16, 16), False, 16))
+    pushed = run_demonstration(("move_by_distance", 0, seed, (16, 16), False, 16, (6.0, 60, 10)))
+    assert clean["success"] and pushed["success"]  # the expert recovers from every push
+    assert np.array_equal(clean["executed"], clean["actions"])
+    offsets = push_schedule(seed, len(pushed["actions"]), (6.0, 60, 10), joints)
+    np.testing.assert_allclose(pushed["executed"] - pushed["actions"], offsets, atol=1e-6)
+    # The recorded action is the expert's own next target, planned from the (pushed) target the env accepted:
+    # within its joint rate limit of the last executed one, not of the last recorded one.
+    step_from_executed = np.abs(pushed["actions"][1:, joints] - pushed["executed"][:-1, joints]).max()
+    step_from_recorded = np.abs(pushed["actions"][1:, joints] - pushed["actions"][:-1, joints]).max()
+    assert step_from_executed <= JOINT_STEP + 1e-5 < step_from_recorded
+    assert len(pushed["actions"]) > len(clean["actions"])  # recovering takes extra steps
+
+
+def test_generator_records_and_checks_the_perturbation(tmp_path):
+    root = tmp_path / "dataset"
+    base = dict(root=root, tasks={"move_by_distance": [0]}, image_size=(16, 16), video=False, workers=1)
+    meta = generate_dataset(GeneratorConfig(episodes_per_task=1, push_deg=6.0, **base))
+    assert meta["generator"]["perturbation"] == {"kind": "dart_pushes", "push_deg": 6.0, "push_every": 60,
+                                                 "push_steps": 10}  # fmt: skip
+    with pytest.raises(ValueError, match="--push-deg"):
+        generate_dataset(GeneratorConfig(episodes_per_task=2, resume=True, **base))  # clean episodes: refused
+    with pytest.raises(ValueError, match="push_deg >= 0"):
+        GeneratorConfig(root=tmp_path / "x", push_deg=-1.0)
+    with pytest.raises(ValueError, match="push_every >= 1"):
+        GeneratorConfig(root=tmp_path / "y", push_deg=2.0, push_every=0)

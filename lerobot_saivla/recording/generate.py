@@ -9,12 +9,17 @@ robot type and ``meta/saivla.json``), one demonstration per episode.
 - Splits are stratified by task: the last ``val_fraction`` of each task's episodes form ``val``.
 - Interrupted runs keep every finished episode (LeRobot's writer is finalized on interrupt and the meta is written
   atomically); ``resume=True`` continues where it stopped.
+- Pushes (``push_deg`` > 0, DART-style noise injection, Laskey et al. 2017): the env executes the expert's targets
+  plus occasional smooth joint pushes the expert then recovers from, and the dataset records the expert's clean
+  action, so it covers the off-path states a trained policy drifts into (clean demonstrations all follow one
+  nominal path: an observation-blind replay of their mean already reaches the cube on move_by_distance).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import multiprocessing
 import os
 import time
@@ -25,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
+from lerobot_saivla.envs.model import ACTION_DIM, STATE_NAMES
 
 logger = logging.getLogger(__name__)
 
@@ -54,6 +60,14 @@ class GeneratorConfig:
     workers: int = 1
     resume: bool = False
     rerun_path: Path | None = None  # save a Rerun recording of the first episode written
+    push_deg: float = 0.0  # DART-style pushes: std of each arm joint's push (degrees); 0 = clean demonstrations
+    push_every: int = 60  # mean control steps between the starts of two pushes
+    push_steps: int = 10  # control steps each push is spread over
+
+    @property
+    def perturbation(self) -> tuple[float, int, int] | None:
+        """(push_deg, push_every, push_steps) for `run_demonstration`, or None for clean demonstrations."""
+        return (self.push_deg, self.push_every, self.push_steps) if self.push_deg > 0 else None
 
     def __post_init__(self) -> None:
         from lerobot_saivla.envs.tasks import TASKS
@@ -74,6 +88,11 @@ class GeneratorConfig:
             bad = [i for i in ids if not 0 <= i < len(TASKS[suite])]
             if bad:
                 raise ValueError(f"Suite {suite!r} has task ids 0..{len(TASKS[suite]) - 1}; got {bad}.")
+        if not (self.push_deg >= 0 and math.isfinite(self.push_deg)) or self.push_every < 1 or self.push_steps < 1:
+            raise ValueError(
+                f"Pushes need push_deg >= 0 (0: none), push_every >= 1 and push_steps >= 1; got push_deg="
+                f"{self.push_deg}, push_every={self.push_every}, push_steps={self.push_steps}."
+            )
         if self.root.exists() and not self.resume:
             raise FileExistsError(
                 f"{self.root} already exists. Pass --resume to continue that dataset, or choose a new --root."
@@ -122,9 +141,33 @@ def dataset_features(image_size, wrist_cameras: bool, wrist_size: int, video: bo
     }
 
 
+def push_schedule(seed: int, steps: int, perturbation: tuple[float, int, int] | None, joints: list[int]) -> np.ndarray:
+    """(steps, 16) per-step offsets added to the expert's targets before the env executes them (DART-style).
+
+    Pushes start at random intervals (uniform in [½, 1½]·push_every steps); each moves every arm joint by a normal
+    draw of std push_deg, spread evenly over push_steps steps. The expert plans from the target the env accepted, so
+    it recovers from each push, and the demonstration records its clean action: the dataset holds states off the
+    nominal path labelled with the way back — the states a policy's own errors lead to. Seeded by the episode.
+    """
+    offsets = np.zeros((steps, ACTION_DIM))
+    if perturbation is None:
+        return offsets
+    push_deg, every, length = perturbation
+    rng = np.random.default_rng([seed, 0x5EED])
+    start = int(rng.integers(every // 2, every + every // 2 + 1))
+    while start < steps:
+        push = np.zeros(ACTION_DIM)
+        push[joints] = np.radians(push_deg) * rng.standard_normal(len(joints))
+        offsets[start : start + length] += push / length
+        start += length + int(rng.integers(every // 2, every + every // 2 + 1))
+    return offsets
+
+
 def run_demonstration(job: tuple) -> dict:
-    """One expert episode in a fresh env (worker process): frames, success, seed."""
-    suite, task_id, seed, image_size, wrist_cameras, wrist_size = job
+    """One expert episode in a fresh env (worker process): frames, success, seed. With a perturbation the env
+    executes the expert's targets plus `push_schedule`'s offsets; the recorded action stays the expert's."""
+    suite, task_id, seed, image_size, wrist_cameras, wrist_size, *rest = job
+    perturbation = rest[0] if rest else None
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
@@ -133,13 +176,16 @@ def run_demonstration(job: tuple) -> dict:
     observation, _ = env.reset(seed=seed)
     expert = ScriptedExpert(env)
     expert.reset()
-    states, actions, pixels, info = [], [], [], {}
-    for _ in range(env.spec_task.max_steps):
+    joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    offsets = push_schedule(seed, env.spec_task.max_steps, perturbation, joints)
+    states, actions, executed, pixels, info = [], [], [], [], {}
+    for step in range(env.spec_task.max_steps):
         action = expert.act().astype(np.float32)
         states.append(observation["agent_pos"].copy())
         actions.append(action)
+        executed.append((action + offsets[step]).astype(np.float32))
         pixels.append(observation["pixels"])
-        observation, _, terminated, _, info = env.step(action)
+        observation, _, terminated, _, info = env.step(executed[-1])
         if terminated:
             break
     result = {
@@ -150,6 +196,7 @@ def run_demonstration(job: tuple) -> dict:
         "task": env.task_description,
         "states": np.stack(states),
         "actions": np.stack(actions),
+        "executed": np.stack(executed),  # what the env was sent (= actions without pushes)
         "pixels": pixels,
         "meta": _sim_meta(env),
     }
@@ -199,6 +246,16 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
         dataset = LeRobotDataset.create(
             config.repo_id, 20, features, root=config.root, robot_type="saivla_sim", use_videos=config.video
         )
+    if (
+        meta is not None
+        and meta.get("episodes")
+        and meta.get("generator", {}).get("perturbation") != (_perturbation_meta(config))
+    ):
+        raise ValueError(
+            f"{config.root} was generated with perturbation {meta.get('generator', {}).get('perturbation')}; this run "
+            f"would add episodes with {_perturbation_meta(config)}. Resume with the same --push-deg / --push-every / "
+            "--push-steps, or write a new --root."
+        )
     meta = meta or {"tasks": {}, "episodes": []}
     episodes: list[dict] = meta["episodes"]
     used = {(e["suite"], e["task_id"], e["seed"]) for e in episodes}
@@ -244,8 +301,10 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
                     batch = candidates[cursor : cursor + max(1, min(2 * config.workers, need - written))]
                     cursor += len(batch)
                     jobs = [
-                        (suite, task_id, s, config.image_size, config.wrist_cameras, config.wrist_size) for s in batch
-                    ]
+                        (suite, task_id, s, config.image_size, config.wrist_cameras, config.wrist_size,
+                         config.perturbation)
+                        for s in batch
+                    ]  # fmt: skip
                     for result in mapper(run_demonstration, jobs):
                         stats["attempts"] += 1
                         if written >= need:
@@ -280,6 +339,7 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
                 "failures": previous.get("failures", 0) + stats["failures"],
                 "skipped_duplicate_seeds": stats["skipped_duplicate_seeds"],
                 "kept_failures": config.keep_failures,
+                "perturbation": _perturbation_meta(config),
                 "interrupted": interrupted,
             }
             meta["teleoperation"] = {"source": "scripted_expert (saivla generate)", "rate_hz": 20}
@@ -287,6 +347,13 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
     if interrupted:
         raise KeyboardInterrupt
     return meta
+
+
+def _perturbation_meta(config: GeneratorConfig) -> dict | None:
+    if config.perturbation is None:
+        return None
+    return {"kind": "dart_pushes", "push_deg": config.push_deg, "push_every": config.push_every,
+            "push_steps": config.push_steps}  # fmt: skip
 
 
 def _write_episode(dataset, result: dict, episodes: list[dict]) -> None:

@@ -1,0 +1,156 @@
+"""Blind baselines for the progress metrics: what a policy that ignores its observations reaches.
+
+A trained policy's "closest approach" (median over episodes of the minimum grasp-centre–cube distance) only means
+something next to what no perception at all gives. Two open-loop controllers, each played on the evaluation seeds
+of `saivla eval` (run r, episode e → seed 1000·r + e: the same initial scenes a checkpoint is evaluated on):
+
+- ``mean_trajectory``: the per-step mean of the task's training actions (episodes that ended hold their last
+  action), the best observation-blind target sequence under a squared error — what a behaviour-cloned policy that
+  learnt nothing from its images and state converges to;
+- ``random_demo``: one training episode of the task, drawn per evaluation episode, replayed step by step (right for
+  the scene it was recorded in, not for this one).
+
+    python benchmarks/blind_replay.py --dataset-root /work/runs/standard_256 \
+        --tasks put_in_pot:0,1,2 move_by_distance:0,1,2 --runs 1 --episodes 5 --output-dir benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+from pathlib import Path
+
+import numpy as np
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+CONTROLLERS = ("mean_trajectory", "random_demo")
+
+
+def task_actions(dataset_root: Path) -> dict[str, list[np.ndarray]]:
+    """Instruction → the (T_i, D) action arrays of its episodes, read from the LeRobot dataset's parquet files."""
+    import pandas as pd
+
+    frames = pd.concat(pd.read_parquet(path) for path in sorted((dataset_root / "data").glob("*/*.parquet")))
+    instructions = pd.read_parquet(dataset_root / "meta" / "tasks.parquet").reset_index()
+    names = dict(zip(instructions["task_index"], instructions["task"], strict=True))
+    episodes: dict[str, list[np.ndarray]] = {}
+    for _, episode in frames.sort_values("index").groupby("episode_index"):
+        task = names[int(episode["task_index"].iloc[0])]
+        episodes.setdefault(task, []).append(np.stack(episode["action"].to_numpy()).astype(np.float64))
+    return episodes
+
+
+def mean_trajectory(episodes: list[np.ndarray], horizon: int) -> np.ndarray:
+    """(horizon, D) per-step mean over the episodes, each padded with its last action. Episodes (T_i, D)."""
+    padded = [np.concatenate([e, np.repeat(e[-1:], max(horizon - len(e), 0), axis=0)])[:horizon] for e in episodes]
+    return np.mean(padded, axis=0)
+
+
+def run_episode(suite: str, task_id: int, seed: int, actions: np.ndarray) -> dict:
+    """Play a (T, D) target sequence open loop (holding its last target), returning the eval runner's metrics."""
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.eval.runner import PROGRESS_KEYS
+
+    env = SaiVLABimanualEnv(suite, task_id, 16, 16)  # the observation is never looked at: tiny renders
+    _, info = env.reset(seed=seed)
+    progress: dict[str, float] = {}
+
+    def track(info):
+        for key, (name, keep) in PROGRESS_KEYS.items():
+            if key in info:
+                value = float(np.asarray(info[key]))
+                progress[name] = value if name not in progress else keep(progress[name], value)
+
+    track(info)
+    for step in range(env.spec_task.max_steps):
+        _, _, terminated, _, info = env.step(actions[min(step, len(actions) - 1)].astype(np.float32))
+        track(info)
+        if terminated:
+            break
+    env.close()
+    return {"success": bool(info["is_success"]), "position_error": info.get("position_error"), **progress}
+
+
+def _median(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return statistics.median(values) if values else None
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser.add_argument("--tasks", nargs="+", default=["put_in_pot:0,1,2", "move_by_distance:0,1,2"],
+                        help="SUITE:ID,ID,... as for `saivla eval`.")  # fmt: skip
+    parser.add_argument("--runs", type=int, default=1)
+    parser.add_argument("--episodes", type=int, default=5, help="Per task and run (seeds 1000·run + episode).")
+    parser.add_argument("--seed", type=int, default=0, help="Draws the random_demo episodes.")
+    parser.add_argument("--output-dir", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--name", default="blind_replay")
+    args = parser.parse_args()
+
+    from tqdm import tqdm
+
+    from lerobot_saivla.envs.tasks import get_task
+
+    tasks = [(suite, int(i)) for spec in args.tasks for suite, ids in [spec.split(":")] for i in ids.split(",")]
+    demos = task_actions(args.dataset_root)
+    generator = np.random.default_rng(args.seed)
+    rows, progress = [], tqdm(total=len(tasks) * len(CONTROLLERS) * args.runs * args.episodes, desc="blind replay")
+    for suite, task_id in tasks:
+        spec = get_task(suite, task_id)
+        episodes = demos.get(spec.instruction)
+        if not episodes:
+            raise SystemExit(
+                f"The dataset {args.dataset_root} has no episode of {suite}:{task_id} ({spec.instruction!r}); "
+                f"it has {sorted(demos)}. Pass tasks it was generated with."
+            )
+        mean = mean_trajectory(episodes, spec.max_steps)
+        for controller in CONTROLLERS:
+            results = []
+            for run in range(args.runs):
+                for episode in range(args.episodes):
+                    actions = mean if controller == "mean_trajectory" else episodes[generator.integers(len(episodes))]
+                    results.append(run_episode(suite, task_id, 1000 * run + episode, actions))
+                    progress.update()
+            rows.append({"suite": suite, "task_id": task_id, "controller": controller, "demos": len(episodes),
+                         "episodes": len(results), "success": statistics.mean(r["success"] for r in results),
+                         **{key: _median([r.get(key) for r in results]) for key in
+                            ("position_error", "closest_approach", "object_moved", "object_lifted")}})  # fmt: skip
+    progress.close()
+
+    def cm(value):
+        return "–" if value is None else f"{100 * value:.1f}"
+
+    lines = [
+        f"# {args.name}: observation-blind controllers on the evaluation seeds",
+        "",
+        f"Command: `{command_line()}`  ",
+        f"Dataset `{args.dataset_root}`; {args.runs} run(s) × {args.episodes} episodes per task (seeds 1000·run + "
+        "episode, as `saivla eval`); medians over the episodes. mean_trajectory: the per-step mean of the task's "
+        "training actions; random_demo: a training episode of the task replayed open loop.",
+        "",
+        "| task | controller | demos | success % | position error cm | closest approach cm | object moved cm | "
+        "object lifted cm |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in rows:
+        lines.append(
+            f"| {row['suite']}/{row['task_id']} | {row['controller']} | {row['demos']} | {100 * row['success']:.0f} | "
+            f"{cm(row['position_error'])} | {cm(row['closest_approach'])} | {cm(row['object_moved'])} | "
+            f"{cm(row['object_lifted'])} |"
+        )
+    lines += ["", "Suite means of the closest approach (cm):", ""]
+    for controller in CONTROLLERS:
+        for suite in dict.fromkeys(suite for suite, _ in tasks):
+            values = [r["closest_approach"] for r in rows if r["suite"] == suite and r["controller"] == controller]
+            values = [v for v in values if v is not None]
+            if values:
+                lines.append(f"- {suite}, {controller}: {100 * statistics.mean(values):.1f}")
+    write_report(args.output_dir, args.name, {"command": command_line(), "rows": rows}, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
