@@ -29,17 +29,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 CONTROLLERS = ("mean_trajectory", "random_demo")
 
 
-def task_actions(dataset_root: Path) -> dict[str, list[np.ndarray]]:
-    """Instruction → the (T_i, D) action arrays of its episodes, read from the LeRobot dataset's parquet files."""
+def task_actions(dataset_root: Path) -> dict[tuple[str, int], list[np.ndarray]]:
+    """(suite, task id) → the (T_i, D) action arrays of its episodes, read from the LeRobot dataset's parquet files
+    and the generator's ``meta/saivla.json`` (tasks share instructions: put_in_pot 0 and 1 both say "put the red cube
+    into the pot", one solved by the left arm, the other by the right)."""
     import pandas as pd
 
+    from lerobot_saivla.recording.meta import load_saivla_meta
+
+    meta = load_saivla_meta(dataset_root)
+    if not meta or not meta.get("episodes"):
+        raise SystemExit(f"{dataset_root} has no meta/saivla.json episode list; pass a `saivla generate` dataset.")
+    task_of = {e["episode_index"]: (e["suite"], int(e["task_id"])) for e in meta["episodes"]}
     frames = pd.concat(pd.read_parquet(path) for path in sorted((dataset_root / "data").glob("*/*.parquet")))
-    instructions = pd.read_parquet(dataset_root / "meta" / "tasks.parquet").reset_index()
-    names = dict(zip(instructions["task_index"], instructions["task"], strict=True))
-    episodes: dict[str, list[np.ndarray]] = {}
-    for _, episode in frames.sort_values("index").groupby("episode_index"):
-        task = names[int(episode["task_index"].iloc[0])]
-        episodes.setdefault(task, []).append(np.stack(episode["action"].to_numpy()).astype(np.float64))
+    episodes: dict[tuple[str, int], list[np.ndarray]] = {}
+    for index, episode in frames.sort_values("index").groupby("episode_index"):
+        episodes.setdefault(task_of[int(index)], []).append(np.stack(episode["action"].to_numpy()).astype(np.float64))
     return episodes
 
 
@@ -101,11 +106,11 @@ def main() -> None:
     rows, progress = [], tqdm(total=len(tasks) * len(CONTROLLERS) * args.runs * args.episodes, desc="blind replay")
     for suite, task_id in tasks:
         spec = get_task(suite, task_id)
-        episodes = demos.get(spec.instruction)
+        episodes = demos.get((suite, task_id))
         if not episodes:
             raise SystemExit(
-                f"The dataset {args.dataset_root} has no episode of {suite}:{task_id} ({spec.instruction!r}); "
-                f"it has {sorted(demos)}. Pass tasks it was generated with."
+                f"The dataset {args.dataset_root} has no episode of {suite}:{task_id}; it has "
+                f"{', '.join(f'{s}:{i}' for s, i in sorted(demos))}. Pass tasks it was generated with."
             )
         mean = mean_trajectory(episodes, spec.max_steps)
         for controller in CONTROLLERS:

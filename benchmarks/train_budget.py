@@ -400,7 +400,8 @@ def curve(args, state: dict) -> None:
     own = len(rows)
     for path in args.curve_include:  # earlier curves on the same axes, labelled with their report's name
         source = path.stem.removesuffix("_curve")
-        rows += [{**row, "variant": f"{row['variant']} ({source})"} for row in json.loads(path.read_text())["rows"]]
+        rows += [{**row, "variant": f"{row['variant']} ({source})"} for row in json.loads(path.read_text())["rows"]
+                 if not args.curve_include_variants or row["variant"] in args.curve_include_variants]  # fmt: skip
     labels = list(dict.fromkeys(row["variant"] for row in rows))
     lines = [
         f"# {args.name} learning curve: {' vs '.join(labels)} against training CPU-minutes",
@@ -564,6 +565,9 @@ def main() -> None:
     parser.add_argument("--curve-include", type=Path, nargs="+", default=[], metavar="CURVE_JSON",
                         help="Earlier <name>_curve.json reports whose rows join this curve's table and plot, labelled "
                         "with their report's name (e.g. a baseline's curve at the same CPU-minutes).")  # fmt: skip
+    parser.add_argument("--curve-include-variants", nargs="+", default=[], metavar="VARIANT",
+                        help="Only these variants' rows of the --curve-include reports (e.g. act saivla@sigma_delta; "
+                        "default: all).")  # fmt: skip
     parser.add_argument("--eval-tag", default=None,
                         help="Evaluate into eval@TAG / eval_curve@TAG and label the rows variant@TAG: the same "
                         "checkpoints under other inference settings (with --saivla-eval-override).")  # fmt: skip

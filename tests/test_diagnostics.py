@@ -26,14 +26,11 @@ def generated(tmp_path_factory):
 
 
 def test_blind_replay_reads_the_demonstrations_and_replays_one_exactly(generated):
-    from lerobot_saivla.envs.tasks import get_task
-
     root, meta = generated
     demos = blind_replay.task_actions(root)
-    instruction = get_task("move_by_distance", 0).instruction
-    assert list(demos) == [instruction]
-    assert [len(d) for d in demos[instruction]] == [e["length"] for e in meta["episodes"]]
-    first, second = demos[instruction]
+    assert list(demos) == [("move_by_distance", 0)]
+    assert [len(d) for d in demos["move_by_distance", 0]] == [e["length"] for e in meta["episodes"]]
+    first, second = demos["move_by_distance", 0]
     horizon = max(len(first), len(second)) + 5
     mean = blind_replay.mean_trajectory([first, second], horizon)
     assert mean.shape == (horizon, 16)

@@ -140,7 +140,8 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     tagged = [*command[: command.index("--variants") + 1], "saivla", *command[command.index("--budget-cpu-min") :]]
     tagged[tagged.index("reanchor_steps=0")] = "decoding=sigma_delta"
     tagged[tagged.index("tiny")] = "tiny_sd"
-    tagged += ["--stages", "curve", "--eval-tag", "sd", "--curve-include", str(results / "tiny_curve.json")]
+    tagged += ["--stages", "curve", "--eval-tag", "sd", "--curve-include", str(results / "tiny_curve.json"),
+               "--curve-include-variants", "act"]  # fmt: skip
     curve = subprocess.run(tagged, capture_output=True, text=True, timeout=900, env=ENV)
     assert curve.returncode == 0, curve.stdout[-3000:] + curve.stderr[-3000:]
     report = json.loads((results / "tiny_sd_curve.json").read_text())
@@ -148,9 +149,7 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     assert sorted((row["variant"], row["step"]) for row in report["included_rows"]) == [
         ("act (tiny)", 1),
         ("act (tiny)", 2),
-        ("saivla (tiny)", 1),
-        ("saivla (tiny)", 2),
-    ]
+    ]  # only the variants asked for
     sigma_delta = json.loads((work / "eval_curve@sd" / "saivla_seed1000" / "2" / "results.json").read_text())
     assert sigma_delta["policy_overrides"] == {"decoding": "sigma_delta"}
     assert (work / "eval_curve" / "saivla_seed1000" / "2" / "results.json").read_text() == untagged  # untouched
