@@ -354,9 +354,9 @@ def curve_points(output: Path, record: dict, every_s: float) -> list[dict]:
     seconds, and the last one. Their CPU time is the recorded one; for checkpoints saved before it was recorded it is
     estimated as step × (the run's CPU seconds / its last step) (``estimated``: true)."""
     recorded = {int(step): cpu for step, cpu in record.get("checkpoint_cpu_s", {}).items()}
-    last = record.get("checkpoint_step")
     available = sorted(step for step, folder in _checkpoints(output).items()
                        if (folder / "pretrained_model" / "config.json").is_file())  # fmt: skip
+    last = record.get("checkpoint_step") or max(available, default=None)  # a stopped run: its latest checkpoint
     cpu = {step: recorded[step] if step in recorded else step * record["cpu_s"] / last for step in available}
     chosen = set(first_after_each_mark(list(cpu.items()), every_s or math.inf)) | ({last} & set(available))
     return [{"step": step, "cpu_s": round(cpu[step], 1), "estimated": step not in recorded}

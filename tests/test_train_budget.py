@@ -158,3 +158,15 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
         "| move_by_distance | saivla@sd | 1000 | 2 |" in table
         and "| move_by_distance | act (tiny) | 1000 | 2 |" in table
     )
+
+
+def test_a_stopped_runs_curve_ends_at_its_latest_checkpoint(tmp_path):
+    # SIGTERM stops a run before its budget: no checkpoint_step is recorded, its latest checkpoint is its last point.
+    for step in (50, 600, 1200, 1550):
+        (tmp_path / "checkpoints" / f"{step:06d}" / "pretrained_model").mkdir(parents=True)
+        (tmp_path / "checkpoints" / f"{step:06d}" / "pretrained_model" / "config.json").write_text("{}")
+    record = {"cpu_s": 3114.0, "trained": False,
+              "checkpoint_cpu_s": {"50": 120.0, "600": 1260.0, "1200": 2460.0, "1550": 3114.0}}  # fmt: skip
+    points = train_budget.curve_points(tmp_path, record, 1200.0)
+    assert [point["step"] for point in points] == [50, 600, 1200, 1550]
+    assert points[-1]["cpu_s"] == 3114.0 and not points[-1]["estimated"]
