@@ -120,7 +120,7 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--push-deg", type=float, default=0.0,
                         help="DART-style pushes: std (degrees) of each arm joint's push; the expert recovers and its "
                         "clean action is recorded (0: clean demonstrations).")  # fmt: skip
-    parser.add_argument("--push-every", type=int, default=60, help="Mean control steps between two pushes.")
+    parser.add_argument("--push-every", type=int, default=60, help="Mean pause (control steps) before each push.")
     parser.add_argument("--push-steps", type=int, default=10, help="Control steps each push is spread over.")
     parser.set_defaults(handler=_run_generate)
 

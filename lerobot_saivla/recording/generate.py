@@ -144,8 +144,9 @@ def dataset_features(image_size, wrist_cameras: bool, wrist_size: int, video: bo
 def push_schedule(seed: int, steps: int, perturbation: tuple[float, int, int] | None, joints: list[int]) -> np.ndarray:
     """(steps, 16) per-step offsets added to the expert's targets before the env executes them (DART-style).
 
-    Pushes start at random intervals (uniform in [½, 1½]·push_every steps); each moves every arm joint by a normal
-    draw of std push_deg, spread evenly over push_steps steps. The expert plans from the target the env accepted, so
+    Each push starts after a pause drawn uniformly from [½, 1½]·push_every steps (from the episode start or the end
+    of the previous push) and moves every arm joint by a normal draw of std push_deg, spread evenly over push_steps
+    steps. The expert plans from the target the env accepted, so
     it recovers from each push, and the demonstration records its clean action: the dataset holds states off the
     nominal path labelled with the way back — the states a policy's own errors lead to. Seeded by the episode.
     """
