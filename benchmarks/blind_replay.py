@@ -54,29 +54,25 @@ def mean_trajectory(episodes: list[np.ndarray], horizon: int) -> np.ndarray:
     return np.mean(padded, axis=0)
 
 
-def run_episode(suite: str, task_id: int, seed: int, actions: np.ndarray) -> dict:
-    """Play a (T, D) target sequence open loop (holding its last target), returning the eval runner's metrics."""
+def run_episode(suite: str, task_id: int, seed: int, actions: np.ndarray, env=None) -> dict:
+    """Play a (T, D) target sequence open loop (holding its last target), returning the eval runner's metrics.
+    ``env``: a `SaiVLABimanualEnv` of that task to reuse (reset here); default: a fresh one, closed after."""
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-    from lerobot_saivla.eval.runner import PROGRESS_KEYS
+    from lerobot_saivla.eval.runner import PROGRESS_KEYS, _track_progress
 
-    env = SaiVLABimanualEnv(suite, task_id, 16, 16)  # the observation is never looked at: tiny renders
+    own = env is None
+    env = env or SaiVLABimanualEnv(suite, task_id, 16, 16)  # the observation is never looked at: tiny renders
     _, info = env.reset(seed=seed)
-    progress: dict[str, float] = {}
-
-    def track(info):
-        for key, (name, keep) in PROGRESS_KEYS.items():
-            if key in info:
-                value = float(np.asarray(info[key]))
-                progress[name] = value if name not in progress else keep(progress[name], value)
-
-    track(info)
+    progress, running = [{}], np.zeros(1, dtype=bool)  # `saivla eval`'s progress fold, for one env
+    _track_progress(progress, {key: [info[key]] for key in PROGRESS_KEYS if key in info}, running)
     for step in range(env.spec_task.max_steps):
         _, _, terminated, _, info = env.step(actions[min(step, len(actions) - 1)].astype(np.float32))
-        track(info)
+        _track_progress(progress, {key: [info[key]] for key in PROGRESS_KEYS if key in info}, running)
         if terminated:
             break
-    env.close()
-    return {"success": bool(info["is_success"]), "position_error": info.get("position_error"), **progress}
+    if own:
+        env.close()
+    return {"success": bool(info["is_success"]), "position_error": info.get("position_error"), **progress[0]}
 
 
 def _median(values: list) -> float | None:
@@ -98,9 +94,11 @@ def main() -> None:
 
     from tqdm import tqdm
 
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.tasks import get_task
+    from lerobot_saivla.recording.generate import parse_task_list
 
-    tasks = [(suite, int(i)) for spec in args.tasks for suite, ids in [spec.split(":")] for i in ids.split(",")]
+    tasks = [(suite, i) for suite, ids in parse_task_list(args.tasks)[0].items() for i in ids]
     demos = task_actions(args.dataset_root)
     generator = np.random.default_rng(args.seed)
     rows, progress = [], tqdm(total=len(tasks) * len(CONTROLLERS) * args.runs * args.episodes, desc="blind replay")
@@ -113,17 +111,19 @@ def main() -> None:
                 f"{', '.join(f'{s}:{i}' for s, i in sorted(demos))}. Pass tasks it was generated with."
             )
         mean = mean_trajectory(episodes, spec.max_steps)
+        env = SaiVLABimanualEnv(suite, task_id, 16, 16)  # one per task, reset per episode (as `saivla eval`)
         for controller in CONTROLLERS:
             results = []
             for run in range(args.runs):
                 for episode in range(args.episodes):
                     actions = mean if controller == "mean_trajectory" else episodes[generator.integers(len(episodes))]
-                    results.append(run_episode(suite, task_id, 1000 * run + episode, actions))
+                    results.append(run_episode(suite, task_id, 1000 * run + episode, actions, env))
                     progress.update()
             rows.append({"suite": suite, "task_id": task_id, "controller": controller, "demos": len(episodes),
                          "episodes": len(results), "success": statistics.mean(r["success"] for r in results),
                          **{key: _median([r.get(key) for r in results]) for key in
                             ("position_error", "closest_approach", "object_moved", "object_lifted")}})  # fmt: skip
+        env.close()
     progress.close()
 
     def cm(value):

@@ -42,20 +42,29 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 SOURCES = ("dataset", "env_expert", "env_policy")
 
 
+def _decoder(policy):
+    """A `TernaryExecutor` with the policy's inference settings and class weights: its `expected_decision` is the
+    speed sigma-delta decoding executes."""
+    from lerobot_saivla.executor import TernaryExecutor
+    from lerobot_saivla.modeling_saivla import executor_config
+
+    return TernaryExecutor(
+        policy.tokenizer.step,
+        executor_config(policy.config),
+        dim_kinds=policy.tokenizer.calibration.dim_kinds,
+        class_weights=policy.class_weights,
+    )
+
+
 @torch.no_grad()
 def chunk_displacements(policy, preprocessor, dataset, frames: list[int], batch_size: int, live: bool) -> tuple:
     """(labelled T, predicted P), each (N, D) in steps δ, for the dataset frames. ``live``: the Cerebrum runs on the
     frames (as in closed loop) instead of the Stage-A cache training read."""
     from lerobot.utils.constants import ACTION, OBS_STATE
 
-    from lerobot_saivla.executor import TernaryExecutor
-    from lerobot_saivla.modeling_saivla import executor_config
-
     policy.eval()
     policy._cache = policy._open_cache() if policy.config.cerebrum_cache and not live else None  # features by index
-    decoder = TernaryExecutor(policy.tokenizer.step, executor_config(policy.config),
-                              dim_kinds=policy.tokenizer.calibration.dim_kinds,
-                              class_weights=policy.class_weights)  # fmt: skip
+    decoder = _decoder(policy)
     labelled, predicted = [], []
     for start in range(0, len(frames), batch_size):
         items = [dataset[i] for i in frames[start : start + batch_size]]
@@ -92,22 +101,20 @@ def env_displacements(
     from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
     from lerobot_saivla.envs.expert import ScriptedExpert
     from lerobot_saivla.eval.runner import EvalConfig, load_policy, policy_inputs
-    from lerobot_saivla.executor import TernaryExecutor
-    from lerobot_saivla.modeling_saivla import executor_config
 
-    labelled, predicted = [], []
+    labelled, predicted, loaded = [], [], {}
     for suite, task_id in tasks:
         config = EvalConfig(policy_path=str(path), output_dir=Path("unused"), suites={suite: [task_id]})
-        env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
-                                             observation_width=image_size[1])  # fmt: skip
-        policy, preprocessor, _, env_pre, _ = load_policy(config, env_config)
-        decoder = TernaryExecutor(policy.tokenizer.step, executor_config(policy.config),
-                                  dim_kinds=policy.tokenizer.calibration.dim_kinds,
-                                  class_weights=policy.class_weights)  # fmt: skip
+        if suite not in loaded:  # the policy and its processors, once per suite (the env processors follow it)
+            env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
+                                                 observation_width=image_size[1])  # fmt: skip
+            policy, preprocessor, _, env_pre, _ = load_policy(config, env_config)
+            loaded[suite] = policy, preprocessor, env_pre, _decoder(policy)
+        policy, preprocessor, env_pre, decoder = loaded[suite]
         horizon = policy.config.chunk_size
+        env, shadow = SaiVLABimanualEnv(suite, task_id, *image_size), SaiVLABimanualEnv(suite, task_id, 16, 16)
         for episode in range(episodes):
             seed = config.episode_seed(0, episode)
-            env, shadow = SaiVLABimanualEnv(suite, task_id, *image_size), SaiVLABimanualEnv(suite, task_id, 16, 16)
             observation, info = env.reset(seed=seed)
             shadow.reset(seed=seed)
             planner = ScriptedExpert(shadow)
@@ -128,8 +135,8 @@ def env_displacements(
                 observation, _, terminated, truncated, _ = env.step(np.asarray(action, dtype=np.float32))
                 if terminated or truncated:
                     break
-            env.close()
-            shadow.close()
+        env.close()
+        shadow.close()
     return torch.cat(labelled), torch.cat(predicted)
 
 
@@ -172,42 +179,51 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
 
     from lerobot_saivla.envs.model import STATE_NAMES
+    from lerobot_saivla.modeling_saivla import executor_config
+    from lerobot_saivla.recording.generate import parse_task_list
 
+    meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
+    frames = torch.randperm(meta.total_frames, generator=torch.Generator().manual_seed(args.seed))[: args.frames]
+    datasets = {}  # chunk size → the dataset with that action horizon (built only for the dataset source)
+    tasks = [(suite, i) for suite, ids in parse_task_list(args.tasks)[0].items() for i in ids]
+    joints = [j for j, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    grippers = [j for j, name in enumerate(STATE_NAMES) if "gripper" in name]
+    measurements = [(f"dataset, Cerebrum {cerebrum}", "dataset", cerebrum) for cerebrum in args.cerebrum
+                    if "dataset" in args.source]  # fmt: skip
+    measurements += [(source.replace("_", ", "), source, "live") for source in args.source if source != "dataset"]
     rows = []
     for index, path in enumerate(tqdm(args.policy_path, desc="checkpoints")):
         config = PreTrainedConfig.from_pretrained(path)
         if config.type != "saivla":
             raise SystemExit(f"{path} holds a {config.type!r} checkpoint; this measures saivla's ternary head only.")
         config.pretrained_path, config.device = str(path), "cpu"
-        fps = LeRobotDataset(args.repo_id, root=args.dataset_root).fps
-        dataset = LeRobotDataset(args.repo_id, root=args.dataset_root,
-                                 delta_timestamps={"action": [k / fps for k in range(config.chunk_size)]})  # fmt: skip
-        policy = make_policy(config, ds_meta=dataset.meta)
+        policy = make_policy(config, ds_meta=meta)
         preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(path))
-        frames = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(args.seed))[: args.frames]
-        joints = [j for j, name in enumerate(STATE_NAMES) if "gripper" not in name]
-        grippers = [j for j, name in enumerate(STATE_NAMES) if "gripper" in name]
         label = args.labels[index] if args.labels else f"{path.parents[2].name}/{path.parent.name}"
-        measurements = [(f"dataset, Cerebrum {cerebrum}", "dataset", cerebrum) for cerebrum in args.cerebrum
-                        if "dataset" in args.source]  # fmt: skip
-        measurements += [(source.replace("_", ", "), source, "live") for source in args.source if source != "dataset"]
         for source_label, source, cerebrum in measurements:
             if source == "dataset":
+                if config.chunk_size not in datasets:
+                    horizon = [k / meta.fps for k in range(config.chunk_size)]
+                    datasets[config.chunk_size] = LeRobotDataset(args.repo_id, root=args.dataset_root,
+                                                                 delta_timestamps={"action": horizon})  # fmt: skip
                 labelled, predicted = chunk_displacements(
-                    policy, preprocessor, dataset, frames.tolist(), args.batch_size, live=cerebrum == "live"
+                    policy,
+                    preprocessor,
+                    datasets[config.chunk_size],
+                    frames.tolist(),
+                    args.batch_size,
+                    live=cerebrum == "live",
                 )
             else:
-                tasks = [(suite, int(i)) for spec in args.tasks for suite, ids in [spec.split(":")]
-                         for i in ids.split(",")]  # fmt: skip
                 labelled, predicted = env_displacements(path, tasks, args.episodes, source.removeprefix("env_"))
             rows.append({"label": label, "source": source_label, "cells": labelled.shape[0], "policy_path": str(path),
                          "step": int(policy.optimizer_step), "label_window": getattr(config, "label_window", 1),
-                         "decoding": config.decoding, "temperature": float(executor_temperature(policy)),
+                         "decoding": config.decoding, "temperature": executor_config(policy.config).temperature,
                          "arm_joints": fit_statistics(labelled[:, joints], predicted[:, joints]),
                          "grippers": fit_statistics(labelled[:, grippers], predicted[:, grippers])})  # fmt: skip
 
@@ -236,12 +252,6 @@ def main() -> None:
             f"{grip['r2']:.2f} |"
         )
     write_report(args.output_dir, args.name, {"command": command_line(), "rows": rows}, "\n".join(lines) + "\n")
-
-
-def executor_temperature(policy) -> float:
-    from lerobot_saivla.modeling_saivla import executor_config
-
-    return executor_config(policy.config).temperature
 
 
 if __name__ == "__main__":

@@ -126,13 +126,11 @@ def phase_blind_logits(
     probabilities are those frequencies times the (D, 3) loss class weights, normalised (the optimum of the weighted
     cross-entropy); the logits are τ·log p, so the executor's softmax(logits / τ) returns exactly those probabilities.
     """
+    from lerobot_saivla.loss import soft_labels
     from lerobot_saivla.tokenizer import labels_to_classes
 
-    one_hot = torch.nn.functional.one_hot(labels_to_classes(labels), 3).double()  # (B, K, D, 3)
-    before, after = window // 2, window - 1 - window // 2
-    padded = torch.cat([one_hot[:, :1].expand(-1, before, -1, -1), one_hot, one_hot[:, -1:].expand(-1, after, -1, -1)],
-                       dim=1)  # (B, K + window - 1, D, 3), edges replicated  # fmt: skip
-    probs = padded.unfold(1, window, 1).mean(-1)  # (B, K, D, 3): the labels' mean over the window
+    # (B, K, D, 3): the labels' mean over the (odd) window, edges replicated — the loss's label_window target
+    probs = soft_labels(labels_to_classes(labels), window).double()
     probs = probs.clamp_min(PHASE_BLIND_FLOOR) * class_weights.double()
     probs = probs / probs.sum(-1, keepdim=True)
     return (temperature * probs.log()).float()

@@ -307,10 +307,11 @@ class TernaryExecutor:
         return self._hold_uncertain(probs, decision)
 
     def _hold_uncertain(self, probs: Tensor, values: Tensor) -> Tensor:
-        """Entropy cap: 0 where the entropy of the head's probabilities exceeds Hmax. (B, D, 3), (B, D) → (B, D)."""
+        """Entropy cap: 0 where the entropy of the head's probabilities exceeds Hmax.
+        (..., D, 3), (..., D) → (..., D)."""
         if self.config.entropy_cap is None:
             return values
-        entropy = torch.special.entr(probs).sum(-1)  # (B, D) nats
+        entropy = torch.special.entr(probs).sum(-1)  # (..., D) nats
         return torch.where(entropy > self.config.entropy_cap, 0.0, values)
 
     def expected_decision(self, probs: Tensor) -> Tensor:

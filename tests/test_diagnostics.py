@@ -42,19 +42,13 @@ def test_blind_replay_reads_the_demonstrations_and_replays_one_exactly(generated
 
 
 def _tiny_checkpoint(root: Path, directory: Path) -> Path:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     from lerobot_saivla import SaiVLAConfig
-    from tests.tiny_models import TINY_POLICY_OVERRIDES
+    from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
 
-    dataset = LeRobotDataset("local/saivla_diag", root=root)
-    torch.manual_seed(0)
-    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta)
-    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
-    for part in (policy, preprocessor, postprocessor):
-        part.save_pretrained(directory)
-    return directory
+    meta = LeRobotDatasetMetadata("local/saivla_diag", root=root)
+    return save_checkpoint(SaiVLAConfig(**TINY_POLICY_OVERRIDES), meta, directory)
 
 
 def test_fit_statistics_measure_speed_and_direction():

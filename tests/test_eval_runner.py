@@ -7,14 +7,12 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_saivla import SaiVLAConfig
 from lerobot_saivla.eval.runner import EPISODES_FILE, EvalConfig, evaluate
 from tests.tiny_dataset import make_sim_dataset
-from tests.tiny_models import TINY_POLICY_OVERRIDES
+from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
 
 pytestmark = pytest.mark.integration
 
@@ -30,12 +28,7 @@ def dataset(tmp_path_factory):
 
 
 def _checkpoint(policy_config, dataset, directory: Path) -> Path:
-    torch.manual_seed(0)
-    policy = make_policy(policy_config, ds_meta=dataset.meta)
-    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
-    for part in (policy, preprocessor, postprocessor):
-        part.save_pretrained(directory)
-    return directory
+    return save_checkpoint(policy_config, dataset.meta, directory)
 
 
 def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path):

@@ -14,7 +14,6 @@ import yaml
 from huggingface_hub import ModelCard
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_saivla import SaiVLAConfig
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
@@ -24,7 +23,7 @@ from lerobot_saivla.modeling_saivla import SaiVLAPolicy
 from lerobot_saivla.roi import SaiVLAROIStep
 from tests.offline_hub import capture_uploads, place_in_hf_cache, read_commits
 from tests.tiny_dataset import make_sim_dataset
-from tests.tiny_models import TINY_POLICY_OVERRIDES
+from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
 
 REPO_ID = "someone/saivla-tiny"
 BIN = Path(sys.executable).parent
@@ -47,12 +46,7 @@ def dataset(tmp_path_factory):
 
 
 def _checkpoint(dataset, directory: Path, seed: int) -> Path:
-    torch.manual_seed(seed)
-    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta)
-    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
-    for part in (policy, preprocessor, postprocessor):
-        part.save_pretrained(directory)
-    return directory
+    return save_checkpoint(SaiVLAConfig(**TINY_POLICY_OVERRIDES), dataset.meta, directory, seed)
 
 
 @pytest.fixture(scope="module")

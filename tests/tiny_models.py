@@ -30,3 +30,17 @@ TINY_POLICY_OVERRIDES = {
     "temperature_anneal_steps": 10,
 }
 """A policy of a few ten thousand trainable parameters over 32x32 views (4 patch tokens per view)."""
+
+
+def save_checkpoint(policy_config, dataset_meta, directory, seed: int = 0):
+    """An untrained checkpoint (policy + its processors, as lerobot-train saves them) of ``policy_config`` built for
+    ``dataset_meta``, with the parameters drawn under ``seed``; returns ``directory``."""
+    import torch
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    torch.manual_seed(seed)
+    policy = make_policy(policy_config, ds_meta=dataset_meta)
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset_meta.stats)
+    for part in (policy, preprocessor, postprocessor):
+        part.save_pretrained(directory)
+    return directory

@@ -146,9 +146,9 @@ def push_schedule(seed: int, steps: int, perturbation: tuple[float, int, int] | 
 
     Each push starts after a pause drawn uniformly from [½, 1½]·push_every steps (from the episode start or the end
     of the previous push) and moves every arm joint by a normal draw of std push_deg, spread evenly over push_steps
-    steps. The expert plans from the target the env accepted, so
-    it recovers from each push, and the demonstration records its clean action: the dataset holds states off the
-    nominal path labelled with the way back — the states a policy's own errors lead to. Seeded by the episode.
+    steps. The expert plans from the target the env accepted, so it recovers from each push, and the demonstration
+    records its clean action: the dataset holds states off the nominal path labelled with the way back — the states
+    a policy's own errors lead to. Seeded by the episode.
     """
     offsets = np.zeros((steps, ACTION_DIM))
     if perturbation is None:
@@ -247,15 +247,12 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
         dataset = LeRobotDataset.create(
             config.repo_id, 20, features, root=config.root, robot_type="saivla_sim", use_videos=config.video
         )
-    if (
-        meta is not None
-        and meta.get("episodes")
-        and meta.get("generator", {}).get("perturbation") != (_perturbation_meta(config))
-    ):
+    recorded = (meta or {}).get("generator", {}).get("perturbation")
+    if meta and meta.get("episodes") and recorded != _perturbation_meta(config):
         raise ValueError(
-            f"{config.root} was generated with perturbation {meta.get('generator', {}).get('perturbation')}; this run "
-            f"would add episodes with {_perturbation_meta(config)}. Resume with the same --push-deg / --push-every / "
-            "--push-steps, or write a new --root."
+            f"{config.root} was generated with perturbation {recorded}; this run would add episodes with "
+            f"{_perturbation_meta(config)}. Resume with the same --push-deg / --push-every / --push-steps, or write a "
+            "new --root."
         )
     meta = meta or {"tasks": {}, "episodes": []}
     episodes: list[dict] = meta["episodes"]
