@@ -83,10 +83,6 @@ def chunk_displacements(policy, preprocessor, dataset, frames: list[int], batch_
     return torch.cat(labelled), torch.cat(predicted)
 
 
-def _batched(observation: dict) -> dict:
-    return {key: _batched(value) if isinstance(value, dict) else value[None] for key, value in observation.items()}
-
-
 @torch.no_grad()
 def env_displacements(
     path: Path, tasks: list[tuple[str, int]], episodes: int, driver: str, image_size=(256, 256), max_steps=None
@@ -100,7 +96,7 @@ def env_displacements(
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
     from lerobot_saivla.envs.expert import ScriptedExpert
-    from lerobot_saivla.eval.runner import EvalConfig, load_policy, policy_inputs
+    from lerobot_saivla.eval.runner import EvalConfig, batch_of_one, load_policy, policy_inputs
 
     labelled, predicted, loaded = [], [], {}
     for suite, task_id in tasks:
@@ -124,7 +120,9 @@ def env_displacements(
                 chunk_start = step % horizon == 0 if driver == "expert" else policy.executor.needs_chunk
                 if chunk_start or driver == "policy":
                     info = {"roi_visibility": env.hand_visibility()[None]} if policy.use_roi else {}
-                    batch = policy_inputs(_batched(observation), [env.task_description], info, preprocessor, env_pre)
+                    batch = policy_inputs(
+                        batch_of_one(observation), [env.task_description], info, preprocessor, env_pre
+                    )
                 if chunk_start:
                     plan = torch.as_tensor(_lookahead(env, shadow, planner, horizon))[None]  # (1, K, 16)
                     measured = torch.as_tensor(observation["agent_pos"], dtype=torch.float64)[None]

@@ -122,6 +122,18 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
                         "clean action is recorded (0: clean demonstrations).")  # fmt: skip
     parser.add_argument("--push-every", type=int, default=60, help="Mean pause (control steps) before each push.")
     parser.add_argument("--push-steps", type=int, default=10, help="Control steps each push is spread over.")
+    parser.add_argument("--takeover-policy", default=None, metavar="PRETRAINED_MODEL",
+                        help="HG-DAgger-style takeover: this checkpoint drives each episode first (unrecorded), then "
+                        "the expert takes over and its recovery is recorded. Use --resume on a copy of the training "
+                        "set to aggregate (takeover episodes are counted apart from plain ones).")  # fmt: skip
+    parser.add_argument(
+        "--takeover-steps",
+        type=int,
+        nargs=2,
+        default=(20, 160),
+        metavar=("LO", "HI"),
+        help="Steps the takeover policy drives, uniform in [LO, HI] per episode.",
+    )
     parser.set_defaults(handler=_run_generate)
 
 
@@ -149,12 +161,16 @@ def _run_generate(args: argparse.Namespace) -> int:
         push_deg=args.push_deg,
         push_every=args.push_every,
         push_steps=args.push_steps,
+        takeover_policy=args.takeover_policy,
+        takeover_steps=tuple(args.takeover_steps),
     )
     meta = generate_dataset(config, command=" ".join(["saivla", *sys.argv[1:]]))
     generator = meta["generator"]
     print(
         f"Wrote {len(meta['episodes'])} episodes to {config.root} ({generator['attempts']} attempts, "
-        f"{generator['failures']} expert failures, {generator['wall_s']:.0f} s); splits: "
+        f"{generator['failures']} expert failures"
+        + (f", {generator['takeover']['policy_ended']} ended by the policy" if generator.get("takeover") else "")
+        + f", {generator['wall_s']:.0f} s); splits: "
         + ", ".join(f"{name} {len(indices)}" for name, indices in meta["splits"].items())
     )
     return 0

@@ -311,3 +311,78 @@ def test_generator_records_and_checks_the_perturbation(tmp_path):
         GeneratorConfig(root=tmp_path / "x", push_deg=-1.0)
     with pytest.raises(ValueError, match="push_every >= 1"):
         GeneratorConfig(root=tmp_path / "y", push_deg=2.0, push_every=0)
+
+
+def _takeover_checkpoint(dataset_root: Path, directory: Path) -> Path:
+    """An untrained tiny saivla checkpoint for the dataset at ``dataset_root`` (it drives, it need not succeed)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_saivla import SaiVLAConfig
+    from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
+
+    meta = LeRobotDatasetMetadata("local/saivla_takeover", root=dataset_root)
+    return save_checkpoint(SaiVLAConfig(**TINY_POLICY_OVERRIDES), meta, directory, seed=3)
+
+
+@pytest.fixture(scope="module")
+def takeover_base(tmp_path_factory):
+    """A one-episode plain dataset and an untrained tiny checkpoint built for it."""
+    root = tmp_path_factory.mktemp("takeover") / "dataset"
+    base = dict(root=root, repo_id="local/saivla_takeover", tasks={"move_by_distance": [0]}, image_size=(16, 16),
+                video=False, workers=1)  # fmt: skip
+    generate_dataset(GeneratorConfig(episodes_per_task=1, **base))
+    return base, _takeover_checkpoint(root, root.parent / "checkpoint")
+
+
+def test_takeover_records_the_experts_recovery_from_where_the_policy_left_the_robot(takeover_base):
+    import torch
+
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import JOINT_STEP
+    from lerobot_saivla.envs.model import HOME_STATE
+    from lerobot_saivla.eval.runner import PolicyDriver
+    from lerobot_saivla.recording.generate import run_demonstration, takeover_step
+
+    _, checkpoint = takeover_base
+    seed = 1_000_007
+    result = run_demonstration(("move_by_distance", 0, seed, (16, 16), False, 16, None, (str(checkpoint), 30, 30)))
+    assert result["takeover"] == {"policy_path": str(checkpoint), "policy_steps": 30, "policy_ended": False}
+    assert result["success"]  # the expert finishes the task from the policy's state
+    # The recording starts where the policy left the robot: replay the policy's 30 steps on the same seed.
+    env = SaiVLABimanualEnv("move_by_distance", 0, 16, 16)
+    observation, _ = env.reset(seed=seed)
+    driver = PolicyDriver(checkpoint, "move_by_distance", (16, 16))
+    torch.manual_seed(seed)
+    driver.reset()
+    for _ in range(30):
+        observation, *_ = env.step(driver.act(env, observation))
+    np.testing.assert_array_equal(result["states"][0], observation["agent_pos"])
+    assert np.abs(env.commanded_target - HOME_STATE).max() > 5 * JOINT_STEP  # the policy did move the arms
+    # The expert continues from the target the env accepted from the policy, at its own joint rate.
+    assert np.abs(result["actions"][0] - env.commanded_target)[:7].max() <= JOINT_STEP + 1e-5
+    env.close()
+    draws = [takeover_step(s, 20, 160) for s in range(1_000_000, 1_000_200)]
+    assert min(draws) >= 20 and max(draws) <= 160 and len(set(draws)) > 50  # uniform in [lo, hi], per episode
+    assert takeover_step(seed, 20, 160) == takeover_step(seed, 20, 160)
+
+
+def test_takeover_episodes_aggregate_with_the_plain_ones(takeover_base):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    base, checkpoint = takeover_base
+    meta = generate_dataset(GeneratorConfig(episodes_per_task=2, resume=True, takeover_policy=str(checkpoint),
+                                            takeover_steps=(10, 40), **base))  # fmt: skip
+    plain = [e for e in meta["episodes"] if "takeover" not in e]
+    taken = [e for e in meta["episodes"] if "takeover" in e]
+    assert len(plain) == 1 and len(taken) == 2  # counted apart: 2 takeover episodes besides the plain one
+    assert all(e["success"] and 10 <= e["takeover"]["policy_steps"] <= 40 for e in taken)
+    assert len({e["seed"] for e in meta["episodes"]}) == 3  # new scenes, no seed repeated
+    assert meta["generator"]["takeover"]["policy_steps"] == [10, 40]
+    dataset = LeRobotDataset(base["repo_id"], root=base["root"])
+    assert dataset.num_episodes == 3 and dataset.num_frames == sum(e["length"] for e in meta["episodes"])
+    again = generate_dataset(GeneratorConfig(episodes_per_task=1, resume=True, **base))  # plain: already 1
+    assert len(again["episodes"]) == 3
+    with pytest.raises(ValueError, match="0 <= lo <= hi"):
+        GeneratorConfig(root=base["root"].parent / "x", takeover_policy=str(checkpoint), takeover_steps=(50, 10))
+    with pytest.raises(FileNotFoundError, match="pretrained_model"):
+        GeneratorConfig(root=base["root"].parent / "y", takeover_policy="/nonexistent/checkpoint")

@@ -23,6 +23,7 @@ from lerobot_saivla.envs.model import (
     GRIPPER_CLOSED,
     GRIPPER_OPEN,
     HAND_INDEX,
+    HOME_STATE,
     JOINT_LOWER,
     JOINT_UPPER,
 )
@@ -96,7 +97,9 @@ class _ArmController:
 
 
 class ScriptedExpert:
-    """Expert for one `SaiVLABimanualEnv` (any suite). Call `reset()` after `env.reset()`, then `act()`.
+    """Expert for one `SaiVLABimanualEnv` (any suite). Call `reset()` after `env.reset()`, then `act()`. A `reset()`
+    mid-episode takes over from wherever the robot is (a policy's drift): it plans from the object's current pose, the
+    task's goal and the target the env last accepted.
 
     Args:
         env: the (unwrapped) env; the expert reads its MuJoCo model and state, never writes them.
@@ -127,9 +130,8 @@ class ScriptedExpert:
         if task.suite == "put_in_pot":
             pot = env.data.mocap_pos[env.model.body("pot").mocapid[0]]
             release = np.array([pot[0], pot[1], POT_RELEASE_HEIGHT])
-        else:
-            dx, dy = task.displacement
-            release = grasp + np.array([dx, dy, 0.002])
+        else:  # the goal lies relative to where the object settled at reset (it may have moved since)
+            release = np.array([*(env._start_xy + np.asarray(task.displacement)), grasp_z + 0.002])
         phases = [
             Phase(grasp + np.array([0.0, 0.0, APPROACH_HEIGHT]), GRIPPER_OPEN),
             Phase(grasp, GRIPPER_OPEN, settle=2, tolerance=0.003),
@@ -171,9 +173,10 @@ class ScriptedExpert:
         return _ArmController(self, arm, phases, self._home_rotation(arm, yaw))
 
     def _home_rotation(self, arm: str, yaw: float) -> np.ndarray:
-        """The home hand orientation (pointing down), turned by ``yaw`` about the world z axis."""
+        """The home hand orientation (pointing down), turned by ``yaw`` about the world z axis (from the home pose,
+        not the current one: an expert taking over from a policy keeps the demonstrations' orientation)."""
         ik = ArmIK(self.env.model, self.scratch, arm)
-        self._fk(ik, self.env._target[ARM_JOINT_SLICES[arm]].astype(np.float64))
+        self._fk(ik, HOME_STATE[ARM_JOINT_SLICES[arm]].astype(np.float64))
         return _rot_z(yaw) @ self.scratch.site_xmat[ik.site].reshape(3, 3).copy()
 
     # Execution.

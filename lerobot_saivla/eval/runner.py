@@ -69,18 +69,26 @@ class EvalConfig:
         return self.seed + 1000 * run + episode
 
 
+def check_policy_path(path) -> str:
+    """``path`` as a string if it is a checkpoint folder (made absolute) or may be a Hub repo id; else a clear error."""
+    path = str(path)
+    if Path(path).exists():
+        return str(Path(path).resolve())
+    if path.startswith((".", "/", "~")) or path.count("/") != 1:
+        raise FileNotFoundError(
+            f"No checkpoint folder at {path!r} (and it is not a Hub repo id <user>/<name>). Pass the "
+            "`pretrained_model` folder of a training run, e.g. outputs/train/<run>/checkpoints/last/pretrained_model."
+        )
+    return path
+
+
 def load_policy(config: EvalConfig, env_config):
     """Policy + its processors + the env processors, as lerobot-eval builds them."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    path = str(config.policy_path)
-    if not Path(path).exists() and (path.startswith((".", "/", "~")) or path.count("/") != 1):
-        raise FileNotFoundError(
-            f"No checkpoint folder at {path!r} (and it is not a Hub repo id <user>/<name>). Pass the "
-            "`pretrained_model` folder of a training run, e.g. outputs/train/<run>/checkpoints/last/pretrained_model."
-        )
+    check_policy_path(config.policy_path)
     policy_config = PreTrainedConfig.from_pretrained(config.policy_path, revision=config.revision)
     policy_config.pretrained_path = config.policy_path
     policy_config.pretrained_revision = config.revision
@@ -176,6 +184,47 @@ def decodes_next_step(policy) -> bool:
     policies without that state are assumed to decode on every step)."""
     executor = getattr(policy, "executor", None)
     return bool(getattr(executor, "needs_chunk", True))
+
+
+def batch_of_one(observation: dict) -> dict:
+    """One env's observation → a batch of one (nested dicts kept)."""
+    return {key: batch_of_one(value) if isinstance(value, dict) else value[None] for key, value in observation.items()}
+
+
+class PolicyDriver:
+    """A checkpoint (saivla, ACT, …) driving one unwrapped `SaiVLABimanualEnv` step by step, processed exactly as
+    `rollout_batch` processes a vector env (policy and env processors; the sim's ROI visibility where saivla decodes a
+    chunk). Used where the policy shares an episode with something else (the expert taking over, DAgger labels).
+
+    Args:
+        policy_path: a `pretrained_model` folder or Hub id.
+        suite: the env suite (its env processors).
+        image_size: the env's main-view size (H, W) the policy is fed.
+    """
+
+    def __init__(self, policy_path, suite: str, image_size=(256, 256), device: str = "cpu") -> None:
+        from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
+
+        config = EvalConfig(policy_path=str(policy_path), output_dir=Path("unused"), suites={suite: [0]},
+                            device=device)  # fmt: skip
+        env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
+                                             observation_width=image_size[1])  # fmt: skip
+        self.policy, *self.processors = load_policy(config, env_config)
+        self.roi_visibility = config.roi_occlusion and bool(getattr(self.policy, "use_roi", False))
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    @torch.inference_mode()
+    def act(self, env, observation: dict) -> np.ndarray:
+        """The (16,) target the policy sends for ``observation`` (``env``'s latest)."""
+        preprocessor, postprocessor, env_pre, env_post = self.processors
+        info = {}
+        if self.roi_visibility and decodes_next_step(self.policy):
+            info["roi_visibility"] = env.hand_visibility()[None]  # (1, 2)
+        batch = policy_inputs(batch_of_one(observation), [env.task_description], info, preprocessor, env_pre)
+        action = env_post({"action": postprocessor(self.policy.select_action(batch))})["action"]
+        return action[0].to("cpu").numpy().astype(np.float32)
 
 
 def rollout_batch(

@@ -13,6 +13,11 @@ robot type and ``meta/saivla.json``), one demonstration per episode.
   plus occasional smooth joint pushes the expert then recovers from, and the dataset records the expert's clean
   action, so it covers the off-path states a trained policy drifts into (clean demonstrations all follow one
   nominal path: an observation-blind replay of their mean already reaches the cube on move_by_distance).
+- Expert takeover (``takeover_policy``, HG-DAgger-style, Kelly et al. 2019): a trained checkpoint drives the first
+  ``takeover_steps`` (drawn per episode) of each episode unrecorded, then the expert takes over from the state the
+  policy reached and only its recovery is recorded, so the dataset covers the policy's own mistakes, labelled with
+  the way back. Written into a copy of the training set (``--resume``), the takeover episodes are counted apart
+  from the plain ones: the aggregated dataset of a DAgger iteration.
 """
 
 from __future__ import annotations
@@ -63,6 +68,13 @@ class GeneratorConfig:
     push_deg: float = 0.0  # DART-style pushes: std of each arm joint's push (degrees); 0 = clean demonstrations
     push_every: int = 60  # mean control steps between the starts of two pushes
     push_steps: int = 10  # control steps each push is spread over
+    takeover_policy: str | None = None  # a checkpoint that drives each episode first; the expert's recovery is kept
+    takeover_steps: tuple[int, int] = (20, 160)  # the policy's share of an episode: uniform in [lo, hi] steps
+
+    @property
+    def takeover(self) -> tuple[str, int, int] | None:
+        """(policy path, lo, hi) for `run_demonstration`, or None for the expert alone."""
+        return (self.takeover_policy, *self.takeover_steps) if self.takeover_policy else None
 
     @property
     def perturbation(self) -> tuple[float, int, int] | None:
@@ -93,6 +105,14 @@ class GeneratorConfig:
                 f"Pushes need push_deg >= 0 (0: none), push_every >= 1 and push_steps >= 1; got push_deg="
                 f"{self.push_deg}, push_every={self.push_every}, push_steps={self.push_steps}."
             )
+        if self.takeover_policy is not None:
+            from lerobot_saivla.eval.runner import check_policy_path
+
+            self.takeover_policy = check_policy_path(self.takeover_policy)
+            self.takeover_steps = tuple(int(n) for n in self.takeover_steps)
+            lo, hi = self.takeover_steps
+            if not 0 <= lo <= hi:
+                raise ValueError(f"takeover_steps must be (lo, hi) with 0 <= lo <= hi, got {self.takeover_steps}.")
         if self.root.exists() and not self.resume:
             raise FileExistsError(
                 f"{self.root} already exists. Pass --resume to continue that dataset, or choose a new --root."
@@ -164,23 +184,63 @@ def push_schedule(seed: int, steps: int, perturbation: tuple[float, int, int] | 
     return offsets
 
 
+_DRIVERS: dict = {}  # (policy path, suite, image size) → PolicyDriver, loaded once per worker process
+
+
+def takeover_step(seed: int, lo: int, hi: int) -> int:
+    """The number of steps the policy drives episode ``seed`` before the expert takes over (uniform in [lo, hi])."""
+    return int(np.random.default_rng([seed, 0x7A4E]).integers(lo, hi + 1))
+
+
+def drive_policy(env, observation: dict, seed: int, suite: str, image_size, takeover: tuple) -> tuple:
+    """Let the takeover checkpoint drive ``env`` for `takeover_step` steps, as `saivla eval` drives it (torch seeded
+    by the episode). Returns (observation, steps driven, whether the episode ended: success or diverged physics)."""
+    import multiprocessing as mp
+
+    import torch
+
+    from lerobot_saivla.eval.runner import PolicyDriver
+
+    path, lo, hi = takeover
+    key = (path, suite, tuple(image_size))
+    if key not in _DRIVERS:
+        if mp.parent_process() is not None:  # a generator worker: one core each
+            torch.set_num_threads(1)
+        _DRIVERS[key] = PolicyDriver(path, suite, image_size)
+    driver = _DRIVERS[key]
+    torch.manual_seed(seed)
+    driver.reset()
+    steps = takeover_step(seed, lo, hi)
+    for step in range(steps):
+        observation, _, terminated, _, _ = env.step(driver.act(env, observation))
+        if terminated:
+            return observation, step + 1, True
+    return observation, steps, False
+
+
 def run_demonstration(job: tuple) -> dict:
     """One expert episode in a fresh env (worker process): frames, success, seed. With a perturbation the env
-    executes the expert's targets plus `push_schedule`'s offsets; the recorded action stays the expert's."""
+    executes the expert's targets plus `push_schedule`'s offsets; the recorded action stays the expert's. With a
+    takeover (policy path, lo, hi) the policy drives first (`drive_policy`, unrecorded) and the expert's recovery
+    from there is the episode (none when the policy's part ended it)."""
     suite, task_id, seed, image_size, wrist_cameras, wrist_size, *rest = job
     perturbation = rest[0] if rest else None
+    takeover = rest[1] if len(rest) > 1 else None
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
 
     env = SaiVLABimanualEnv(suite, task_id, *image_size, wrist_cameras=wrist_cameras, wrist_size=(wrist_size,) * 2)
     observation, _ = env.reset(seed=seed)
+    policy_steps, policy_ended = 0, False
+    if takeover is not None:
+        observation, policy_steps, policy_ended = drive_policy(env, observation, seed, suite, image_size, takeover)
     expert = ScriptedExpert(env)
     expert.reset()
     joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
     offsets = push_schedule(seed, env.spec_task.max_steps, perturbation, joints)
     states, actions, executed, pixels, info = [], [], [], [], {}
-    for step in range(env.spec_task.max_steps):
+    for step in range(0 if policy_ended else env.spec_task.max_steps):
         action = expert.act().astype(np.float32)
         states.append(observation["agent_pos"].copy())
         actions.append(action)
@@ -189,18 +249,21 @@ def run_demonstration(job: tuple) -> dict:
         observation, _, terminated, _, info = env.step(executed[-1])
         if terminated:
             break
+    empty = np.zeros((0, ACTION_DIM), dtype=np.float32)
     result = {
         "suite": suite,
         "task_id": task_id,
         "seed": seed,
         "success": bool(info.get("is_success", False)),
         "task": env.task_description,
-        "states": np.stack(states),
-        "actions": np.stack(actions),
-        "executed": np.stack(executed),  # what the env was sent (= actions without pushes)
+        "states": np.stack(states) if states else empty,
+        "actions": np.stack(actions) if actions else empty,
+        "executed": np.stack(executed) if executed else empty,  # what the env was sent (= actions without pushes)
         "pixels": pixels,
         "meta": _sim_meta(env),
     }
+    if takeover is not None:
+        result["takeover"] = {"policy_path": takeover[0], "policy_steps": policy_steps, "policy_ended": policy_ended}
     env.close()
     return result
 
@@ -257,10 +320,12 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
     meta = meta or {"tasks": {}, "episodes": []}
     episodes: list[dict] = meta["episodes"]
     used = {(e["suite"], e["task_id"], e["seed"]) for e in episodes}
-    stats = {"attempts": 0, "failures": 0, "skipped_duplicate_seeds": 0}
+    stats = {"attempts": 0, "failures": 0, "skipped_duplicate_seeds": 0, "policy_ended": 0}
+    source = config.takeover_policy  # plain and takeover episodes (per checkpoint) are counted apart
     todo = []  # (suite, task_id, candidate seeds)
     for k, (suite, task_id) in enumerate((s, t) for s, ids in config.tasks.items() for t in ids):
-        have = sum(1 for e in episodes if (e["suite"], e["task_id"]) == (suite, task_id))
+        have = sum(1 for e in episodes if (e["suite"], e["task_id"]) == (suite, task_id)
+                   and e.get("takeover", {}).get("policy_path") == source)  # fmt: skip
         wanted = config.episodes_per_suite.get(suite, config.episodes_per_task)
         base = config.seed_start + k * SEED_STRIDE
         candidates = []
@@ -300,13 +365,16 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
                     cursor += len(batch)
                     jobs = [
                         (suite, task_id, s, config.image_size, config.wrist_cameras, config.wrist_size,
-                         config.perturbation)
+                         config.perturbation, config.takeover)
                         for s in batch
                     ]  # fmt: skip
                     for result in mapper(run_demonstration, jobs):
                         stats["attempts"] += 1
                         if written >= need:
                             break
+                        if not len(result["actions"]):  # the policy's part ended the episode: nothing to record
+                            stats["policy_ended"] += 1
+                            continue
                         if not result["success"]:
                             stats["failures"] += 1
                             if not config.keep_failures:
@@ -338,6 +406,7 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
                 "skipped_duplicate_seeds": stats["skipped_duplicate_seeds"],
                 "kept_failures": config.keep_failures,
                 "perturbation": _perturbation_meta(config),
+                "takeover": _takeover_meta(config, stats["policy_ended"]),
                 "interrupted": interrupted,
             }
             meta["teleoperation"] = {"source": "scripted_expert (saivla generate)", "rate_hz": 20}
@@ -352,6 +421,13 @@ def _perturbation_meta(config: GeneratorConfig) -> dict | None:
         return None
     return {"kind": "dart_pushes", "push_deg": config.push_deg, "push_every": config.push_every,
             "push_steps": config.push_steps}  # fmt: skip
+
+
+def _takeover_meta(config: GeneratorConfig, policy_ended: int) -> dict | None:
+    if config.takeover is None:
+        return None
+    return {"policy_path": config.takeover_policy, "policy_steps": list(config.takeover_steps),
+            "policy_ended": policy_ended}  # fmt: skip
 
 
 def _write_episode(dataset, result: dict, episodes: list[dict]) -> None:
@@ -369,5 +445,6 @@ def _write_episode(dataset, result: dict, episodes: list[dict]) -> None:
             "seed": result["seed"],
             "success": result["success"],
             "length": len(actions),
+            **({"takeover": result["takeover"]} if "takeover" in result else {}),
         }
     )
