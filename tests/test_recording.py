@@ -386,3 +386,14 @@ def test_takeover_episodes_aggregate_with_the_plain_ones(takeover_base):
         GeneratorConfig(root=base["root"].parent / "x", takeover_policy=str(checkpoint), takeover_steps=(50, 10))
     with pytest.raises(FileNotFoundError, match="pretrained_model"):
         GeneratorConfig(root=base["root"].parent / "y", takeover_policy="/nonexistent/checkpoint")
+
+
+def test_generator_refuses_to_add_to_a_dataset_whose_episodes_it_does_not_know(tmp_path):
+    from tests.tiny_dataset import make_sim_dataset
+
+    root = tmp_path / "recorded"
+    make_sim_dataset(root, suite="move_by_distance", task_id=1, num_episodes=1, episode_length=8)  # lerobot-record's
+    config = GeneratorConfig(root=root, repo_id="local/saivla_sim_tiny", tasks={"move_by_distance": [1]},
+                             episodes_per_task=1, image_size=(32, 32), video=False, resume=True)  # fmt: skip
+    with pytest.raises(ValueError, match="not saivla generate"):
+        generate_dataset(config)

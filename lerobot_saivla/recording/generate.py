@@ -317,7 +317,13 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
             f"{_perturbation_meta(config)}. Resume with the same --push-deg / --push-every / --push-steps, or write a "
             "new --root."
         )
-    meta = meta or {"tasks": {}, "episodes": []}
+    if meta is not None and "episodes" not in meta and dataset.meta.total_episodes:
+        raise ValueError(
+            f"{config.root} holds {dataset.meta.total_episodes} episodes that meta/saivla.json does not list (it was "
+            "recorded by lerobot-record, not saivla generate), so their seeds and tasks are unknown; add episodes to a "
+            "dataset written by saivla generate, or write a new --root."
+        )
+    meta = {"tasks": {}, "episodes": [], **(meta or {})}
     episodes: list[dict] = meta["episodes"]
     used = {(e["suite"], e["task_id"], e["seed"]) for e in episodes}
     stats = {"attempts": 0, "failures": 0, "skipped_duplicate_seeds": 0, "policy_ended": 0}

@@ -1,0 +1,88 @@
+"""benchmarks/dagger.py end to end on a tiny dataset: expert takeovers from a start checkpoint aggregated into a copy
+of its dataset, two fine-tunings of that checkpoint by the real `lerobot-train` (the original data vs the aggregated
+data), all three evaluated by `saivla eval`, one report."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+sys.path.insert(0, str(REPO / "benchmarks"))
+import dagger  # noqa: E402  (benchmarks/ is a script folder, not a package)
+
+
+def _start_checkpoint(dataset_root: Path, directory: Path, optimizer_step: int) -> Path:
+    """A CPU-preset saivla checkpoint for the dataset (untrained, as if ``optimizer_step`` steps had been taken)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_saivla import SaiVLAConfig
+    from tests.tiny_models import save_checkpoint
+
+    preset = json.loads((REPO / "configs" / "policy" / "saivla_cpu.json").read_text())["policy"]
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in preset.items() if k != "type"}
+    config = SaiVLAConfig(**fields)
+    save_checkpoint(config, LeRobotDatasetMetadata("local/saivla_sim_tiny", root=dataset_root), directory)
+    from safetensors.torch import load_file, save_file
+
+    weights = load_file(directory / "model.safetensors")
+    weights["optimizer_step"].fill_(optimizer_step)
+    save_file(weights, directory / "model.safetensors")
+    return directory
+
+
+def test_ratio_is_dagger_over_control_per_suite():
+    rows = [{"suite": s, "arm": arm, "closest_approach_median": {"mean": value}}
+            for s, values in (("a", (0.3, 0.2, 0.1)), ("b", (0.3, 0.1, 0.3)))
+            for arm, value in zip(dagger.ARMS, values, strict=True)]  # fmt: skip
+    assert dagger.ratios(rows) == pytest.approx({"a": 0.5, "b": 3.0})
+
+
+@pytest.mark.integration
+def test_dagger_aggregates_takeovers_fine_tunes_both_arms_and_reports(tmp_path):
+    from lerobot_saivla.recording.meta import load_saivla_meta
+
+    root, work, results = tmp_path / "dataset", tmp_path / "work", tmp_path / "results"
+    generate_dataset(GeneratorConfig(root=root, repo_id="local/saivla_sim_tiny", tasks={"move_by_distance": [1]},
+                                     episodes_per_task=1, image_size=(32, 32), video=False))  # fmt: skip
+    start = _start_checkpoint(root, tmp_path / "start", optimizer_step=100)
+    command = [sys.executable, str(REPO / "benchmarks" / "dagger.py"), "--dataset-root", str(root), "--repo-id",
+               "local/saivla_sim_tiny", "--policy-path", str(start), "--work-dir", str(work), "--tasks",
+               "move_by_distance:1", "--takeover-episodes", "1", "--takeover-steps", "3", "3", "--budget-cpu-min", "30",
+               "--max-steps", "2", "--save-freq", "1", "--batch-size", "2", "--fine-tune-override",
+               "temperature_anneal_steps=7", "--runs", "1", "--episodes", "1", "--eval-batch-size", "1",
+               "--episode-length", "4", "--name", "tiny_dagger", "--output-dir", str(results)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=1500, env=ENV)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+
+    meta = load_saivla_meta(work / "dataset")  # the copy: the plain episode + one takeover from the start checkpoint
+    assert [e.get("takeover", {}).get("policy_steps") for e in meta["episodes"]] == [None, 3]
+    assert meta["episodes"][1]["takeover"]["policy_path"] == str(start) and meta["episodes"][1]["success"]
+    assert len(load_saivla_meta(root)["episodes"]) == 1  # the original is untouched
+    for arm, dataset in (("control", root), ("dagger", work / "dataset")):
+        saved = work / arm / "train" / "saivla_seed1000" / "checkpoints" / "last" / "pretrained_model"
+        train_config = json.loads((saved / "train_config.json").read_text())
+        assert Path(train_config["dataset"]["root"]) == dataset
+        assert Path(train_config["policy"]["pretrained_path"]) == start  # fine-tuned from the start checkpoint
+        from safetensors.torch import load_file
+
+        assert int(load_file(saved / "model.safetensors")["optimizer_step"]) == 102  # its weights: 100 + 2 steps
+    report = json.loads((results / "tiny_dagger.json").read_text())
+    assert [row["arm"] for row in report["rows"]] == list(dagger.ARMS)
+    assert all(row["closest_approach_median"]["n"] == 1 for row in report["rows"])
+    assert set(report["closest_approach_ratio"]) == {"move_by_distance"} and report["takeover_episodes"] == 1
+    assert "| move_by_distance | dagger |" in (results / "tiny_dagger.md").read_text()
+    assert (results / "tiny_dagger.png").stat().st_size > 0
+
+    # Rerun: the copy, both fine-tunings and the evaluations are done, so nothing runs again.
+    states = {arm: (work / arm / "state.json").read_text() for arm in ("control", "dagger")}
+    again = subprocess.run(command, capture_output=True, text=True, timeout=900, env=ENV)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert {arm: (work / arm / "state.json").read_text() for arm in ("control", "dagger")} == states
+    assert len(load_saivla_meta(work / "dataset")["episodes"]) == 2
