@@ -138,6 +138,7 @@ def report(args) -> None:
     meta = load_saivla_meta(args.aggregate_root)
     taken = [e for e in meta["episodes"] if e.get("takeover", {}).get("policy_path") == str(args.policy_path)]
     generator = meta["generator"]
+    added_s = generator["wall_s"] - load_saivla_meta(args.dataset_root)["generator"]["wall_s"]  # the takeovers' share
     closer = ratios(rows)
     lines = [
         f"# {args.name}: one DAgger iteration (expert takeovers) vs the same fine-tuning on the original data",
@@ -147,9 +148,9 @@ def report(args) -> None:
         f"CPU-minutes (one thread; overrides: {' '.join(args.fine_tune_override) or 'none'}): **control** on "
         f"`{args.dataset_root}`, **dagger** on `{args.aggregate_root}` = the same episodes + {len(taken)} expert "
         f"takeovers from the start checkpoint (policy steps {args.takeover_steps[0]}–{args.takeover_steps[1]}, mean "
-        f"{sum(e['takeover']['policy_steps'] for e in taken) / max(len(taken), 1):.0f}; generation "
-        f"{generator['wall_s'] / 60:.0f} min wall over all its runs, {generator['attempts']} attempts, "
-        f"{generator['failures']} expert failures). Evaluation: `saivla eval`, {args.runs} run(s) × {args.episodes} "
+        f"{sum(e['takeover']['policy_steps'] for e in taken) / max(len(taken), 1):.0f}; their generation "
+        f"{added_s / 60:.0f} min wall; the aggregate's {generator['attempts']} attempts had {generator['failures']} "
+        f"expert failures). Evaluation: `saivla eval`, {args.runs} run(s) × {args.episodes} "
         f"episodes per task of {' '.join(args.tasks)}, 256² main view, the same seeds for every arm; mean ± std over "
         "the suite's (task, run) pairs.",
         "",
@@ -169,7 +170,8 @@ def report(args) -> None:
     lines += ["", f"Closest approach, dagger / control: {closer_text} (< 1: DAgger's hand came closer)."]
     write_report(args.output_dir, args.name,
                  {"command": command_line(), "rows": rows, "closest_approach_ratio": closer, "training": trained,
-                  "takeover_episodes": len(taken), "generator": generator}, "\n".join(lines) + "\n")  # fmt: skip
+                  "takeover_episodes": len(taken), "takeover_generation_wall_s": added_s,
+                  "generator": generator}, "\n".join(lines) + "\n")  # fmt: skip
     plot(args.output_dir / f"{args.name}.png", rows)
 
 
@@ -187,7 +189,7 @@ def plot(path: Path, rows: list[dict]) -> None:
         axis.bar([row["arm"] for row in mine], [100 * a["mean"] for a in approach],
                  yerr=[100 * a["std"] for a in approach], color=["0.6", "C0", "C1"][: len(mine)])  # fmt: skip
         axis.set_title(suite)
-        axis.set_ylabel("closest hand–object approach (cm, lower is better)")
+        axis.set_ylabel("closest approach, cm (lower: nearer)")
     figure.tight_layout()
     figure.savefig(path, dpi=100)
     plt.close(figure)

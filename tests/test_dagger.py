@@ -77,6 +77,7 @@ def test_dagger_aggregates_takeovers_fine_tunes_both_arms_and_reports(tmp_path):
     assert [row["arm"] for row in report["rows"]] == list(dagger.ARMS)
     assert all(row["closest_approach_median"]["n"] == 1 for row in report["rows"])
     assert set(report["closest_approach_ratio"]) == {"move_by_distance"} and report["takeover_episodes"] == 1
+    assert report["takeover_generation_wall_s"] > 0  # the aggregate's generation time beyond the base dataset's
     assert "| move_by_distance | dagger |" in (results / "tiny_dagger.md").read_text()
     assert (results / "tiny_dagger.png").stat().st_size > 0
 
