@@ -9,7 +9,8 @@ Stages (each resumable; rerunning skips what is done):
    unrecorded, then the expert's recovery is recorded). Pushes recorded in the base dataset's meta are repeated.
 2. ``train``: two fine-tunings from ``--policy-path`` with the same seed, settings and CPU budget
    (`train_budget.py`, ``pretrained_path=<policy-path>`` plus ``--fine-tune-override``): ``control`` on the original
-   dataset, ``dagger`` on the aggregated one, side by side (one core each).
+   dataset, ``dagger`` on the aggregated one, side by side (one core each). The start checkpoint must have the CPU
+   preset's architecture (train_budget's ``saivla`` variant): its weights are loaded into that model.
 3. ``eval``: the starting checkpoint and both fine-tunings through `saivla eval` with the same seeds.
 4. ``report``: ``<name>.{json,md,png}``: per suite success, closest hand–object approach, object moved and
    jitter, the DAgger / control ratio of the closest approach, and what each arm cost (fine-tuning CPU-minutes; the
@@ -33,7 +34,7 @@ import sys
 from pathlib import Path
 
 from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
-from train_budget import BIN, ONE_THREAD, REPO, _pooled
+from train_budget import BIN, REPO, _pooled, _run_all
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ARMS = ("start", "control", "dagger")  # the starting checkpoint, fine-tuned on the original / aggregated data
@@ -90,20 +91,6 @@ def eval_command(args, arm: str) -> list[str]:
                str(args.work_dir / "eval" / arm), "--tasks", *args.tasks, "--runs", str(args.runs), "--episodes",
                str(args.episodes), "--batch-size", str(args.eval_batch_size)]  # fmt: skip
     return command + (["--episode-length", str(args.episode_length)] if args.episode_length else [])
-
-
-def run_parallel(commands: dict[str, list[str]], work_dir: Path, parallel: int) -> None:
-    """Run named commands ``parallel`` at a time (one thread each), logs in ``work_dir``; raise on a failure."""
-    queue, running = list(commands.items()), []
-    while queue or running:
-        while queue and len(running) < parallel:
-            name, command = queue.pop(0)
-            log = open(work_dir / f"{name}.log", "a")
-            running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
-                                                   env={**os.environ, **ONE_THREAD})))  # fmt: skip
-        name, process = running.pop(0)
-        if process.wait() != 0:
-            raise RuntimeError(f"{name} failed (exit {process.returncode}); see {work_dir}/{name}.log (rerun resumes)")
 
 
 def suite_rows(results: dict[str, dict]) -> list[dict]:
@@ -229,10 +216,9 @@ def main() -> None:
     if "aggregate" in args.stages:
         build_aggregate(args)
     if "train" in args.stages:
-        run_parallel({f"train_{arm}": train_command(args, arm) for arm in ("control", "dagger")}, args.work_dir,
-                     args.parallel)  # fmt: skip
+        _run_all(args, [(f"train_{arm}", train_command(args, arm)) for arm in ("control", "dagger")])
     if "eval" in args.stages:
-        run_parallel({f"eval_{arm}": eval_command(args, arm) for arm in ARMS}, args.work_dir, args.parallel)
+        _run_all(args, [(f"eval_{arm}", eval_command(args, arm)) for arm in ARMS])
     if "report" in args.stages:
         report(args)
 
