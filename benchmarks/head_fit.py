@@ -94,18 +94,16 @@ def env_displacements(
     from ternary_oracle import _lookahead  # benchmarks/ternary_oracle.py: the expert's plan from the env's state
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-    from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
     from lerobot_saivla.envs.expert import ScriptedExpert
-    from lerobot_saivla.eval.runner import EvalConfig, batch_of_one, load_policy, policy_inputs
+    from lerobot_saivla.eval.runner import EvalConfig, PolicyDriver, batch_of_one, policy_inputs
 
     labelled, predicted, loaded = [], [], {}
     for suite, task_id in tasks:
         config = EvalConfig(policy_path=str(path), output_dir=Path("unused"), suites={suite: [task_id]})
         if suite not in loaded:  # the policy and its processors, once per suite (the env processors follow it)
-            env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
-                                                 observation_width=image_size[1])  # fmt: skip
-            policy, preprocessor, _, env_pre, _ = load_policy(config, env_config)
-            loaded[suite] = policy, preprocessor, env_pre, _decoder(policy)
+            policy_driver = PolicyDriver(path, suite, image_size)
+            preprocessor, _, env_pre, _ = policy_driver.processors
+            loaded[suite] = policy_driver.policy, preprocessor, env_pre, _decoder(policy_driver.policy)
         policy, preprocessor, env_pre, decoder = loaded[suite]
         horizon = policy.config.chunk_size
         env, shadow = SaiVLABimanualEnv(suite, task_id, *image_size), SaiVLABimanualEnv(suite, task_id, 16, 16)

@@ -195,8 +195,6 @@ def takeover_step(seed: int, lo: int, hi: int) -> int:
 def drive_policy(env, observation: dict, seed: int, suite: str, image_size, takeover: tuple) -> tuple:
     """Let the takeover checkpoint drive ``env`` for `takeover_step` steps, as `saivla eval` drives it (torch seeded
     by the episode). Returns (observation, steps driven, whether the episode ended: success or diverged physics)."""
-    import multiprocessing as mp
-
     import torch
 
     from lerobot_saivla.eval.runner import PolicyDriver
@@ -204,7 +202,7 @@ def drive_policy(env, observation: dict, seed: int, suite: str, image_size, take
     path, lo, hi = takeover
     key = (path, suite, tuple(image_size))
     if key not in _DRIVERS:
-        if mp.parent_process() is not None:  # a generator worker: one core each
+        if multiprocessing.parent_process() is not None:  # a generator worker: one core each
             torch.set_num_threads(1)
         _DRIVERS[key] = PolicyDriver(path, suite, image_size)
     driver = _DRIVERS[key]
