@@ -38,6 +38,8 @@ from train_budget import BIN, REPO, _pooled, _run_all
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ARMS = ("start", "control", "dagger")  # the starting checkpoint, fine-tuned on the original / aggregated data
+FINE_TUNED = ARMS[1:]
+COLORS = {"start": "0.6", "control": "C0", "dagger": "C1"}
 METRICS = ("success", "closest_approach_median", "object_moved_median", "position_error_median", "jitter")
 
 
@@ -108,7 +110,8 @@ def suite_rows(results: dict[str, dict]) -> list[dict]:
 
 
 def ratios(rows: list[dict], metric: str = "closest_approach_median") -> dict[str, float]:
-    """Per suite: the DAgger arm's mean ``metric`` over the control arm's (< 1: DAgger's hand came closer)."""
+    """Per suite: the DAgger arm's mean ``metric`` over the control arm's (< 1: DAgger's hand came closer); empty
+    without a control arm."""
     by = {(row["suite"], row["arm"]): row[metric]["mean"] for row in rows}
     return {suite: by[suite, "dagger"] / by[suite, "control"] for suite, arm in by if arm == "control"}
 
@@ -118,9 +121,10 @@ def report(args) -> None:
     from lerobot_saivla.eval.runner import format_mean_std
     from lerobot_saivla.recording.meta import load_saivla_meta
 
-    results = {arm: json.loads((args.work_dir / "eval" / arm / "results.json").read_text()) for arm in ARMS}
+    arms = ("start", *args.arms)
+    results = {arm: json.loads((args.work_dir / "eval" / arm / "results.json").read_text()) for arm in arms}
     rows = suite_rows(results)
-    states = {arm: json.loads((args.work_dir / arm / "state.json").read_text()) for arm in ("control", "dagger")}
+    states = {arm: json.loads((args.work_dir / arm / "state.json").read_text()) for arm in args.arms}
     trained = {arm: next(iter(state["runs"].values())) for arm, state in states.items()}
     meta = load_saivla_meta(args.aggregate_root)
     taken = [e for e in meta["episodes"] if e.get("takeover", {}).get("policy_path") == str(args.policy_path)]
@@ -132,8 +136,9 @@ def report(args) -> None:
         "",
         f"Command: `{command_line()}`  ",
         f"Start: `{args.policy_path}`. Both arms fine-tune it with seed {args.seed} for {args.budget_cpu_min:g} "
-        f"CPU-minutes (one thread; overrides: {' '.join(args.fine_tune_override) or 'none'}): **control** on "
-        f"`{args.dataset_root}`, **dagger** on `{args.aggregate_root}` = the same episodes + {len(taken)} expert "
+        f"CPU-minutes (one thread; overrides: {' '.join(args.fine_tune_override) or 'none'}): "
+        + (f"**control** on `{args.dataset_root}`, " if "control" in args.arms else "(no control arm) ")
+        + f"**dagger** on `{args.aggregate_root}` = the same episodes + {len(taken)} expert "
         f"takeovers from the start checkpoint (policy steps {args.takeover_steps[0]}–{args.takeover_steps[1]}, mean "
         f"{sum(e['takeover']['policy_steps'] for e in taken) / max(len(taken), 1):.0f}; their generation "
         f"{added_s / 60:.0f} min wall; the aggregate's {generator['attempts']} attempts had {generator['failures']} "
@@ -153,10 +158,12 @@ def report(args) -> None:
             f"{format_mean_std(row['object_moved_median'], 100, 1)} | "
             f"{format_mean_std(row['position_error_median'], 100, 1)} | {format_mean_std(row['jitter'], 1, 3)} |"
         )
-    closer_text = ", ".join(f"{suite} {ratio:.2f}" for suite, ratio in closer.items())
-    lines += ["", f"Closest approach, dagger / control: {closer_text} (< 1: DAgger's hand came closer)."]
+    if closer:
+        closer_text = ", ".join(f"{suite} {ratio:.2f}" for suite, ratio in closer.items())
+        lines += ["", f"Closest approach, dagger / control: {closer_text} (< 1: DAgger's hand came closer)."]
     write_report(args.output_dir, args.name,
                  {"command": command_line(), "rows": rows, "closest_approach_ratio": closer, "training": trained,
+                  "checkpoints": {arm: str(checkpoint(args, arm)) for arm in arms},
                   "takeover_episodes": len(taken), "takeover_generation_wall_s": added_s,
                   "generator": generator}, "\n".join(lines) + "\n")  # fmt: skip
     plot(args.output_dir / f"{args.name}.png", rows)
@@ -174,7 +181,7 @@ def plot(path: Path, rows: list[dict]) -> None:
         mine = [row for row in rows if row["suite"] == suite]
         approach = [row["closest_approach_median"] for row in mine]
         axis.bar([row["arm"] for row in mine], [100 * a["mean"] for a in approach],
-                 yerr=[100 * a["std"] for a in approach], color=["0.6", "C0", "C1"][: len(mine)])  # fmt: skip
+                 yerr=[100 * a["std"] for a in approach], color=[COLORS[row["arm"]] for row in mine])  # fmt: skip
         axis.set_title(suite)
         axis.set_ylabel("closest approach, cm (lower: nearer)")
     figure.tight_layout()
@@ -200,6 +207,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--fine-tune-override", nargs="+", default=[], metavar="NAME=VALUE",
                         help="Policy settings of both fine-tunings (e.g. optimizer_lr=1e-4).")  # fmt: skip
+    parser.add_argument("--arms", nargs="+", default=list(FINE_TUNED), choices=FINE_TUNED,
+                        help="Fine-tuned arms (the start is always evaluated); `dagger` alone: no control")  # fmt: skip
     parser.add_argument("--runs", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--eval-batch-size", type=int, default=5)
@@ -210,15 +219,18 @@ def main() -> None:
     parser.add_argument("--name", default="saivla_dagger")
     parser.add_argument("--output-dir", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args()
+    if "dagger" not in args.arms:
+        parser.error(f"--arms must include dagger (the arm this benchmark measures); got {' '.join(args.arms)}.")
+    args.arms = [arm for arm in FINE_TUNED if arm in args.arms]  # fixed order, no repeats
     args.policy_path = args.policy_path.resolve()
     args.aggregate_root = args.aggregate_root or args.work_dir / "dataset"
     args.work_dir.mkdir(parents=True, exist_ok=True)
     if "aggregate" in args.stages:
         build_aggregate(args)
     if "train" in args.stages:
-        _run_all(args, [(f"train_{arm}", train_command(args, arm)) for arm in ("control", "dagger")])
+        _run_all(args, [(f"train_{arm}", train_command(args, arm)) for arm in args.arms])
     if "eval" in args.stages:
-        _run_all(args, [(f"eval_{arm}", eval_command(args, arm)) for arm in ARMS])
+        _run_all(args, [(f"eval_{arm}", eval_command(args, arm)) for arm in ("start", *args.arms)])
     if "report" in args.stages:
         report(args)
 

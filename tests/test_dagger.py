@@ -16,6 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
 sys.path.insert(0, str(REPO / "benchmarks"))
 import dagger  # noqa: E402  (benchmarks/ is a script folder, not a package)
+import dagger_rounds  # noqa: E402
 
 
 def _start_checkpoint(dataset_root: Path, directory: Path, optimizer_step: int) -> Path:
@@ -42,6 +43,43 @@ def test_ratio_is_dagger_over_control_per_suite():
             for s, values in (("a", (0.3, 0.2, 0.1)), ("b", (0.3, 0.1, 0.3)))
             for arm, value in zip(dagger.ARMS, values, strict=True)]  # fmt: skip
     assert dagger.ratios(rows) == pytest.approx({"a": 0.5, "b": 3.0})
+
+
+def test_ratio_is_empty_without_a_control_arm():
+    rows = [{"suite": "a", "arm": arm, "closest_approach_median": {"mean": 0.2}} for arm in ("start", "dagger")]
+    assert dagger.ratios(rows) == {}
+
+
+def test_arms_without_dagger_are_refused(tmp_path):
+    command = [sys.executable, str(REPO / "benchmarks" / "dagger.py"), "--dataset-root", str(tmp_path), "--policy-path",
+               str(tmp_path), "--work-dir", str(tmp_path / "work"), "--arms", "control"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, env=ENV)
+    assert result.returncode == 2 and "--arms must include dagger" in result.stderr
+    assert not (tmp_path / "work").exists()  # refused before anything was made
+
+
+def _round_report(closest: dict[str, float], takeovers: int, cpu_s: float, start: str, dagger_path: str) -> dict:
+    stats = lambda mean: {"mean": mean, "std": 0.0, "n": 2}  # noqa: E731
+    rows = [{"suite": "move_by_distance", "arm": arm, "success": stats(0.0), "closest_approach_median": stats(value),
+             "object_moved_median": stats(0.0), "jitter": stats(0.01)} for arm, value in closest.items()]  # fmt: skip
+    training = {arm: {"cpu_s": cpu_s} for arm in closest if arm != "start"}
+    return {"rows": rows, "training": training, "takeover_episodes": takeovers,
+            "checkpoints": {"start": start, "dagger": dagger_path}}  # fmt: skip
+
+
+def test_rounds_chain_counts_takeovers_and_fine_tuning_cumulatively():
+    first = _round_report({"start": 0.34, "control": 0.29, "dagger": 0.11}, 150, 1800, "/r0", "/r1")
+    second = _round_report({"start": 0.11, "dagger": 0.05}, 150, 1200, "/r1", "/r2")  # no control this round
+    rows = {(r["round"], r["arm"]): r for r in dagger_rounds.round_rows([first, second])}
+    assert sorted(rows) == [(0, "start"), (1, "control"), (1, "dagger"), (1, "start (re-eval)"), (2, "dagger")]
+    assert [rows[k]["takeovers"] for k in sorted(rows)] == [0, 0, 150, 150, 300]
+    assert [rows[k]["fine_tune_cpu_min"] for k in sorted(rows)] == [0, 30, 30, 30, 50]
+    assert rows[2, "dagger"]["closest_approach_median"]["mean"] == 0.05
+    assert dagger_rounds.check_chain([first, second]) == []
+    broken = _round_report({"start": 0.2, "dagger": 0.1}, 150, 1200, "/elsewhere", "/r2")
+    assert dagger_rounds.check_chain([first, broken]) == ["round 2 starts from /elsewhere, not round 1's dagger /r1"]
+    with pytest.raises(ValueError, match="expected 'start' and 'dagger'"):
+        dagger_rounds.round_rows([_round_report({"start": 0.3, "control": 0.2}, 0, 60, "/a", "/b")])
 
 
 @pytest.mark.integration
@@ -77,6 +115,7 @@ def test_dagger_aggregates_takeovers_fine_tunes_both_arms_and_reports(tmp_path):
     assert [row["arm"] for row in report["rows"]] == list(dagger.ARMS)
     assert all(row["closest_approach_median"]["n"] == 1 for row in report["rows"])
     assert set(report["closest_approach_ratio"]) == {"move_by_distance"} and report["takeover_episodes"] == 1
+    assert report["checkpoints"]["start"] == str(start) and Path(report["checkpoints"]["dagger"]).is_dir()
     assert report["takeover_generation_wall_s"] > 0  # the aggregate's generation time beyond the base dataset's
     assert "| move_by_distance | dagger |" in (results / "tiny_dagger.md").read_text()
     assert (results / "tiny_dagger.png").stat().st_size > 0

@@ -1,0 +1,140 @@
+"""DAgger rounds side by side: each round's report (`dagger.py`, round k starting from round k-1's dagger
+checkpoint) as one table and one plot of the closest approach per suite over the rounds.
+
+Each round contributes its fine-tuned arms (control: the same fine-tuning on the previous data; dagger: on the
+previous data + the round's takeovers); round 0 is the first round's start checkpoint. A round's start is evaluated
+again with the same seeds as the previous round's dagger arm: the table lists both, so any difference is the
+evaluation's own spread (the eval is seeded per episode; it should be none).
+
+    python benchmarks/dagger_rounds.py --reports benchmarks/results/saivla_dagger.json \
+        benchmarks/results/saivla_dagger2.json --name saivla_dagger_rounds
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+
+REPO = Path(__file__).resolve().parents[1]
+METRICS = ("success", "closest_approach_median", "object_moved_median", "jitter")
+
+
+def round_rows(reports: list[dict]) -> list[dict]:
+    """(round, arm, suite) rows: round 0 = the first report's start, round k = report k's control / dagger arms,
+    plus each later report's re-evaluated start (arm ``start``). Cumulative takeover episodes and fine-tuning
+    CPU-minutes along the dagger chain."""
+    rows, takeovers, cpu_min = [], 0, 0.0
+    for k, report in enumerate(reports, start=1):
+        arms = {row["arm"] for row in report["rows"]}
+        if "dagger" not in arms or "start" not in arms:
+            raise ValueError(
+                f"Report {k} has arms {sorted(arms)}; expected 'start' and 'dagger' (a benchmarks/dagger.py report)."
+            )
+        previous_cpu = cpu_min
+        takeovers += report["takeover_episodes"]
+        cpu_min += report["training"]["dagger"]["cpu_s"] / 60
+        for row in report["rows"]:
+            if row["arm"] == "start" and k > 1:
+                entry = {"round": k - 1, "arm": "start (re-eval)", "takeovers": takeovers - report["takeover_episodes"]}
+                entry["fine_tune_cpu_min"] = previous_cpu
+            elif row["arm"] == "start":
+                entry = {"round": 0, "arm": "start", "takeovers": 0, "fine_tune_cpu_min": 0.0}
+            else:
+                fine_tune = report["training"][row["arm"]]["cpu_s"] / 60
+                seen = takeovers if row["arm"] == "dagger" else takeovers - report["takeover_episodes"]
+                entry = {
+                    "round": k,
+                    "arm": row["arm"],
+                    "fine_tune_cpu_min": previous_cpu + fine_tune,
+                    "takeovers": seen,
+                }
+            rows.append({**entry, "suite": row["suite"], **{metric: row[metric] for metric in METRICS}})
+    return sorted(rows, key=lambda r: (r["suite"], r["round"], r["arm"]))
+
+
+def check_chain(reports: list[dict]) -> list[str]:
+    """Each round k > 1 must start from round k-1's dagger checkpoint (when the reports record checkpoints)."""
+    problems = []
+    for k in range(1, len(reports)):
+        previous, current = reports[k - 1].get("checkpoints"), reports[k].get("checkpoints")
+        if previous and current and Path(previous["dagger"]) != Path(current["start"]):
+            problems.append(
+                f"round {k + 1} starts from {current['start']}, not round {k}'s dagger {previous['dagger']}"
+            )
+    return problems
+
+
+def markdown(rows: list[dict], paths: list[Path]) -> str:
+    def cell(stats, scale, digits):
+        if not stats or stats.get("n", 0) == 0:
+            return "–"
+        return f"{scale * stats['mean']:.{digits}f} ± {scale * stats['std']:.{digits}f}"
+
+    lines = ["# DAgger rounds", "", f"Command: `{command_line()}`  ", "Reports: " + ", ".join(f"`{p}`" for p in paths),
+             "", "| suite | round | arm | takeovers | fine-tune CPU-min | success % | closest approach cm | object "
+             "moved cm | jitter |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for row in rows:
+        lines.append(
+            f"| {row['suite']} | {row['round']} | {row['arm']} | {row['takeovers']} | {row['fine_tune_cpu_min']:.0f} | "
+            f"{cell(row['success'], 100, 0)} | {cell(row['closest_approach_median'], 100, 1)} | "
+            f"{cell(row['object_moved_median'], 100, 1)} | {cell(row['jitter'], 1, 3)} |"
+        )
+    lines += ["", "takeovers: expert takeover episodes in the arm's training data (cumulative); fine-tune CPU-min: "
+              "cumulative along the dagger chain from round 0's checkpoint (a control adds its own round's "
+              "fine-tuning to the previous rounds')."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot(path: Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suites = list(dict.fromkeys(row["suite"] for row in rows))
+    figure, axes = plt.subplots(1, len(suites), figsize=(4.5 * len(suites), 3.4), squeeze=False)
+    for axis, suite in zip(axes[0], suites, strict=True):
+        chain = [r for r in rows if r["suite"] == suite and r["arm"] in ("start", "dagger")]
+        axis.errorbar([r["round"] for r in chain], [100 * r["closest_approach_median"]["mean"] for r in chain],
+                      yerr=[100 * r["closest_approach_median"]["std"] for r in chain], marker="o", color="C1",
+                      label="dagger chain", capsize=3)  # fmt: skip
+        control = [r for r in rows if r["suite"] == suite and r["arm"] == "control"]
+        if control:
+            axis.errorbar([r["round"] + 0.05 for r in control],
+                          [100 * r["closest_approach_median"]["mean"] for r in control],
+                          yerr=[100 * r["closest_approach_median"]["std"] for r in control], marker="s", ls="none",
+                          color="C0", label="control (no new takeovers)", capsize=3)  # fmt: skip
+        axis.set_title(suite)
+        axis.set_xlabel("DAgger round")
+        axis.set_ylabel("closest approach, cm (lower: nearer)")
+        axis.set_xticks(sorted({r["round"] for r in rows}))
+        axis.legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--reports", type=Path, nargs="+", required=True, help="dagger.py JSON reports, in order.")
+    parser.add_argument("--name", default="saivla_dagger_rounds")
+    parser.add_argument("--output-dir", type=Path, default=REPO / "benchmarks" / "results")
+    args = parser.parse_args()
+    missing = [str(p) for p in args.reports if not p.is_file()]
+    if missing:
+        parser.error(f"report(s) not found: {', '.join(missing)}; pass the JSON files benchmarks/dagger.py wrote.")
+    reports = [json.loads(p.read_text()) for p in args.reports]
+    problems = check_chain(reports)
+    if problems:
+        parser.error("the reports are not one chain of rounds: " + "; ".join(problems))
+    rows = round_rows(reports)
+    write_report(args.output_dir, args.name, {"command": command_line(), "reports": [str(p) for p in args.reports],
+                                              "rows": rows}, markdown(rows, args.reports))  # fmt: skip
+    plot(args.output_dir / f"{args.name}.png", rows)
+
+
+if __name__ == "__main__":
+    main()
