@@ -163,7 +163,7 @@ def report(args) -> None:
         lines += ["", f"Closest approach, dagger / control: {closer_text} (< 1: DAgger's hand came closer)."]
     write_report(args.output_dir, args.name,
                  {"command": command_line(), "rows": rows, "closest_approach_ratio": closer, "training": trained,
-                  "checkpoints": {arm: str(checkpoint(args, arm)) for arm in arms},
+                  "checkpoints": {arm: str(checkpoint(args, arm).resolve()) for arm in arms},  # last -> its step
                   "takeover_episodes": len(taken), "takeover_generation_wall_s": added_s,
                   "generator": generator}, "\n".join(lines) + "\n")  # fmt: skip
     plot(args.output_dir / f"{args.name}.png", rows)
