@@ -67,7 +67,22 @@ def check_chain(reports: list[dict]) -> list[str]:
     return problems
 
 
-def markdown(rows: list[dict], paths: list[Path]) -> str:
+def round_summaries(reports: list[dict]) -> list[str]:
+    """One line per round: what its takeovers were (range of policy steps, count, generation time, the aggregate's
+    cumulative attempts / expert failures)."""
+    lines = []
+    for k, report in enumerate(reports, start=1):
+        generator = report["generator"]
+        lo, hi = generator.get("takeover", {}).get("policy_steps", ("?", "?"))
+        lines.append(
+            f"- round {k}: {report['takeover_episodes']} takeovers (policy steps {lo}–{hi}, generation "
+            f"{report['takeover_generation_wall_s'] / 60:.0f} min wall); the aggregate's {generator['attempts']} "
+            f"attempts so far had {generator['failures']} expert failures"
+        )
+    return lines
+
+
+def markdown(rows: list[dict], paths: list[Path], summaries: list[str]) -> str:
     def cell(stats, scale, digits):
         if not stats or stats.get("n", 0) == 0:
             return "–"
@@ -84,7 +99,7 @@ def markdown(rows: list[dict], paths: list[Path]) -> str:
         )
     lines += ["", "takeovers: expert takeover episodes in the arm's training data (cumulative); fine-tune CPU-min: "
               "cumulative along the dagger chain from round 0's checkpoint (a control adds its own round's "
-              "fine-tuning to the previous rounds')."]  # fmt: skip
+              "fine-tuning to the previous rounds').", "", *summaries]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -130,9 +145,9 @@ def main() -> None:
     problems = check_chain(reports)
     if problems:
         parser.error("the reports are not one chain of rounds: " + "; ".join(problems))
-    rows = round_rows(reports)
-    write_report(args.output_dir, args.name, {"command": command_line(), "reports": [str(p) for p in args.reports],
-                                              "rows": rows}, markdown(rows, args.reports))  # fmt: skip
+    rows, summaries = round_rows(reports), round_summaries(reports)
+    report = {"command": command_line(), "reports": [str(p) for p in args.reports], "rows": rows, "rounds": summaries}
+    write_report(args.output_dir, args.name, report, markdown(rows, args.reports, summaries))
     plot(args.output_dir / f"{args.name}.png", rows)
 
 

@@ -63,8 +63,9 @@ def _round_report(closest: dict[str, float], takeovers: int, cpu_s: float, start
     rows = [{"suite": "move_by_distance", "arm": arm, "success": stats(0.0), "closest_approach_median": stats(value),
              "object_moved_median": stats(0.0), "jitter": stats(0.01)} for arm, value in closest.items()]  # fmt: skip
     training = {arm: {"cpu_s": cpu_s} for arm in closest if arm != "start"}
-    return {"rows": rows, "training": training, "takeover_episodes": takeovers,
-            "checkpoints": {"start": start, "dagger": dagger_path}}  # fmt: skip
+    generator = {"attempts": 450, "failures": 2, "takeover": {"policy_steps": [20, 300]}}
+    return {"rows": rows, "training": training, "takeover_episodes": takeovers, "takeover_generation_wall_s": 600.0,
+            "generator": generator, "checkpoints": {"start": start, "dagger": dagger_path}}  # fmt: skip
 
 
 def test_rounds_chain_counts_takeovers_and_fine_tuning_cumulatively():
@@ -76,6 +77,10 @@ def test_rounds_chain_counts_takeovers_and_fine_tuning_cumulatively():
     assert [rows[k]["fine_tune_cpu_min"] for k in sorted(rows)] == [0, 30, 30, 30, 50]
     assert rows[2, "dagger"]["closest_approach_median"]["mean"] == 0.05
     assert dagger_rounds.check_chain([first, second]) == []
+    assert dagger_rounds.round_summaries([first])[0] == (
+        "- round 1: 150 takeovers (policy steps 20–300, generation 10 min wall); the aggregate's 450 attempts so far "
+        "had 2 expert failures"
+    )
     broken = _round_report({"start": 0.2, "dagger": 0.1}, 150, 1200, "/elsewhere", "/r2")
     assert dagger_rounds.check_chain([first, broken]) == ["round 2 starts from /elsewhere, not round 1's dagger /r1"]
     with pytest.raises(ValueError, match="expected 'start' and 'dagger'"):
