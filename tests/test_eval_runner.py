@@ -97,6 +97,9 @@ def test_a_resume_follows_a_moved_checkpoints_last_link_and_refuses_the_new_chec
     assert saved["policy_resolved"] == str((tmp_path / "checkpoints" / "000050" / "pretrained_model").resolve())
     (config.output_dir / EPISODES_FILE).write_text("{}\n")
     _check_settings(config)  # same checkpoint: resumes
+    by_step = EvalConfig(policy_path=str(tmp_path / "checkpoints" / "000050" / "pretrained_model"),
+                         output_dir=config.output_dir)  # fmt: skip
+    _check_settings(by_step)  # the same checkpoint named by its step folder instead of `last`: resumes too
 
     last.unlink()  # training went on: the same path now names another checkpoint
     last.symlink_to("000100")

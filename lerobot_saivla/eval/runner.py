@@ -138,6 +138,8 @@ def _check_settings(config: EvalConfig) -> None:
         saved = json.loads(path.read_text())
         # Settings a folder's file predates are not compared (it was written before they were recorded).
         changed = {k: (saved[k], v) for k, v in settings.items() if k in saved and saved[k] != v}
+        if "policy_resolved" in saved and "policy_resolved" not in changed:
+            changed.pop("policy_path", None)  # the same checkpoint folder by another name (`last` vs its step)
         if changed and (config.output_dir / EPISODES_FILE).exists():
             differences = "; ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in changed.items())
             raise ValueError(
