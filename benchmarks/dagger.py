@@ -21,6 +21,10 @@ Stages (each resumable; rerunning skips what is done):
         --work-dir /work/runs/dagger --aggregate-root /work/runs/dagger_256 --takeover-episodes 25 \
         --takeover-steps 20 200 --budget-cpu-min 30 --fine-tune-override optimizer_lr=1e-4 \
         scheduler_warmup_steps=50 scheduler_decay_steps=1000 temperature_anneal_steps=2200 --runs 2 --episodes 5
+
+Round k + 1: ``--dataset-root`` = round k's aggregate, ``--policy-path`` = round k's dagger checkpoint
+(``<work-dir>/dagger/train/saivla_seed<seed>/checkpoints/last/pretrained_model``); ``--arms dagger`` skips the
+control fine-tuning. `dagger_rounds.py` puts a chain of rounds' reports in one table and plot.
 """
 
 from __future__ import annotations
@@ -135,7 +139,8 @@ def report(args) -> None:
         f"# {args.name}: one DAgger iteration (expert takeovers) vs the same fine-tuning on the original data",
         "",
         f"Command: `{command_line()}`  ",
-        f"Start: `{args.policy_path}`. Both arms fine-tune it with seed {args.seed} for {args.budget_cpu_min:g} "
+        f"Start: `{args.policy_path}`. {'Both arms fine-tune' if len(args.arms) == 2 else 'The dagger arm fine-tunes'} "
+        f"it with seed {args.seed} for {args.budget_cpu_min:g} "
         f"CPU-minutes (one thread; overrides: {' '.join(args.fine_tune_override) or 'none'}): "
         + (f"**control** on `{args.dataset_root}`, " if "control" in args.arms else "(no control arm) ")
         + f"**dagger** on `{args.aggregate_root}` = the same episodes + {len(taken)} expert "
