@@ -136,7 +136,7 @@ def report(args) -> None:
     added_s = generator["wall_s"] - load_saivla_meta(args.dataset_root)["generator"]["wall_s"]  # the takeovers' share
     closer = ratios(rows)
     lines = [
-        f"# {args.name}: one DAgger iteration (expert takeovers) vs the same fine-tuning on the original data",
+        f"# {args.name}: one DAgger iteration (expert takeovers) vs the same fine-tuning on the data without them",
         "",
         f"Command: `{command_line()}`  ",
         f"Start: `{args.policy_path}`. {'Both arms fine-tune' if len(args.arms) == 2 else 'The dagger arm fine-tunes'} "
