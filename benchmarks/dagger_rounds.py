@@ -2,9 +2,9 @@
 checkpoint) as one table and one plot of the closest approach per suite over the rounds.
 
 Each round contributes its fine-tuned arms (control: the same fine-tuning on the previous data; dagger: on the
-previous data + the round's takeovers); round 0 is the first round's start checkpoint. A round's start is evaluated
-again with the same seeds as the previous round's dagger arm: the table lists both, so any difference is the
-evaluation's own spread (the eval is seeded per episode; it should be none).
+previous data + the round's takeovers); round 0 is the first round's start checkpoint. A later round's start is the
+previous round's dagger checkpoint on the same seeds: it is not listed twice, but checked (`start_consistency`: the
+evaluation is seeded per episode, so the two should agree exactly).
 
     python benchmarks/dagger_rounds.py --reports benchmarks/results/saivla_dagger.json \
         benchmarks/results/saivla_dagger2.json --name saivla_dagger_rounds
@@ -23,9 +23,8 @@ METRICS = ("success", "closest_approach_median", "object_moved_median", "jitter"
 
 
 def round_rows(reports: list[dict]) -> list[dict]:
-    """(round, arm, suite) rows: round 0 = the first report's start, round k = report k's control / dagger arms,
-    plus each later report's re-evaluated start (arm ``start``). Cumulative takeover episodes and fine-tuning
-    CPU-minutes along the dagger chain."""
+    """(round, arm, suite) rows: round 0 = the first report's start, round k = report k's control / dagger arms.
+    Cumulative takeover episodes and fine-tuning CPU-minutes along the dagger chain."""
     rows, takeovers, cpu_min = [], 0, 0.0
     for k, report in enumerate(reports, start=1):
         arms = {row["arm"] for row in report["rows"]}
@@ -38,9 +37,8 @@ def round_rows(reports: list[dict]) -> list[dict]:
         cpu_min += report["training"]["dagger"]["cpu_s"] / 60
         for row in report["rows"]:
             if row["arm"] == "start" and k > 1:
-                entry = {"round": k - 1, "arm": "start (re-eval)", "takeovers": takeovers - report["takeover_episodes"]}
-                entry["fine_tune_cpu_min"] = previous_cpu
-            elif row["arm"] == "start":
+                continue  # the previous round's dagger arm (see start_consistency)
+            if row["arm"] == "start":
                 entry = {"round": 0, "arm": "start", "takeovers": 0, "fine_tune_cpu_min": 0.0}
             else:
                 fine_tune = report["training"][row["arm"]]["cpu_s"] / 60
@@ -53,6 +51,20 @@ def round_rows(reports: list[dict]) -> list[dict]:
                 }
             rows.append({**entry, "suite": row["suite"], **{metric: row[metric] for metric in METRICS}})
     return sorted(rows, key=lambda r: (r["suite"], r["round"], r["arm"]))
+
+
+def start_consistency(reports: list[dict]) -> list[str]:
+    """Per later round: whether its start's evaluation equals the previous round's dagger arm's (same checkpoint,
+    same seeds), metric by metric."""
+    lines = []
+    for k in range(1, len(reports)):
+        before = {row["suite"]: row for row in reports[k - 1]["rows"] if row["arm"] == "dagger"}
+        now = {row["suite"]: row for row in reports[k]["rows"] if row["arm"] == "start"}
+        differing = [f"{suite} {metric}" for suite in now for metric in METRICS
+                     if suite in before and before[suite][metric] != now[suite][metric]]  # fmt: skip
+        verdict = "identical" if not differing else "differs in " + ", ".join(differing)
+        lines.append(f"- round {k + 1}'s start vs round {k}'s dagger arm (same checkpoint and seeds): {verdict}")
+    return lines
 
 
 def check_chain(reports: list[dict]) -> list[str]:
@@ -145,7 +157,7 @@ def main() -> None:
     problems = check_chain(reports)
     if problems:
         parser.error("the reports are not one chain of rounds: " + "; ".join(problems))
-    rows, summaries = round_rows(reports), round_summaries(reports)
+    rows, summaries = round_rows(reports), round_summaries(reports) + start_consistency(reports)
     report = {"command": command_line(), "reports": [str(p) for p in args.reports], "rows": rows, "rounds": summaries}
     write_report(args.output_dir, args.name, report, markdown(rows, args.reports, summaries))
     plot(args.output_dir / f"{args.name}.png", rows)

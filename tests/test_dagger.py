@@ -72,14 +72,22 @@ def test_rounds_chain_counts_takeovers_and_fine_tuning_cumulatively():
     first = _round_report({"start": 0.34, "control": 0.29, "dagger": 0.11}, 150, 1800, "/r0", "/r1")
     second = _round_report({"start": 0.11, "dagger": 0.05}, 150, 1200, "/r1", "/r2")  # no control this round
     rows = {(r["round"], r["arm"]): r for r in dagger_rounds.round_rows([first, second])}
-    assert sorted(rows) == [(0, "start"), (1, "control"), (1, "dagger"), (1, "start (re-eval)"), (2, "dagger")]
-    assert [rows[k]["takeovers"] for k in sorted(rows)] == [0, 0, 150, 150, 300]
-    assert [rows[k]["fine_tune_cpu_min"] for k in sorted(rows)] == [0, 30, 30, 30, 50]
+    assert sorted(rows) == [(0, "start"), (1, "control"), (1, "dagger"), (2, "dagger")]
+    assert [rows[k]["takeovers"] for k in sorted(rows)] == [0, 0, 150, 300]
+    assert [rows[k]["fine_tune_cpu_min"] for k in sorted(rows)] == [0, 30, 30, 50]
     assert rows[2, "dagger"]["closest_approach_median"]["mean"] == 0.05
     assert dagger_rounds.check_chain([first, second]) == []
     assert dagger_rounds.round_summaries([first])[0] == (
         "- round 1: 150 takeovers (policy steps 20–300, generation 10 min wall); the aggregate's 450 attempts so far "
         "had 2 expert failures"
+    )
+    # Round 2's start is round 1's dagger checkpoint on the same seeds: 0.11 both times.
+    assert dagger_rounds.start_consistency([first, second]) == [
+        "- round 2's start vs round 1's dagger arm (same checkpoint and seeds): identical"
+    ]
+    drifted = _round_report({"start": 0.12, "dagger": 0.05}, 150, 1200, "/r1", "/r2")
+    assert dagger_rounds.start_consistency([first, drifted])[0].endswith(
+        "differs in move_by_distance closest_approach_median"
     )
     broken = _round_report({"start": 0.2, "dagger": 0.1}, 150, 1200, "/elsewhere", "/r2")
     assert dagger_rounds.check_chain([first, broken]) == ["round 2 starts from /elsewhere, not round 1's dagger /r1"]
