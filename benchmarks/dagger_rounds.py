@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
@@ -95,10 +96,8 @@ def round_summaries(reports: list[dict]) -> list[str]:
 
 
 def markdown(rows: list[dict], paths: list[Path], summaries: list[str]) -> str:
-    def cell(stats, scale, digits):
-        if not stats or stats.get("n", 0) == 0:
-            return "–"
-        return f"{scale * stats['mean']:.{digits}f} ± {scale * stats['std']:.{digits}f}"
+    sys.path.insert(0, str(REPO))
+    from lerobot_saivla.eval.runner import format_mean_std as cell
 
     lines = ["# DAgger rounds", "", f"Command: `{command_line()}`  ", "Reports: " + ", ".join(f"`{p}`" for p in paths),
              "", "| suite | round | arm | takeovers | fine-tune CPU-min | success % | closest approach cm | object "
