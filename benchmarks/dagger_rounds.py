@@ -21,6 +21,10 @@ from _report import command_line, write_report  # benchmarks/_report.py (the scr
 
 REPO = Path(__file__).resolve().parents[1]
 METRICS = ("success", "closest_approach_median", "object_moved_median", "jitter")
+SERIES = (  # (arms, x shift, style) of the plot's series
+    (("start", "dagger"), 0.0, {"marker": "o", "color": "C1", "label": "dagger chain"}),
+    (("control",), 0.05, {"marker": "s", "ls": "none", "color": "C0", "label": "control (no new takeovers)"}),
+)
 
 
 def round_rows(reports: list[dict]) -> list[dict]:
@@ -123,16 +127,12 @@ def plot(path: Path, rows: list[dict]) -> None:
     suites = list(dict.fromkeys(row["suite"] for row in rows))
     figure, axes = plt.subplots(1, len(suites), figsize=(4.5 * len(suites), 3.4), squeeze=False)
     for axis, suite in zip(axes[0], suites, strict=True):
-        chain = [r for r in rows if r["suite"] == suite and r["arm"] in ("start", "dagger")]
-        axis.errorbar([r["round"] for r in chain], [100 * r["closest_approach_median"]["mean"] for r in chain],
-                      yerr=[100 * r["closest_approach_median"]["std"] for r in chain], marker="o", color="C1",
-                      label="dagger chain", capsize=3)  # fmt: skip
-        control = [r for r in rows if r["suite"] == suite and r["arm"] == "control"]
-        if control:
-            axis.errorbar([r["round"] + 0.05 for r in control],
-                          [100 * r["closest_approach_median"]["mean"] for r in control],
-                          yerr=[100 * r["closest_approach_median"]["std"] for r in control], marker="s", ls="none",
-                          color="C0", label="control (no new takeovers)", capsize=3)  # fmt: skip
+        for arms, shift, style in SERIES:
+            mine = [r for r in rows if r["suite"] == suite and r["arm"] in arms]
+            if mine:
+                approach = [r["closest_approach_median"] for r in mine]
+                axis.errorbar([r["round"] + shift for r in mine], [100 * a["mean"] for a in approach],
+                              yerr=[100 * a["std"] for a in approach], capsize=3, **style)  # fmt: skip
         axis.set_title(suite)
         axis.set_xlabel("DAgger round")
         axis.set_ylabel("closest approach, cm (lower: nearer)")
