@@ -151,6 +151,23 @@ def test_actions_are_clipped_to_limits_and_per_step_change(env):
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.full(16, 100.0, dtype=np.float32))
     assert info["action_clamped"] and np.all(env._target <= ACTION_HIGH) and np.all(env._target >= ACTION_LOW)
+    assert info["safety_clamped"] and info["hand_saturated"]
+
+
+def test_a_hand_commanded_past_open_saturates_without_a_safety_intervention(env):
+    from lerobot_saivla.envs.model import HAND_INDEX
+
+    env.reset(seed=0)
+    past_open = HOME_STATE.copy()  # the hands start fully open
+    past_open[HAND_INDEX["left"]] += 0.0005  # 0.5 mm past open, as an integrating executor commands it
+    _, _, _, _, info = env.step(past_open)
+    assert info["action_clamped"] and info["hand_saturated"] and not info["safety_clamped"]
+    _, _, _, _, info = env.step(HOME_STATE)  # within range, within every bound
+    assert not info["action_clamped"] and not info["hand_saturated"] and not info["safety_clamped"]
+    beyond_limit = HOME_STATE.copy()
+    beyond_limit[0] = ACTION_HIGH[0] + 0.1  # an arm joint past its limit (and far beyond one step): safety
+    _, _, _, _, info = env.step(beyond_limit)
+    assert info["safety_clamped"] and not info["hand_saturated"]
 
 
 def test_workspace_guard_stops_an_arm_at_the_table_and_lets_everything_else_through(env):

@@ -10,7 +10,7 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_saivla import SaiVLAConfig
-from lerobot_saivla.eval.runner import EPISODES_FILE, EvalConfig, evaluate
+from lerobot_saivla.eval.runner import EPISODES_FILE, EvalConfig, PolicyDriver, evaluate
 from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
 
@@ -62,6 +62,12 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
     # Progress short of success, per episode (m) and as medians over episodes, mean ± std over runs.
     for record in map(json.loads, (output / EPISODES_FILE).read_text().splitlines()):
         assert record["closest_approach"] > 0 and record["object_moved"] >= 0 and record["object_lifted"] > -0.01
+        # Safety interventions and the hands' saturation at fully open / closed are rates of the episode's steps.
+        assert 0 <= record["intervention_rate"] <= 1 and 0 <= record["hand_saturation_rate"] <= 1
+        assert record["hand_saturation_rate"] * record["steps"] == pytest.approx(
+            round(record["hand_saturation_rate"] * record["steps"])
+        )
+    assert task["summary"]["hand_saturation_rate"]["n"] == 2
     assert all(task["summary"][f"{name}_median"]["n"] == 2 for name in ("closest_approach", "object_moved",
                                                                          "object_lifted"))  # fmt: skip
     assert "| move_by_distance/1 | " in (output / "results.md").read_text().split("closest approach cm")[1]
@@ -150,6 +156,14 @@ def test_the_same_harness_evaluates_lerobot_act(dataset, tmp_path):
 @pytest.fixture(scope="module")
 def tiny_checkpoint(dataset, tmp_path_factory):
     return _checkpoint(SaiVLAConfig(**TINY_POLICY_OVERRIDES), dataset, tmp_path_factory.mktemp("ck") / "saivla")
+
+
+def test_a_policy_driver_builds_its_checkpoint_with_the_overrides(tiny_checkpoint):
+    driver = PolicyDriver(tiny_checkpoint, "put_in_pot", (32, 32), policy_overrides={"entropy_cap": 1.0,
+                                                                                     "ema_alpha": 0.5})  # fmt: skip
+    assert driver.policy.executor.config.entropy_cap == 1.0 and driver.policy.executor.config.ema_alpha == 0.5
+    with pytest.raises(ValueError, match="no field 'entropy_kap'"):
+        PolicyDriver(tiny_checkpoint, "put_in_pot", (32, 32), policy_overrides={"entropy_kap": 1.0})
 
 
 def _base(checkpoint, output) -> EvalConfig:

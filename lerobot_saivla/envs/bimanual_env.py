@@ -12,7 +12,10 @@ the joint limits and to a maximum change per step (Franka's joint velocity limit
 an arm whose target would put its grasp centre below the table top or outside the workspace box moves only as far
 along its step as stays inside (the other arm and the hands' commands pass; ``info["workspace_violation"]``);
 NaN / inf or wrong-shape actions raise (or, with ``invalid_action="reject"``, are held and flagged); a physics
-divergence ends the episode with ``info["physics_diverged"]``.
+divergence ends the episode with ``info["physics_diverged"]``. ``info["action_clamped"]``: any clip of the command;
+``info["safety_clamped"]``: an arm joint clipped at its limit or any dimension at its speed bound (a safety event);
+``info["hand_saturated"]``: a hand commanded past fully open / closed and clipped to it (a saturating actuator, not
+a safety event: a policy that integrates its gripper command keeps commanding "open" on an open hand).
 
 Camera calibration (intrinsics K, extrinsics R, t in the OpenCV convention) is exposed by `camera_calibration`
 and in ``info["camera_calibration"]`` at reset, not as per-frame observations.
@@ -38,6 +41,7 @@ from lerobot_saivla.envs.model import (
     ARM_JOINT_SLICES,
     ARMS,
     CONTROL_FPS,
+    HAND_INDEX,
     HOME_STATE,
     JOINT_VELOCITY_LIMIT,
     N_SUBSTEPS,
@@ -56,6 +60,8 @@ from lerobot_saivla.envs.tasks import (
 
 MAX_TARGET_STEP = np.concatenate([JOINT_VELOCITY_LIMIT / CONTROL_FPS, [0.01]] * 2).astype(np.float32)
 """Largest change of the commanded target per control step (rad for joints, m for the hands)."""
+HAND_DIMS = np.array([i in HAND_INDEX.values() for i in range(ACTION_DIM)])
+"""(16,) bool: the hand (finger opening) dimensions of the action."""
 WORKSPACE_LOW = np.array([-0.7, -0.65, 0.02])  # m: box for the grasp centre; z floor keeps the pads above the table
 WORKSPACE_HIGH = np.array([0.6, 0.65, 1.0])
 GUARD_BISECTIONS = 8  # the workspace guard keeps 1 - 2⁻⁸ of an arm's step at most short of the boundary
@@ -243,12 +249,17 @@ class SaiVLABimanualEnv(gym.Env):
         return self._observation(), info
 
     def step(self, action):
-        flags = {"action_clamped": False, "action_rejected": False, "workspace_violation": False}
+        flags = {"action_clamped": False, "action_rejected": False, "workspace_violation": False,
+                 "safety_clamped": False, "hand_saturated": False}  # fmt: skip
         action = self._validated_action(action, flags)
         if action is not None:
-            limited = np.clip(action, ACTION_LOW, ACTION_HIGH)
-            limited = np.clip(limited, self._target - MAX_TARGET_STEP, self._target + MAX_TARGET_STEP)
+            in_range = np.clip(action, ACTION_LOW, ACTION_HIGH)
+            limited = np.clip(in_range, self._target - MAX_TARGET_STEP, self._target + MAX_TARGET_STEP)
+            range_clipped = np.abs(in_range - action) > 1e-6  # (16,)
+            speed_clipped = np.abs(limited - in_range) > 1e-6  # (16,)
             flags["action_clamped"] = bool(np.any(np.abs(limited - action) > 1e-6))
+            flags["safety_clamped"] = bool(np.any(range_clipped & ~HAND_DIMS) or np.any(speed_clipped))
+            flags["hand_saturated"] = bool(np.any(range_clipped & HAND_DIMS))
             guarded = self._workspace_guard(limited)
             flags["workspace_violation"] = bool(np.any(guarded != limited))
             self._target = guarded.astype(np.float32)

@@ -6,7 +6,9 @@ Definitions (Appendix "Evaluation Protocols"):
   with |δ| ≤ ``deadband`` count as 0 (holding still is not jitter). Normalised by (T - 2) · D comparisons.
 - jerk: the third difference of the joint targets divided by dt³ (rad/s³ for joints), reported as the mean
   absolute value over steps and dimensions and as its RMS.
-- intervention rate: fraction of steps where the env's safety layer clamped or rejected the command.
+- intervention rate: fraction of steps where the env's safety layer clamped (an arm joint at its limit, any
+  dimension at its speed bound, the workspace guard) or rejected the command. A hand commanded past fully open /
+  closed and clipped there is a saturating actuator, not a safety event: counted apart (hand saturation rate).
 - f_fwd: Cerebellum (policy) forward passes per second of control; f_eff ≈ K · f_fwd the effective action rate.
 - compute budget per second of control, dimensionally consistent:
       C = (f_fwd / N) · FLOPs_brain_once + f_fwd · FLOPs_cere_per_fwd            [FLOP/s]

@@ -202,13 +202,15 @@ class PolicyDriver:
         policy_path: a `pretrained_model` folder or Hub id.
         suite: the env suite (its env processors).
         image_size: the env's main-view size (H, W) the policy is fed.
+        policy_overrides: config fields changed before the policy is built (as `saivla eval --policy-override`).
     """
 
-    def __init__(self, policy_path, suite: str, image_size=(256, 256), device: str = "cpu") -> None:
+    def __init__(self, policy_path, suite: str, image_size=(256, 256), device: str = "cpu",
+                 policy_overrides: dict | None = None) -> None:  # fmt: skip
         from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
 
         config = EvalConfig(policy_path=str(policy_path), output_dir=Path("unused"), suites={suite: [0]},
-                            device=device)  # fmt: skip
+                            device=device, policy_overrides=dict(policy_overrides or {}))  # fmt: skip
         env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
                                              observation_width=image_size[1])  # fmt: skip
         self.policy, *self.processors = load_policy(config, env_config)
@@ -254,7 +256,8 @@ def rollout_batch(
     observation, info = env.reset(seed=seeds, options={NEW_ROLLOUT_OPTION: True})
     n = env.num_envs
     targets = [[np.asarray(observation["agent_pos"][b], dtype=np.float64)] for b in range(n)]
-    flags = [[] for _ in range(n)]
+    flags = [[] for _ in range(n)]  # per env and step: a safety intervention
+    saturated = [[] for _ in range(n)]  # per env and step: a hand clipped at fully open / closed
     final = [None] * n
     progress = [{} for _ in range(n)]  # per env: the best progress short of success seen so far (PROGRESS_KEYS)
     _track_progress(progress, info, np.zeros(n, dtype=bool))
@@ -281,8 +284,9 @@ def rollout_batch(
             if done[b]:
                 continue
             targets[b].append(action[b].astype(np.float64))
-            flags[b].append(bool(info["action_clamped"][b] or info["workspace_violation"][b]
+            flags[b].append(bool(info["safety_clamped"][b] or info["workspace_violation"][b]
                                  or info["action_rejected"][b]))  # fmt: skip
+            saturated[b].append(bool(info["hand_saturated"][b]))
             if terminated[b] or truncated[b]:
                 done[b] = True
                 final[b] = {k: _item(info[k][b]) for k in ("is_success", "position_error", "orientation_error",
@@ -300,6 +304,7 @@ def rollout_batch(
                 "jitter": jitter_rate(path, JITTER_DEADBAND, joint_dims),
                 "jerk": jerk(path, 1.0 / fps, joint_dims),
                 "intervention_rate": intervention_rate(flags[b]),
+                "hand_saturation_rate": intervention_rate(saturated[b]),
                 **{k: end.get(k) for k in ("position_error", "orientation_error", "fold_error", "physics_diverged")},
                 **{name: progress[b].get(name) for name, _ in PROGRESS_KEYS.values()},
             }
@@ -446,10 +451,13 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
                     "jitter": statistics.mean(r["jitter"] for r in episodes),
                     "jerk": statistics.mean(r["jerk"]["mean_abs"] for r in episodes),
                     "intervention_rate": statistics.mean(r["intervention_rate"] for r in episodes),
+                    # Recorded since the safety / saturation split; None for episodes of an older evaluation.
+                    "hand_saturation_rate": _mean(episodes, "hand_saturation_rate"),
                     **{f"{key}_median": _median(episodes, key) for key in MEDIAN_KEYS},
                     "episodes": len(episodes),
                 }
-            metrics = ["success", "jitter", "jerk", "intervention_rate", *(f"{key}_median" for key in MEDIAN_KEYS)]
+            metrics = ["success", "jitter", "jerk", "intervention_rate", "hand_saturation_rate",
+                       *(f"{key}_median" for key in MEDIAN_KEYS)]  # fmt: skip
             summary = {metric: mean_std([run[metric] for run in per_run.values()]) for metric in metrics}
             summary["error_distribution"] = _error_distribution(mine)
             budget = compute["C_flops_per_s"]
@@ -467,6 +475,11 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
         "tasks": tasks,
         "jitter_per_episode": [r["jitter"] for r in records],
     }
+
+
+def _mean(episodes: list[dict], key: str) -> float | None:
+    values = [r[key] for r in episodes if r.get(key) is not None]
+    return statistics.mean(values) if values else None
 
 
 def _median(episodes: list[dict], key: str) -> float | None:
