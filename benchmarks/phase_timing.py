@@ -10,7 +10,9 @@ seed 1000·r + e) for ``--horizon-factor`` × each task's horizon and records pe
 - reach step: the first step the grasp centre is within ``--reach-cm`` of the object;
 - close step: the first step the task arm's hand is more than 5 mm short of fully open (the grasp starts);
 - success step: the step the env reports success (it ends the episode there);
-- closest approach within the task's horizon, and the hand–object distance every 5 steps (the plot).
+- closest approach within the task's horizon, and the hand–object distance every 5 steps (the plot);
+- guarded steps: steps within the horizon on which the env's workspace guard held an arm back (a hand pressed
+  onto the table floor: the guard shortens the arm's whole step, so a policy that keeps pushing down stalls there).
 
 Success within the horizon is `saivla eval`'s success; success within factor × horizon says how many failures are
 "too slow" rather than "wrong". The ratios divide a checkpoint's median reach / close step by the expert's on the
@@ -48,12 +50,13 @@ def run_episode(env, act, seed: int, steps: int, reach_m: float) -> dict:
     hand = HAND_INDEX[env.spec_task.arm]
     horizon = env.spec_task.max_steps
     record = {"seed": seed, "reach_step": None, "close_step": None, "success_step": None, "diverged": False}
-    closest, trace = float(info["hand_object_distance"]), []
+    closest, trace, guarded = float(info["hand_object_distance"]), [], 0
     for step in range(steps):
         observation, _, terminated, _, info = env.step(act(env, observation))
         distance = float(info["hand_object_distance"])
         if step < horizon:
             closest = min(closest, distance)
+            guarded += bool(info["workspace_violation"])
         if step % TRACE_EVERY == 0:
             trace.append(round(distance, 4))
         if record["reach_step"] is None and distance < reach_m:
@@ -68,6 +71,7 @@ def run_episode(env, act, seed: int, steps: int, reach_m: float) -> dict:
     success_step = record["success_step"]
     record.update(
         closest_approach=closest,
+        guarded_steps=guarded,
         success=success_step is not None and success_step < horizon,
         success_extended=success_step is not None,
         trace=trace,
@@ -86,6 +90,7 @@ def summarize(records: list[dict], horizon: int) -> dict:
     summary["success"] = statistics.mean(r["success"] for r in records)
     summary["success_extended"] = statistics.mean(r["success_extended"] for r in records)
     summary["closest_approach"] = statistics.median(r["closest_approach"] for r in records)
+    summary["guarded_steps"] = statistics.median(r["guarded_steps"] for r in records)
     for key in ("reach_step", "close_step", "success_step"):
         summary[key], summary[key.replace("_step", "_count")] = median_of(key)
     return summary
@@ -218,14 +223,15 @@ def main() -> None:
         f"Command: `{command_line()}`  ",
         f"{len(seeds)} episodes per task and controller (seeds {seeds[0]}–{seeds[-1]}, as `saivla eval`), each run "
         f"for {args.horizon_factor:g} × the task's horizon; steps are medians over the episodes that reached the "
-        f"phase (count in brackets); reach: grasp centre within {args.reach_cm:g} cm of the object; close: the task "
-        f"arm's hand {1000 * CLOSING_MARGIN:.0f} mm short of open. Policy overrides: {overrides or 'none'}. "
+        f"phase (count in brackets), guarded steps the median count; reach: grasp centre within {args.reach_cm:g} "
+        f"cm of the object; close: the task arm's hand {1000 * CLOSING_MARGIN:.0f} mm short of open. Policy "
+        f"overrides: {overrides or 'none'}. "
         f"Checkpoints: {', '.join(f'{label} = `{path}`' for label, path in checkpoints.items())}. "
         f"Plot: `{png.name}`.",
         "",
         "| task | controller | success % (horizon) | success % (× factor) | reach step | close step | success step | "
-        "closest approach cm (horizon) | reach / expert | close / expert |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "closest approach cm (horizon) | guarded steps (horizon) | reach / expert | close / expert |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in rows:
         n = row["episodes"]
@@ -234,6 +240,7 @@ def main() -> None:
             f"{100 * row['success']:.0f} | {100 * row['success_extended']:.0f} | "
             f"{step(row['reach_step'], row['reach_count'], n)} | {step(row['close_step'], row['close_count'], n)} | "
             f"{step(row['success_step'], row['success_count'], n)} | {100 * row['closest_approach']:.1f} | "
+            f"{row['guarded_steps']:.0f} | "
             f"{number(row['reach_ratio'])} | {number(row['close_ratio'])} |"
         )
     report = {"command": command_line(), "seeds": seeds, "horizon_factor": args.horizon_factor,

@@ -40,7 +40,7 @@ def test_expert_phases_come_in_order_and_a_half_speed_expert_succeeds_only_past_
 
     assert fast["success"] and fast["success_extended"] and not fast["diverged"]
     assert fast["reach_step"] < fast["close_step"] < fast["success_step"] < horizon
-    assert fast["closest_approach"] < 0.03
+    assert fast["closest_approach"] < 0.03 and fast["guarded_steps"] == 0  # the expert never presses on the floor
     # The episode ends at success: one trace sample per 5 steps up to there.
     assert len(fast["trace"]) == fast["success_step"] // phase_timing.TRACE_EVERY + 1
     # Half speed: every phase takes about twice as long, the success lands past the horizon.
@@ -59,15 +59,15 @@ def test_expert_phases_come_in_order_and_a_half_speed_expert_succeeds_only_past_
 def test_summary_counts_only_episodes_that_reached_a_phase():
     records = [
         {"success": False, "success_extended": False, "closest_approach": 0.10, "reach_step": None,
-         "close_step": 300, "success_step": None},
+         "close_step": 300, "success_step": None, "guarded_steps": 120},
         {"success": True, "success_extended": True, "closest_approach": 0.01, "reach_step": 100,
-         "close_step": 110, "success_step": 220},
+         "close_step": 110, "success_step": 220, "guarded_steps": 0},
         {"success": False, "success_extended": True, "closest_approach": 0.02, "reach_step": 200,
-         "close_step": 210, "success_step": 400},
+         "close_step": 210, "success_step": 400, "guarded_steps": 3},
     ]  # fmt: skip
     summary = phase_timing.summarize(records, 360)
     assert summary["success"] == pytest.approx(1 / 3) and summary["success_extended"] == pytest.approx(2 / 3)
     assert summary["reach_step"] == 150 and summary["reach_count"] == 2
     assert summary["close_step"] == 210 and summary["close_count"] == 3
     assert summary["success_step"] == 310 and summary["success_count"] == 2
-    assert summary["closest_approach"] == 0.02
+    assert summary["closest_approach"] == 0.02 and summary["guarded_steps"] == 3
