@@ -75,11 +75,16 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
     # Interrupted after the first run: drop run 1's episodes; the rerun evaluates only those.
     lines = (output / EPISODES_FILE).read_text().splitlines()
     kept = [line for line in lines if json.loads(line)["run"] == 0]
+    older = json.loads(kept[0])  # as an evaluation before the safety / saturation split recorded it
+    del older["hand_saturation_rate"]
+    kept[0] = json.dumps(older)
     (output / EPISODES_FILE).write_text("\n".join(kept) + "\n" + '{"suite": "move_by_dis')  # and a cut line
     rerun = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     records = [json.loads(line) for line in (output / EPISODES_FILE).read_text().splitlines()[len(kept) :]]
     assert sorted((r["run"], r["episode"]) for r in records) == [(1, 0), (1, 1)]
+    assert json.loads((output / "results.json").read_text())["episodes_before_saturation_split"] == 1
+    assert "before safety interventions and the hands' saturation were counted apart" in rerun.stderr
 
     # Resuming the folder with another inference setting would mix two evaluations: refused, nothing written.
     before = (output / EPISODES_FILE).read_text()

@@ -411,6 +411,13 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
     resumed evaluation had nothing left to run, they are ``previous_compute`` (the last report's)."""
     records = read_episodes(config.output_dir / EPISODES_FILE)
     records = [r for r in records if r["suite"] in config.suites and r["task_id"] in config.suites[r["suite"]]]
+    older = sum("hand_saturation_rate" not in r for r in records)
+    if older:
+        logger.warning(
+            "%d of %d episodes of %s were recorded before safety interventions and the hands' saturation were "
+            "counted apart: their intervention_rate includes hands clipped at fully open / closed. Evaluate into a "
+            "fresh --output-dir for one definition throughout.", older, len(records), config.output_dir,
+        )  # fmt: skip
     policy_config = policy.config
     steps_per_forward = int(getattr(policy_config, "n_action_steps", 1) or 1)
     interval = int(policy_config.cerebrum_interval) if probe.is_saivla else None
@@ -474,6 +481,7 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
         "compute": compute,
         "tasks": tasks,
         "jitter_per_episode": [r["jitter"] for r in records],
+        "episodes_before_saturation_split": older,
     }
 
 
