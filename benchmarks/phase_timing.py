@@ -28,25 +28,26 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 from pathlib import Path
 
 import numpy as np
 from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 TRACE_EVERY = 5  # steps between the stored hand–object distances
 CLOSING_MARGIN = 0.005  # m short of fully open that counts as closing
 
 
-def run_episode(env, act, seed: int, steps: int, reach_m: float) -> dict:
+def run_episode(env, act, seed: int, steps: int, reach_m: float, after_reset=None) -> dict:
     """One episode of ``steps`` control steps (or until the env ends it), ``act(env, observation)`` choosing the
-    16-D target. Returns the phase steps (None where a phase never happened) and the distance trace."""
+    16-D target; ``after_reset()`` (e.g. the expert's planning, a policy's reset) runs once the env is reset.
+    Returns the phase steps (None where a phase never happened) and the distance trace."""
     from lerobot_saivla.envs.model import GRIPPER_OPEN, HAND_INDEX
 
     observation, info = env.reset(seed=seed)
+    if after_reset is not None:
+        after_reset()
     hand = HAND_INDEX[env.spec_task.arm]
     horizon = env.spec_task.max_steps
     record = {"seed": seed, "reach_step": None, "close_step": None, "success_step": None, "diverged": False}
@@ -180,21 +181,16 @@ def main() -> None:
         steps = round(args.horizon_factor * env.spec_task.max_steps)
         for controller in controllers:
             records = []
+            if controller == "expert":
+                expert = ScriptedExpert(env)
+                act, after_reset = (
+                    (lambda env, observation, expert=expert: expert.act()),
+                    expert.reset,
+                )  # plans at reset
+            else:
+                act, after_reset = drivers[controller, suite].act, drivers[controller, suite].reset
             for seed in seeds:
-                if controller == "expert":
-                    expert = ScriptedExpert(env)
-                    first = [True]
-
-                    def act(env, observation, expert=expert, first=first):
-                        if first[0]:  # plan after the env's reset
-                            expert.reset()
-                            first[0] = False
-                        return expert.act()
-                else:
-                    driver = drivers[controller, suite]
-                    driver.reset()
-                    act = driver.act
-                records.append(run_episode(env, act, seed, steps, args.reach_cm / 100))
+                records.append(run_episode(env, act, seed, steps, args.reach_cm / 100, after_reset))
                 progress.update()
             rows.append({"suite": suite, "task_id": task_id, "controller": controller,
                          **summarize(records, env.spec_task.max_steps), "episode_records": records})  # fmt: skip

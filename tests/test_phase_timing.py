@@ -11,18 +11,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import phase_timing  # benchmarks/ is a script folder, not a package
 
 
-def _expert_act(expert, every: int = 1):
-    """The scripted expert planned after the env's reset; with ``every`` > 1 it advances only on every
-    ``every``-th step and holds the accepted target in between (the same motions, ``every`` times slower)."""
+def _slowed(expert, every: int):
+    """The scripted expert advancing only on every ``every``-th step, holding the accepted target in between (the
+    same motions, ``every`` times slower)."""
     calls = [0]
 
     def act(env, observation):
-        if calls[0] == 0:
-            expert.reset()
         calls[0] += 1
-        if (calls[0] - 1) % every:
-            return env._target.copy()
-        return expert.act()
+        return expert.act() if (calls[0] - 1) % every == 0 else env._target.copy()
 
     return act
 
@@ -34,8 +30,10 @@ def test_expert_phases_come_in_order_and_a_half_speed_expert_succeeds_only_past_
     env = SaiVLABimanualEnv("move_by_distance", 0, 16, 16)
     horizon = env.spec_task.max_steps
     steps = 2 * horizon
-    fast = phase_timing.run_episode(env, _expert_act(ScriptedExpert(env)), 0, steps, 0.03)
-    slow = phase_timing.run_episode(env, _expert_act(ScriptedExpert(env), every=2), 0, steps, 0.03)
+    expert = ScriptedExpert(env)
+    fast = phase_timing.run_episode(env, lambda env, observation: expert.act(), 0, steps, 0.03, expert.reset)
+    slow_expert = ScriptedExpert(env)
+    slow = phase_timing.run_episode(env, _slowed(slow_expert, 2), 0, steps, 0.03, slow_expert.reset)
     env.close()
 
     assert fast["success"] and fast["success_extended"] and not fast["diverged"]
