@@ -72,6 +72,8 @@ VARIANTS = {
     ],
 }
 NEEDS_CACHE = {"saivla", "saivla_roi_off", "saivla_soft_labels"}
+PROGRESS_METRICS = ("closest_approach_median", "object_moved_median", "object_lifted_median", "intervention_rate")
+"""Per-run metrics of `saivla eval` the report's progress table pools (what a policy at 0 % success has learnt)."""
 
 
 def _load_state(work_dir: Path) -> dict:
@@ -493,7 +495,7 @@ def report(args, state: dict) -> None:
             latency = {role: compute["latency"][role]["median_ms_per_call"] for role in ("cerebrum", "cerebellum")}
             sr_cn = [results[n]["tasks"][task]["summary"]["sr_cn"]["mean"] for n in names]
             row = {"task": task, "variant": _label(args, variant), "seeds": [state["runs"][n]["seed"] for n in names]}
-            for metric in ("success", "position_error_median", "jitter", "jerk"):
+            for metric in ("success", "position_error_median", "jitter", "jerk", *PROGRESS_METRICS):
                 row[metric] = _pooled(per_run(metric))
             row["sr_cn"] = _pooled([value for value in sr_cn if value == value])
             row.update(f_fwd=compute["f_fwd"], f_eff=compute["f_eff"], latency_ms=latency)
@@ -525,6 +527,23 @@ def report(args, state: dict) -> None:
             f"{format_mean_std(row['jerk'], 1, 1)} | {row['f_fwd']:.2f} | {row['f_eff']:.1f} | {latency} | "
             f"{format_mean_std(row['sr_cn'], 1, 3)} |"
         )
+    progress_rows = [row for row in rows if row["closest_approach_median"]["n"]]  # object tasks only
+    if progress_rows:
+        lines += [
+            "",
+            "Progress short of success (medians over each run's episodes, mean ± std over (seed, run) pairs; "
+            "interventions as `saivla eval` counts them: safety events only since the hands' saturation counts apart):",
+            "",
+            "| task | variant | closest approach cm | object moved cm | object lifted cm | interventions % |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for row in progress_rows:
+            lines.append(
+                f"| {row['task']} | {row['variant']} | {format_mean_std(row['closest_approach_median'], 100, 1)} | "
+                f"{format_mean_std(row['object_moved_median'], 100, 1)} | "
+                f"{format_mean_std(row['object_lifted_median'], 100, 1)} | "
+                f"{format_mean_std(row['intervention_rate'], 100, 1)} |"
+            )
     payload = {"command": command_line(), "budget_cpu_min": args.budget_cpu_min, "state": state, "rows": rows,
                "saivla_eval_override": args.saivla_eval_override,
                "saivla_train_override": args.saivla_train_override}  # fmt: skip

@@ -110,6 +110,11 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     ]
     assert all(row["success"]["n"] == 1 and row["train_steps"] == [2] for row in report["rows"])
     assert "reanchor_steps=0" in (results / "tiny.md").read_text()
+    # Progress short of success pooled like the other metrics: one value per (seed, run), in cm in the table.
+    assert all(row["closest_approach_median"]["n"] == 1 and row["closest_approach_median"]["mean"] > 0
+               for row in report["rows"])  # fmt: skip
+    progress = (results / "tiny.md").read_text().split("Progress short of success")[1]
+    assert "| move_by_distance/1 | saivla | " in progress and "| move_by_distance/1 | act | " in progress
 
     # Rerun: every run is trained and every episode evaluated, so nothing runs again; the reports are rewritten with
     # the FLOPs and latency measured the first time (nothing is measured now).
