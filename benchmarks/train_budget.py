@@ -487,9 +487,9 @@ def report(args, state: dict) -> None:
         for variant in args.variants:
             names = [name for name, v, _ in _runs(args) if v == variant]
 
-            def per_run(metric, names=names, task=task):  # every (seed, run) value of a metric
+            def per_run(metric, names=names, task=task):  # every (seed, run) value (an older evaluation may lack one)
                 return [value[metric] for n in names for value in results[n]["tasks"][task]["runs"].values()
-                        if value[metric] is not None]  # fmt: skip
+                        if value.get(metric) is not None]  # fmt: skip
 
             compute = results[names[0]]["compute"]
             latency = {role: compute["latency"][role]["median_ms_per_call"] for role in ("cerebrum", "cerebellum")}
