@@ -486,13 +486,17 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
 
 
 def _mean(episodes: list[dict], key: str) -> float | None:
-    values = [r[key] for r in episodes if r.get(key) is not None]
-    return statistics.mean(values) if values else None
+    return _over(episodes, key, statistics.mean)
 
 
 def _median(episodes: list[dict], key: str) -> float | None:
+    return _over(episodes, key, statistics.median)
+
+
+def _over(episodes: list[dict], key: str, statistic) -> float | None:
+    """``statistic`` of ``key`` over the episodes that recorded it; None where none did."""
     values = [r[key] for r in episodes if r.get(key) is not None]
-    return statistics.median(values) if values else None
+    return statistic(values) if values else None
 
 
 def _error_distribution(episodes: list[dict]) -> dict:
