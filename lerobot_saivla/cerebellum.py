@@ -229,6 +229,7 @@ class Cerebellum(nn.Module):
         attention_dropout: the encoder (attention_dropout also in the ViT). image_size / patch_size / vision_dim /
         vision_layers / vision_heads: the ViT.
         text_dim: width of the text encoder's tokens (0: no text tokens).
+        env_state_dim: width of `observation.environment_state` (privileged object state; 0: no such token).
     """
 
     def __init__(
@@ -251,6 +252,7 @@ class Cerebellum(nn.Module):
         text_dim: int,
         num_rois: int = 0,
         attention_dropout: float = 0.0,
+        env_state_dim: int = 0,
     ) -> None:
         super().__init__()
         self.action_dim, self.chunk_size, self.num_views = action_dim, chunk_size, num_views
@@ -262,6 +264,7 @@ class Cerebellum(nn.Module):
         self.view_embeddings = nn.Parameter(torch.zeros(num_views, dim_model))
         self.text_projection = nn.Linear(text_dim, dim_model) if text_dim else None
         self.state_projection = nn.Linear(state_dim, dim_model) if state_dim else None
+        self.env_state_projection = nn.Linear(env_state_dim, dim_model) if env_state_dim else None
         self.modality_embeddings = nn.Parameter(torch.randn(len(MODALITIES), dim_model) * 0.02)
         self.action_queries = nn.Parameter(torch.randn(chunk_size, action_dim, dim_model) * 0.02)  # q_kj
         self.blocks = nn.ModuleList(
@@ -286,6 +289,7 @@ class Cerebellum(nn.Module):
         state: Tensor | None = None,
         rois: Tensor | None = None,
         roi_confidence: Tensor | None = None,
+        env_state: Tensor | None = None,
     ) -> Tensor:
         """Args:
             context: C (B, Nc, d) from the Pons.
@@ -294,12 +298,13 @@ class Cerebellum(nn.Module):
             state: (B, S) normalized robot state, or None.
             rois: (B, R, 3, h, w) wrist-ROI crops (h, w multiples of the patch size) and roi_confidence (B, R),
                 when the Cerebellum has ROIs.
+            env_state: (B, E) normalized environment state, when the Cerebellum has an environment-state token.
 
         Returns:
             logits (B, K, D, 3).
         """
         batch = context.shape[0]
-        prefix = self.observation_prefix(context, views, text, state, rois, roi_confidence)
+        prefix = self.observation_prefix(context, views, text, state, rois, roi_confidence, env_state)
         queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
         query_steps = torch.arange(self.chunk_size, device=context.device).repeat_interleave(self.action_dim)
         z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), query_steps)  # (B, K * D, d)
@@ -327,10 +332,11 @@ class Cerebellum(nn.Module):
         state: Tensor | None = None,
         rois: Tensor | None = None,
         roi_confidence: Tensor | None = None,
+        env_state: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """The observation tokens every head sees before its action tokens: Pons context, ViT patches of every
         view (the main view fused with the wrist ROIs by cross-attention, then the ROI tokens), instruction,
-        state — (B, T_p, d) tokens, (B, T_p) rotary positions, (B, T_p) bool mask."""
+        state, environment state — (B, T_p, d) tokens, (B, T_p) rotary positions, (B, T_p) bool mask."""
         batch, device = context.shape[0], context.device
         if views.shape[1] != self.num_views:
             raise ValueError(f"The Cerebellum was built for {self.num_views} views, got {views.shape[1]}.")
@@ -372,4 +378,11 @@ class Cerebellum(nn.Module):
 
         if state is not None and self.state_projection is not None:
             add(self.state_projection(state)[:, None] + self._modality("state"), torch.zeros(1, 1, device=device))
+        if self.env_state_projection is not None:
+            if env_state is None:
+                raise ValueError("This Cerebellum was built with an environment-state token: pass env_state (B, E).")
+            # A second state token (own projection, rotary position 1 after the robot state's 0).
+            add(
+                self.env_state_projection(env_state)[:, None] + self._modality("state"), torch.ones(1, 1, device=device)
+            )
         return torch.cat(segments, dim=1), torch.cat(positions, dim=1), torch.cat(masks, dim=1)

@@ -120,6 +120,9 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--push-deg", type=float, default=0.0,
                         help="DART-style pushes: std (degrees) of each arm joint's push; the expert recovers and its "
                         "clean action is recorded (0: clean demonstrations).")  # fmt: skip
+    parser.add_argument("--environment-state", action="store_true",
+                        help="Also record the privileged object pose + goal (10,) as observation.environment_state "
+                        "(object tasks; for upper-bound experiments, e.g. ACT consumes it natively).")  # fmt: skip
     parser.add_argument("--push-every", type=int, default=60, help="Mean pause (control steps) before each push.")
     parser.add_argument("--push-steps", type=int, default=10, help="Control steps each push is spread over.")
     parser.add_argument("--takeover-policy", default=None, metavar="PRETRAINED_MODEL",
@@ -163,6 +166,7 @@ def _run_generate(args: argparse.Namespace) -> int:
         push_steps=args.push_steps,
         takeover_policy=args.takeover_policy,
         takeover_steps=tuple(args.takeover_steps),
+        environment_state=args.environment_state,
     )
     meta = generate_dataset(config, command=" ".join(["saivla", *sys.argv[1:]]))
     generator = meta["generator"]

@@ -12,7 +12,7 @@ from typing import Any
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
 from lerobot_saivla.executor import check_decoding
@@ -138,6 +138,7 @@ class SaiVLAConfig(PreTrainedConfig):
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
             "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
             "ACTION": NormalizationMode.IDENTITY,
         }
     )
@@ -356,7 +357,8 @@ class SaiVLAConfig(PreTrainedConfig):
             self.cerebrum_trust_remote_code = trust
 
     def validate_features(self) -> None:
-        """The policy needs an `action` output and at least one camera; the state is optional."""
+        """The policy needs an `action` output and at least one camera; the state and the environment state
+        (`observation.environment_state`, a second state token) are optional."""
         action = self.action_feature
         if action is None:
             raise ValueError(
@@ -374,6 +376,12 @@ class SaiVLAConfig(PreTrainedConfig):
         if state is not None and (state.type is not FeatureType.STATE or len(state.shape) != 1):
             raise ValueError(
                 f"'{OBS_STATE}' must be a STATE vector (S,), got {state.type} with shape {tuple(state.shape)}."
+            )
+        env_state = (self.input_features or {}).get(OBS_ENV_STATE)
+        if env_state is not None and (env_state.type is not FeatureType.ENV or len(env_state.shape) != 1):
+            raise ValueError(
+                f"'{OBS_ENV_STATE}' must be an ENV vector (E,), got {env_state.type} with shape "
+                f"{tuple(env_state.shape)}."
             )
 
     @property

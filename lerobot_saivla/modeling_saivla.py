@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from lerobot.configs.types import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_saivla.cache.build import prompt_fields_for
@@ -102,6 +102,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
             raise ValueError(f"cerebrum_image_keys {unknown} are not camera inputs; cameras: {self.image_keys}.")
         state = config.robot_state_feature
         self.state_dim = int(state.shape[0]) if state is not None else 0
+        env_state = config.env_state_feature  # privileged object state (e.g. the sim's object pose), optional
+        self.env_state_dim = int(env_state.shape[0]) if env_state is not None else 0
         if not config.delta_actions and self.state_dim != self.action_dim:
             raise ValueError(
                 f"Absolute actions are tokenized relative to the measured state, so '{OBS_STATE}' must have the "
@@ -164,6 +166,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             text_dim=text_encoder.hidden_size,
             attention_dropout=config.attention_dropout,
             num_rois=2 if self.use_roi else 0,
+            env_state_dim=self.env_state_dim,
         )
         # Frozen helpers live outside the module tree (not in state_dict); see `_apply` and `train`.
         self._frozen: dict[str, nn.Module] = {}
@@ -516,8 +519,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         )  # (B, V, 3, H, W): cameras of any size, resized to the ViT input
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
+        env_state = batch[OBS_ENV_STATE] if self.env_state_dim else None
         rois, confidence = self._rois(batch)
-        return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence)  # (B, K, D, 3)
+        return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence, env_state)  # (B,K,D,3)
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
         """(B, 2, 3, h, w) wrist-ROI crops at `roi_size` (the ViT tokenizes them on their own patch grid) and
@@ -558,6 +562,16 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 got = None if state is None else tuple(state.shape)
                 raise ValueError(f"'{OBS_STATE}' must be (B, {self.state_dim}), got {got}.")
             check_finite(OBS_STATE, state)
+        if self.env_state_dim:
+            env_state = batch.get(OBS_ENV_STATE)
+            if env_state is None or env_state.ndim != 2 or env_state.shape[1] != self.env_state_dim:
+                got = None if env_state is None else tuple(env_state.shape)
+                raise ValueError(
+                    f"'{OBS_ENV_STATE}' must be (B, {self.env_state_dim}), got {got}. This policy was trained with "
+                    "the environment state: evaluate it in an env that provides it (saivla_bimanual: "
+                    "--env.environment_state=true; `saivla eval` sets it from the checkpoint)."
+                )
+            check_finite(OBS_ENV_STATE, env_state)
 
 
 def _tasks(batch: dict, batch_size: int) -> list[str]:

@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -102,21 +103,29 @@ def test_lerobot_record_with_the_expert_teleoperator_writes_a_loadable_dataset(r
 
 @pytest.mark.integration
 def test_interrupted_recording_leaves_a_loadable_dataset(tmp_path):
+    """Ctrl-C (SIGINT) in the middle of a recording, after LeRobot flushed its first block of episode metadata (it
+    buffers 10 episodes): the episodes saved so far stay loadable, the interrupted one is dropped."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "dataset"
     process = subprocess.Popen(
         _record_command(root, 50, 1.0), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV
     )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(process.stdout), daemon=True)  # never lets the pipe fill
+    reader.start()
     deadline = time.time() + 300
-    episodes_meta = root / "meta" / "episodes"
-    while time.time() < deadline and process.poll() is None and not any(episodes_meta.glob("**/*.parquet")):
-        time.sleep(0.5)
-    time.sleep(1.0)  # interrupt in the middle of a later episode
+    # The trigger is the recorder's own log line (not a wall-clock guess): episodes 0-11 are saved when it starts 12.
+    while time.time() < deadline and process.poll() is None and not any("Recording episode 12" in x for x in lines):
+        time.sleep(0.1)
+    assert process.poll() is None, "".join(lines)[-3000:]  # still recording: the signal interrupts it
     process.send_signal(signal.SIGINT)
-    output, _ = process.communicate(timeout=300)
+    process.wait(timeout=300)
+    reader.join(timeout=30)
+    output = "".join(lines)
+    assert "KeyboardInterrupt" in output, output[-3000:]  # it stopped on the signal, not by finishing
     dataset = LeRobotDataset("local/saivla_record", root=root)
-    assert 1 <= dataset.meta.total_episodes < 50, output[-3000:]
+    assert 12 <= dataset.meta.total_episodes <= 13, output[-3000:]
     assert len(dataset) == sum(dataset.meta.episodes["length"])  # no half-written episode
     assert dataset[len(dataset) - 1]["observation.state"].shape == (16,)
     assert load_saivla_meta(root)["robot_model_id"] == ROBOT_MODEL_ID  # the meta was still written

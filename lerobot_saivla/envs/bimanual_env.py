@@ -5,6 +5,11 @@ Observation (LeRobot's env conventions, so `preprocess_observation` maps it to `
 `observation.state`):
     ``pixels``: {"main": (H, W, 3) uint8, and "left_wrist" / "right_wrist" when `wrist_cameras=True`}
     ``agent_pos``: (16,) float32 — per arm, left first: 7 joint angles (rad) and the finger opening (m, 0..0.04).
+    ``environment_state`` (only with ``environment_state=True``; object tasks): (10,) float32, privileged —
+        the object's position (m) and orientation quaternion (w, x, y, z), and the task's goal position (m: the
+        target point of move_by_distance, the pot's base centre for put_in_pot); `ENVIRONMENT_STATE_NAMES`.
+        LeRobot maps it to ``observation.environment_state``. For upper-bound experiments (is perception the
+        bottleneck?); a real robot would need an object tracker for it.
 Action: (16,) absolute joint-position targets in the same layout (rad, and m for the hands).
 
 Control runs at 20 Hz (`CONTROL_FPS`) over a 2 ms physics step (25 substeps). Safety: each action is clipped to
@@ -41,6 +46,7 @@ from lerobot_saivla.envs.model import (
     ARM_JOINT_SLICES,
     ARMS,
     CONTROL_FPS,
+    ENVIRONMENT_STATE_NAMES,
     HAND_INDEX,
     HOME_STATE,
     JOINT_VELOCITY_LIMIT,
@@ -110,6 +116,8 @@ class SaiVLABimanualEnv(gym.Env):
         roi_visibility: also render the main camera's depth buffer and report, per hand, the fraction of probe
             pixels around its projected grasp centre that nothing closer hides, as ``info["roi_visibility"]`` (2,)
             (the occlusion term of the wrist-ROI confidence, paper §ROI).
+        environment_state: add the privileged ``environment_state`` observation (object pose and goal, above);
+            object tasks only.
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
@@ -125,6 +133,7 @@ class SaiVLABimanualEnv(gym.Env):
         invalid_action: str = "raise",
         render_mode: str | None = "rgb_array",
         roi_visibility: bool = False,
+        environment_state: bool = False,
     ) -> None:
         super().__init__()
         if invalid_action not in ("raise", "reject"):
@@ -141,6 +150,13 @@ class SaiVLABimanualEnv(gym.Env):
         self.invalid_action = invalid_action
         self.render_mode = render_mode
         self.roi_visibility = roi_visibility
+        self.environment_state = environment_state
+        if environment_state and self.spec_task.obj is None:
+            raise ValueError(
+                f"environment_state=True needs an object task (one rigid object with a pose); {task} {task_id} "
+                f"({self.spec_task.instruction!r}) has none. Use a put_in_pot or move_by_distance task, or "
+                "environment_state=False."
+            )
 
         import mujoco
 
@@ -180,6 +196,11 @@ class SaiVLABimanualEnv(gym.Env):
                 "pixels": spaces.Dict(cameras),
                 # Joint / hand positions stay within their limits up to contact penetration (0.05 margin).
                 "agent_pos": spaces.Box(ACTION_LOW - 0.05, ACTION_HIGH + 0.05, (ACTION_DIM,), np.float32),
+                **(
+                    {"environment_state": spaces.Box(-np.inf, np.inf, (len(ENVIRONMENT_STATE_NAMES),), np.float32)}
+                    if environment_state
+                    else {}
+                ),
             }
         )
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (ACTION_DIM,), np.float32)
@@ -459,4 +480,16 @@ class SaiVLABimanualEnv(gym.Env):
             for arm in ARMS:
                 pixels[f"{arm}_wrist"] = self._render(f"{arm}/wrist", self.wrist_size)
         state = self.data.qpos[self.index.arm_qpos].astype(np.float32)
-        return {"pixels": pixels, "agent_pos": state}
+        observation = {"pixels": pixels, "agent_pos": state}
+        if self.environment_state:
+            observation["environment_state"] = self._environment_state()
+        return observation
+
+    def _environment_state(self) -> np.ndarray:
+        """(10,) object position, object quaternion (w, x, y, z), goal position (`ENVIRONMENT_STATE_NAMES`)."""
+        pose = self.data.qpos[self._object_qpos : self._object_qpos + 7]  # free joint: x, y, z, qw, qx, qy, qz
+        if self.has_pot:
+            goal = self.data.mocap_pos[self.model.body("pot").mocapid[0]]
+        else:
+            goal = [*(self._start_xy + np.asarray(self.spec_task.displacement)), self._start_z]
+        return np.concatenate([pose, goal]).astype(np.float32)

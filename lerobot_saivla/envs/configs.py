@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_saivla.envs import GYM_IDS
-from lerobot_saivla.envs.model import ACTION_DIM, ARMS, CONTROL_FPS
+from lerobot_saivla.envs.model import ACTION_DIM, ARMS, CONTROL_FPS, ENVIRONMENT_STATE_NAMES
 from lerobot_saivla.envs.tasks import TASKS
 
 EVAL_SEED_LIMIT = 1_000_000
@@ -31,6 +31,8 @@ class SaiVLABimanualEnvConfig(EnvConfig):
     observation_height / observation_width: main view size (paper: 800 x 1028; 256 x 256 for fast runs).
     wrist_cameras: add both hands' wrist cameras (`wrist_size` pixels).
     invalid_action: "raise" or "reject" a NaN / wrong-shape action.
+    environment_state: add the privileged object pose + goal (10,) as `observation.environment_state` (object
+        tasks; upper-bound experiments, see `SaiVLABimanualEnv`).
     """
 
     task: str = "put_in_pot"
@@ -44,11 +46,13 @@ class SaiVLABimanualEnvConfig(EnvConfig):
     invalid_action: str = "raise"
     render_mode: str = "rgb_array"
     roi_visibility: bool = False
+    environment_state: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
             ACTION: ACTION,
             "agent_pos": OBS_STATE,
+            "environment_state": OBS_ENV_STATE,
             "pixels/main": f"{OBS_IMAGES}.main",
             **{f"pixels/{arm}_wrist": f"{OBS_IMAGES}.{arm}_wrist" for arm in ARMS},
         }
@@ -72,6 +76,10 @@ class SaiVLABimanualEnvConfig(EnvConfig):
                 self.features[f"pixels/{arm}_wrist"] = PolicyFeature(
                     type=FeatureType.VISUAL, shape=(*self.wrist_size, 3)
                 )
+        if self.environment_state:
+            self.features["environment_state"] = PolicyFeature(
+                type=FeatureType.ENV, shape=(len(ENVIRONMENT_STATE_NAMES),)
+            )
 
     @property
     def suites(self) -> list[str]:
@@ -95,6 +103,7 @@ class SaiVLABimanualEnvConfig(EnvConfig):
             "invalid_action": self.invalid_action,
             "render_mode": self.render_mode,
             "roi_visibility": self.roi_visibility,
+            "environment_state": self.environment_state,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):

@@ -23,6 +23,9 @@ GRIPPER_JOINT = "finger_joint1"
 ACTION_DIM = 16  # per arm: 7 joint targets (rad) + 1 gripper opening target (m per finger)
 STATE_NAMES = tuple(name for arm in ARMS for name in [*(f"{arm}_joint_{i}" for i in range(1, 8)), f"{arm}_gripper"])
 """Names of the 16 state / action dims, left arm first (also the dataset feature names)."""
+ENVIRONMENT_STATE_NAMES = ("object_x", "object_y", "object_z", "object_qw", "object_qx", "object_qy", "object_qz",
+                           "goal_x", "goal_y", "goal_z")  # fmt: skip
+"""The privileged ``environment_state`` observation (`SaiVLABimanualEnv(environment_state=True)`)."""
 HAND_INDEX = {arm: STATE_NAMES.index(f"{arm}_gripper") for arm in ARMS}
 """Per arm: the index of its hand opening in the 16-D state / action vector."""
 ARM_JOINT_SLICES = {arm: slice(STATE_NAMES.index(f"{arm}_joint_1"), HAND_INDEX[arm]) for arm in ARMS}

@@ -82,6 +82,14 @@ def check_policy_path(path) -> str:
     return path
 
 
+def needs_environment_state(policy_path, revision: str | None = None) -> bool:
+    """Whether the checkpoint's policy reads `observation.environment_state` (the env must then provide it)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    return OBS_ENV_STATE in (PreTrainedConfig.from_pretrained(policy_path, revision=revision).input_features or {})
+
+
 def load_policy(config: EvalConfig, env_config):
     """Policy + its processors + the env processors, as lerobot-eval builds them."""
     from lerobot.configs.policies import PreTrainedConfig
@@ -212,7 +220,8 @@ class PolicyDriver:
         config = EvalConfig(policy_path=str(policy_path), output_dir=Path("unused"), suites={suite: [0]},
                             device=device, policy_overrides=dict(policy_overrides or {}))  # fmt: skip
         env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
-                                             observation_width=image_size[1])  # fmt: skip
+                                             observation_width=image_size[1],
+                                             environment_state=needs_environment_state(policy_path))  # fmt: skip
         self.policy, *self.processors = load_policy(config, env_config)
         self.roi_visibility = config.roi_occlusion and bool(getattr(self.policy, "use_roi", False))
 
@@ -349,9 +358,11 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     _check_settings(config)
     done = {(r["suite"], r["task_id"], r["run"], r["episode"]) for r in _repair(episodes_path)}
     joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    environment_state = needs_environment_state(check_policy_path(config.policy_path), config.revision)
     env_config = SaiVLABimanualEnvConfig(
         task=",".join(config.suites), observation_height=config.image_size[0],
         observation_width=config.image_size[1], episode_length=config.episode_length,
+        environment_state=environment_state,
     )  # fmt: skip
     policy, *processors = load_policy(config, env_config)
     roi_visibility = config.roi_occlusion and bool(getattr(policy, "use_roi", False))
@@ -378,7 +389,8 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         key = (suite, task_id, len(episodes))
         if key not in envs_cache:
             one = SaiVLABimanualEnvConfig(task=suite, task_ids=[task_id], observation_height=config.image_size[0],
-                         observation_width=config.image_size[1], episode_length=config.episode_length)  # fmt: skip
+                         observation_width=config.image_size[1], episode_length=config.episode_length,
+                         environment_state=environment_state)  # fmt: skip
             envs_cache[key] = one.create_envs(len(episodes))[suite][task_id]
         env = envs_cache[key]
         seeds = [config.episode_seed(run, e) for e in episodes]

@@ -68,6 +68,7 @@ class GeneratorConfig:
     push_deg: float = 0.0  # DART-style pushes: std of each arm joint's push (degrees); 0 = clean demonstrations
     push_every: int = 60  # mean control steps between the starts of two pushes
     push_steps: int = 10  # control steps each push is spread over
+    environment_state: bool = False  # also record the privileged object pose + goal as observation.environment_state
     takeover_policy: str | None = None  # a checkpoint that drives each episode first; the expert's recovery is kept
     takeover_steps: tuple[int, int] = (20, 160)  # the policy's share of an episode: uniform in [lo, hi] steps
 
@@ -104,6 +105,12 @@ class GeneratorConfig:
             raise ValueError(
                 f"Pushes need push_deg >= 0 (0: none), push_every >= 1 and push_steps >= 1; got push_deg="
                 f"{self.push_deg}, push_every={self.push_every}, push_steps={self.push_steps}."
+            )
+        objectless = [s for s in self.tasks if any(TASKS[s][i].obj is None for i in self.tasks[s])]
+        if self.environment_state and objectless:
+            raise ValueError(
+                f"--environment-state records an object's pose, but suites {objectless} have tasks without one "
+                "(cloth); drop them or --environment-state."
             )
         if self.takeover_policy is not None:
             from lerobot_saivla.eval.runner import check_policy_path
@@ -145,20 +152,30 @@ def parse_task_list(specs: list[str]) -> tuple[dict[str, list[int]], dict[str, i
     return tasks, counts
 
 
-def dataset_features(image_size, wrist_cameras: bool, wrist_size: int, video: bool) -> dict:
-    """The LeRobot features `lerobot-record` builds from `SaiVLASim` (same function, same order)."""
+def dataset_features(
+    image_size, wrist_cameras: bool, wrist_size: int, video: bool, environment_state: bool = False
+) -> dict:
+    """The LeRobot features `lerobot-record` builds from `SaiVLASim` (same function, same order); with
+    ``environment_state`` also LeRobot's ``observation.environment_state`` (the env's privileged object pose + goal,
+    `ENVIRONMENT_STATE_NAMES`)."""
+    from lerobot.utils.constants import OBS_ENV_STATE
     from lerobot.utils.feature_utils import hw_to_dataset_features
 
+    from lerobot_saivla.envs.model import ENVIRONMENT_STATE_NAMES
     from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
 
     observation = dict.fromkeys(MOTOR_NAMES, float)
     observation["main"] = (*image_size, 3)
     if wrist_cameras:
         observation.update({f"{arm}_wrist": (wrist_size, wrist_size, 3) for arm in ("left", "right")})
-    return {
+    features = {
         **hw_to_dataset_features(dict.fromkeys(MOTOR_NAMES, float), "action", video),
         **hw_to_dataset_features(observation, "observation", video),
     }
+    if environment_state:
+        names = list(ENVIRONMENT_STATE_NAMES)
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (len(names),), "names": names}
+    return features
 
 
 def push_schedule(seed: int, steps: int, perturbation: tuple[float, int, int] | None, joints: list[int]) -> np.ndarray:
@@ -224,11 +241,13 @@ def run_demonstration(job: tuple) -> dict:
     suite, task_id, seed, image_size, wrist_cameras, wrist_size, *rest = job
     perturbation = rest[0] if rest else None
     takeover = rest[1] if len(rest) > 1 else None
+    environment_state = bool(rest[2]) if len(rest) > 2 else False
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
 
-    env = SaiVLABimanualEnv(suite, task_id, *image_size, wrist_cameras=wrist_cameras, wrist_size=(wrist_size,) * 2)
+    env = SaiVLABimanualEnv(suite, task_id, *image_size, wrist_cameras=wrist_cameras, wrist_size=(wrist_size,) * 2,
+                            environment_state=environment_state)  # fmt: skip
     observation, _ = env.reset(seed=seed)
     policy_steps, policy_ended = 0, False
     if takeover is not None:
@@ -237,10 +256,12 @@ def run_demonstration(job: tuple) -> dict:
     expert.reset()
     joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
     offsets = push_schedule(seed, env.spec_task.max_steps, perturbation, joints)
-    states, actions, executed, pixels, info = [], [], [], [], {}
+    states, actions, executed, pixels, env_states, info = [], [], [], [], [], {}
     for step in range(0 if policy_ended else env.spec_task.max_steps):
         action = expert.act().astype(np.float32)
         states.append(observation["agent_pos"].copy())
+        if environment_state:
+            env_states.append(observation["environment_state"].copy())
         actions.append(action)
         executed.append((action + offsets[step]).astype(np.float32))
         pixels.append(observation["pixels"])
@@ -260,6 +281,8 @@ def run_demonstration(job: tuple) -> dict:
         "pixels": pixels,
         "meta": _sim_meta(env),
     }
+    if environment_state:
+        result["environment_state"] = env_states
     if takeover is not None:
         result["takeover"] = {"policy_path": takeover[0], "policy_steps": policy_steps, "policy_ended": policy_ended}
     env.close()
@@ -293,7 +316,9 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
 
     from lerobot_saivla.recording.meta import load_saivla_meta, write_saivla_meta
 
-    features = dataset_features(config.image_size, config.wrist_cameras, config.wrist_size, config.video)
+    features = dataset_features(
+        config.image_size, config.wrist_cameras, config.wrist_size, config.video, config.environment_state
+    )
     meta = load_saivla_meta(config.root) if config.resume and config.root.exists() else None
     if config.resume and config.root.exists():
         dataset = LeRobotDataset.resume(config.repo_id, root=config.root)
@@ -302,7 +327,8 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
         ):
             raise ValueError(
                 f"{config.root} has features {sorted(dataset.meta.features)}, this run would write "
-                f"{sorted(features)}; resume with the same --image-size / --wrist-cameras / --video."
+                f"{sorted(features)}; resume with the same --image-size / --wrist-cameras / --video / "
+                "--environment-state."
             )
     else:
         dataset = LeRobotDataset.create(
@@ -369,7 +395,7 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
                     cursor += len(batch)
                     jobs = [
                         (suite, task_id, s, config.image_size, config.wrist_cameras, config.wrist_size,
-                         config.perturbation, config.takeover)
+                         config.perturbation, config.takeover, config.environment_state)
                         for s in batch
                     ]  # fmt: skip
                     for result in mapper(run_demonstration, jobs):
@@ -438,6 +464,8 @@ def _write_episode(dataset, result: dict, episodes: list[dict]) -> None:
     states, actions, pixels = result["states"], result["actions"], result["pixels"]
     for t in range(len(actions)):
         frame = {"observation.state": states[t], "action": actions[t], "task": result["task"]}
+        if "environment_state" in result:
+            frame["observation.environment_state"] = result["environment_state"][t]
         frame.update({f"observation.images.{camera}": image for camera, image in pixels[t].items()})
         dataset.add_frame(frame)
     dataset.save_episode()

@@ -1,0 +1,171 @@
+"""The privileged environment state (object pose + goal) end to end: env → generator → policy token → evaluation.
+
+It is LeRobot's `observation.environment_state`: ACT consumes it natively, `saivla` as a second state token; the
+evaluation turns it on in the env when the checkpoint reads it. Used for the perception upper bound (README).
+"""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+from lerobot_saivla.envs.expert import ScriptedExpert
+from lerobot_saivla.envs.model import ENVIRONMENT_STATE_NAMES
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+pytestmark = pytest.mark.integration
+
+
+def _env_state_matches_the_sim(env, observation):
+    pose = env.data.qpos[env._object_qpos : env._object_qpos + 7]
+    np.testing.assert_allclose(observation["environment_state"][:7], pose, atol=1e-6)
+    assert env.observation_space.contains(observation)
+
+
+def test_env_reports_the_object_pose_and_the_goal():
+    move = SaiVLABimanualEnv("move_by_distance", 1, 16, 16, environment_state=True)
+    observation, _ = move.reset(seed=3)
+    assert observation["environment_state"].shape == (len(ENVIRONMENT_STATE_NAMES),) == (10,)
+    _env_state_matches_the_sim(move, observation)
+    goal = observation["environment_state"][7:]
+    np.testing.assert_allclose(goal[:2], move._start_xy + np.asarray(move.spec_task.displacement), atol=1e-6)
+    expert = ScriptedExpert(move)
+    expert.reset()
+    for _ in range(move.spec_task.max_steps):
+        observation, _, terminated, _, info = move.step(expert.act())
+        if terminated:
+            break
+    assert info["is_success"]  # the expert moved the cube: the pose follows it, the goal stays
+    _env_state_matches_the_sim(move, observation)
+    assert info["object_displacement"] > 0.03
+    np.testing.assert_allclose(observation["environment_state"][7:], goal)
+    # At the goal: the object's xy is the goal's within the task's tolerance.
+    assert np.linalg.norm(observation["environment_state"][:2] - goal[:2]) == pytest.approx(
+        info["position_error"], abs=1e-5
+    )
+
+    pot = SaiVLABimanualEnv("put_in_pot", 0, 16, 16, environment_state=True)
+    observation, _ = pot.reset(seed=3)
+    np.testing.assert_allclose(observation["environment_state"][7:], pot.data.mocap_pos[0], atol=1e-6)
+    assert "environment_state" not in SaiVLABimanualEnv("put_in_pot", 0, 16, 16).reset(seed=3)[0]
+    with pytest.raises(ValueError, match="needs an object task"):
+        SaiVLABimanualEnv("fold_cloth", 0, 16, 16, environment_state=True)
+
+
+def test_the_lerobot_env_config_maps_it_to_observation_environment_state():
+    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
+
+    config = SaiVLABimanualEnvConfig(task="move_by_distance", task_ids=[0], observation_height=16,
+                                     observation_width=16, environment_state=True)  # fmt: skip
+    assert env_to_policy_features(config)[OBS_ENV_STATE].shape == (10,)
+    vector_env = config.create_envs(1)["move_by_distance"][0]
+    observation, _ = vector_env.reset(seed=[0])
+    assert preprocess_observation(observation)[OBS_ENV_STATE].shape == (1, 10)
+    vector_env.close()
+    assert OBS_ENV_STATE not in env_to_policy_features(SaiVLABimanualEnvConfig(task="move_by_distance"))
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("envstate") / "dataset"
+    config = GeneratorConfig(root=root, tasks={"move_by_distance": [1]}, episodes_per_task=1, image_size=(32, 32),
+                             video=False, workers=1, environment_state=True)  # fmt: skip
+    meta = generate_dataset(config)
+    return root, meta
+
+
+def test_the_generator_records_the_environment_state_of_every_frame(generated, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_saivla.recording.generate import GeneratorConfig
+
+    root, meta = generated
+    dataset = LeRobotDataset("local/saivla_bimanual", root=root)
+    feature = dataset.meta.features["observation.environment_state"]
+    assert feature["names"] == list(ENVIRONMENT_STATE_NAMES) and tuple(feature["shape"]) == (10,)
+    env = SaiVLABimanualEnv("move_by_distance", 1, 32, 32, environment_state=True)
+    first, _ = env.reset(seed=meta["episodes"][0]["seed"])
+    np.testing.assert_allclose(dataset[0]["observation.environment_state"].numpy(), first["environment_state"])
+    last = dataset[len(dataset) - 1]["observation.environment_state"].numpy()
+    assert np.linalg.norm(last[:2] - first["environment_state"][:2]) > 0.03  # the recorded cube moved
+    with pytest.raises(ValueError, match="cloth"):
+        GeneratorConfig(root=tmp_path / "x", tasks={"fold_cloth": [0]}, environment_state=True)
+
+
+def _policy(root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_saivla import SaiVLAConfig
+    from tests.tiny_models import TINY_POLICY_OVERRIDES
+
+    dataset = LeRobotDataset(
+        "local/saivla_bimanual", root=root, delta_timestamps={"action": [i / 20 for i in range(4)]}
+    )
+    torch.manual_seed(0)
+    return make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta), dataset
+
+
+def test_saivla_reads_the_environment_state_as_its_own_token(generated):
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    policy, dataset = _policy(generated[0])
+    assert policy.env_state_dim == 10 and policy.cerebellum.env_state_projection is not None
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    frames = [dataset[i] for i in (0, 40, 120)]
+    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
+    batch["task"] = [f["task"] for f in frames]
+    batch = preprocessor(batch)
+    raw = torch.stack([f[OBS_ENV_STATE] for f in frames])
+    stats = dataset.meta.stats[OBS_ENV_STATE]
+    mean, std = (torch.as_tensor(stats[k], dtype=torch.float32) for k in ("mean", "std"))
+    torch.testing.assert_close(batch[OBS_ENV_STATE], (raw - mean) / (std + 1e-8))  # normalized as a state (MEAN_STD)
+    policy.train()
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and policy.cerebellum.env_state_projection.weight.grad.abs().sum() > 0
+    policy.eval()
+    with torch.no_grad():
+        context = policy._context_tokens(batch)
+        base = policy._chunk_logits(batch, context)
+        moved = policy._chunk_logits({**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE] + 1.0}, context)
+    assert not torch.allclose(base, moved)  # the token reaches the action queries
+    del batch[OBS_ENV_STATE]
+    with pytest.raises(ValueError, match="environment_state"):
+        policy.forward(batch)
+
+
+def test_saivla_eval_gives_the_env_state_to_checkpoints_that_read_it(generated, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.eval.runner import EvalConfig, PolicyDriver, evaluate, needs_environment_state
+    from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
+
+    meta = LeRobotDataset("local/saivla_bimanual", root=generated[0]).meta
+    act = ACTConfig(device="cpu", pretrained_backbone_weights=None, dim_model=32, n_heads=2, dim_feedforward=64,
+                    n_encoder_layers=1, n_decoder_layers=1, chunk_size=4, n_action_steps=4, latent_dim=8)  # fmt: skip
+    for name, config in (("saivla", SaiVLAConfig(**TINY_POLICY_OVERRIDES)), ("act", act)):
+        checkpoint = save_checkpoint(config, meta, tmp_path / name)
+        assert needs_environment_state(checkpoint)
+        results = evaluate(
+            EvalConfig(policy_path=str(checkpoint), output_dir=tmp_path / f"eval_{name}",
+                       suites={"move_by_distance": [1]}, runs=1, episodes=1, batch_size=1, image_size=(32, 32),
+                       episode_length=8),
+            progress=False,
+        )  # fmt: skip
+        assert results["tasks"]["move_by_distance/1"]["summary"]["success"]["n"] == 1
+        driver = PolicyDriver(checkpoint, "move_by_distance", (32, 32))
+        env = SaiVLABimanualEnv("move_by_distance", 1, 32, 32, environment_state=True)
+        observation, _ = env.reset(seed=0)
+        driver.reset()
+        assert driver.act(env, observation).shape == (16,)
