@@ -162,12 +162,16 @@ def test_a_hand_commanded_past_open_saturates_without_a_safety_intervention(env)
     past_open[HAND_INDEX["left"]] += 0.0005  # 0.5 mm past open, as an integrating executor commands it
     _, _, _, _, info = env.step(past_open)
     assert info["action_clamped"] and info["hand_saturated"] and not info["safety_clamped"]
+    assert not info["joint_limit_clamped"].any() and not info["speed_limit_clamped"].any()  # a hand: not a joint
     _, _, _, _, info = env.step(HOME_STATE)  # within range, within every bound
     assert not info["action_clamped"] and not info["hand_saturated"] and not info["safety_clamped"]
     beyond_limit = HOME_STATE.copy()
     beyond_limit[0] = ACTION_HIGH[0] + 0.1  # an arm joint past its limit (and far beyond one step): safety
     _, _, _, _, info = env.step(beyond_limit)
     assert info["safety_clamped"] and not info["hand_saturated"]
+    only_first = np.arange(16) == 0  # the report says which joint: the first, at its limit and its speed bound
+    np.testing.assert_array_equal(info["joint_limit_clamped"], only_first)
+    np.testing.assert_array_equal(info["speed_limit_clamped"], only_first)
 
 
 def test_workspace_guard_stops_an_arm_at_the_table_and_lets_everything_else_through(env):

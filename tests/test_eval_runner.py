@@ -6,10 +6,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_saivla import SaiVLAConfig
+from lerobot_saivla.envs.model import STATE_NAMES
 from lerobot_saivla.eval.runner import EPISODES_FILE, EvalConfig, PolicyDriver, evaluate
 from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
@@ -67,7 +69,15 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
         assert record["hand_saturation_rate"] * record["steps"] == pytest.approx(
             round(record["hand_saturation_rate"] * record["steps"])
         )
+        # Which dimension the safety clip held: a per-dimension rate, each a part of the safety interventions.
+        for key in ("joint_limit_rate_per_dim", "speed_limit_rate_per_dim"):
+            rates = np.array(record[key])
+            assert rates.shape == (16,) and np.all(rates <= record["intervention_rate"] + 1e-9)
+            np.testing.assert_allclose(rates * record["steps"], np.round(rates * record["steps"]), atol=1e-9)
+        assert record["joint_limit_rate_per_dim"][7] == record["joint_limit_rate_per_dim"][15] == 0  # hands: no
     assert task["summary"]["hand_saturation_rate"]["n"] == 2
+    clamps = task["summary"]["safety_clamps_per_dim"]
+    assert list(clamps["speed_limit_rate_per_dim"]) == list(STATE_NAMES)
     assert all(task["summary"][f"{name}_median"]["n"] == 2 for name in ("closest_approach", "object_moved",
                                                                          "object_lifted"))  # fmt: skip
     assert "| move_by_distance/1 | " in (output / "results.md").read_text().split("closest approach cm")[1]
@@ -76,7 +86,8 @@ def test_eval_cli_writes_reports_with_mean_and_std_and_resumes(dataset, tmp_path
     lines = (output / EPISODES_FILE).read_text().splitlines()
     kept = [line for line in lines if json.loads(line)["run"] == 0]
     older = json.loads(kept[0])  # as an evaluation before the safety / saturation split recorded it
-    del older["hand_saturation_rate"]
+    for key in ("hand_saturation_rate", "joint_limit_rate_per_dim", "speed_limit_rate_per_dim"):
+        del older[key]
     kept[0] = json.dumps(older)
     (output / EPISODES_FILE).write_text("\n".join(kept) + "\n" + '{"suite": "move_by_dis')  # and a cut line
     rerun = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV)
@@ -335,3 +346,19 @@ def test_roi_visibility_is_rendered_only_where_the_policy_decodes_and_changes_no
 
 def policy_chunk(checkpoint: Path) -> int:
     return int(json.loads((Path(checkpoint) / "config.json").read_text())["n_action_steps"])
+
+
+def test_the_report_names_the_dimensions_the_safety_clip_holds_most():
+    from lerobot_saivla.eval.runner import _clamp_lines, _clamps_per_dim
+
+    def episode(limit_dim, rate):
+        limits = [0.0] * 16
+        limits[limit_dim] = rate
+        return {"joint_limit_rate_per_dim": limits, "speed_limit_rate_per_dim": [0.005] * 16}
+
+    clamps = _clamps_per_dim([episode(3, 0.2), episode(3, 0.1), episode(9, 0.04), {"success": False}])  # + an old one
+    assert clamps["joint_limit_rate_per_dim"]["left_joint_4"] == pytest.approx(0.1)
+    assert clamps["joint_limit_rate_per_dim"]["right_joint_2"] == pytest.approx(0.04 / 3)
+    lines = _clamp_lines({"tasks": {"move_by_distance/2": {"summary": {"safety_clamps_per_dim": clamps}}}})
+    assert lines[-1] == "| move_by_distance/2 | left_joint_4 10.0, right_joint_2 1.3 | – |"  # largest first, ≥ 1 %
+    assert _clamp_lines({"tasks": {"put_in_pot/0": {"summary": {"safety_clamps_per_dim": {}}}}}) == []

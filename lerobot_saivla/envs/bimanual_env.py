@@ -20,7 +20,9 @@ NaN / inf or wrong-shape actions raise (or, with ``invalid_action="reject"``, ar
 divergence ends the episode with ``info["physics_diverged"]``. ``info["action_clamped"]``: any clip of the command;
 ``info["safety_clamped"]``: an arm joint clipped at its limit or any dimension at its speed bound (a safety event);
 ``info["hand_saturated"]``: a hand commanded past fully open / closed and clipped to it (a saturating actuator, not
-a safety event: a policy that integrates its gripper command keeps commanding "open" on an open hand).
+a safety event: a policy that integrates its gripper command keeps commanding "open" on an open hand);
+``info["joint_limit_clamped"]`` / ``info["speed_limit_clamped"]``: (16,) bool, which dimensions the safety clip
+held at a joint limit / at the speed bound on this step.
 
 Camera calibration (intrinsics K, extrinsics R, t in the OpenCV convention) is exposed by `camera_calibration`
 and in ``info["camera_calibration"]`` at reset, not as per-frame observations.
@@ -271,7 +273,9 @@ class SaiVLABimanualEnv(gym.Env):
 
     def step(self, action):
         flags = {"action_clamped": False, "action_rejected": False, "workspace_violation": False,
-                 "safety_clamped": False, "hand_saturated": False}  # fmt: skip
+                 "safety_clamped": False, "hand_saturated": False,
+                 "joint_limit_clamped": np.zeros(ACTION_DIM, dtype=bool),
+                 "speed_limit_clamped": np.zeros(ACTION_DIM, dtype=bool)}  # fmt: skip
         action = self._validated_action(action, flags)
         if action is not None:
             in_range = np.clip(action, ACTION_LOW, ACTION_HIGH)
@@ -281,6 +285,8 @@ class SaiVLABimanualEnv(gym.Env):
             flags["action_clamped"] = bool(np.any(np.abs(limited - action) > 1e-6))
             flags["safety_clamped"] = bool(np.any(range_clipped & ~HAND_DIMS) or np.any(speed_clipped))
             flags["hand_saturated"] = bool(np.any(range_clipped & HAND_DIMS))
+            flags["joint_limit_clamped"] = range_clipped & ~HAND_DIMS  # (16,) which arm joints hit a limit
+            flags["speed_limit_clamped"] = speed_clipped  # (16,) which dimensions hit their speed bound
             guarded = self._workspace_guard(limited)
             flags["workspace_violation"] = bool(np.any(guarded != limited))
             self._target = guarded.astype(np.float32)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lerobot_saivla.envs.model import ACTION_DIM
 from lerobot_saivla.eval.metrics import (
     compute_budget,
     compute_normalized_success,
@@ -267,6 +268,7 @@ def rollout_batch(
     targets = [[np.asarray(observation["agent_pos"][b], dtype=np.float64)] for b in range(n)]
     flags = [[] for _ in range(n)]  # per env and step: a safety intervention
     saturated = [[] for _ in range(n)]  # per env and step: a hand clipped at fully open / closed
+    clamp_steps = {key: np.zeros((n, ACTION_DIM)) for key in CLAMP_KEYS}  # per env and dim: steps held by the clip
     final = [None] * n
     progress = [{} for _ in range(n)]  # per env: the best progress short of success seen so far (PROGRESS_KEYS)
     _track_progress(progress, info, np.zeros(n, dtype=bool))
@@ -296,6 +298,8 @@ def rollout_batch(
             flags[b].append(bool(info["safety_clamped"][b] or info["workspace_violation"][b]
                                  or info["action_rejected"][b]))  # fmt: skip
             saturated[b].append(bool(info["hand_saturated"][b]))
+            for key in CLAMP_KEYS:
+                clamp_steps[key][b] += np.asarray(info[key][b], dtype=bool)
             if terminated[b] or truncated[b]:
                 done[b] = True
                 final[b] = {k: _item(info[k][b]) for k in ("is_success", "position_error", "orientation_error",
@@ -314,11 +318,20 @@ def rollout_batch(
                 "jerk": jerk(path, 1.0 / fps, joint_dims),
                 "intervention_rate": intervention_rate(flags[b]),
                 "hand_saturation_rate": intervention_rate(saturated[b]),
+                # Per dimension (STATE_NAMES order): fraction of steps the safety clip held it at a joint limit / at
+                # the speed bound.
+                **{name: (clamp_steps[key][b] / max(1, len(flags[b]))).tolist() for key, name in CLAMP_KEYS.items()},
                 **{k: end.get(k) for k in ("position_error", "orientation_error", "fold_error", "physics_diverged")},
                 **{name: progress[b].get(name) for name, _ in PROGRESS_KEYS.values()},
             }
         )
     return records
+
+
+CLAMP_KEYS = {  # env info key ((B, 16) bool every step) → episode record (per-dimension rate of steps)
+    "joint_limit_clamped": "joint_limit_rate_per_dim",
+    "speed_limit_clamped": "speed_limit_rate_per_dim",
+}
 
 
 PROGRESS_KEYS = {  # env info key (m, every step) → (episode record, how the episode's steps fold into it)
@@ -479,6 +492,7 @@ def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous
                        *(f"{key}_median" for key in MEDIAN_KEYS)]  # fmt: skip
             summary = {metric: mean_std([run[metric] for run in per_run.values()]) for metric in metrics}
             summary["error_distribution"] = _error_distribution(mine)
+            summary["safety_clamps_per_dim"] = _clamps_per_dim(mine)
             budget = compute["C_flops_per_s"]
             sr_cn = (
                 [compute_normalized_success(run["success"], budget) for run in per_run.values()] if budget > 0 else []
@@ -509,6 +523,19 @@ def _over(episodes: list[dict], key: str, statistic) -> float | None:
     """``statistic`` of ``key`` over the episodes that recorded it; None where none did."""
     values = [r[key] for r in episodes if r.get(key) is not None]
     return statistic(values) if values else None
+
+
+def _clamps_per_dim(episodes: list[dict]) -> dict:
+    """Per safety clip (joint limit, speed bound): {dimension name: mean over episodes of its rate of steps}, for
+    the episodes that recorded it (evaluations since the per-dimension split; empty before)."""
+    from lerobot_saivla.envs.model import STATE_NAMES
+
+    clamps = {}
+    for name in CLAMP_KEYS.values():
+        rates = [r[name] for r in episodes if r.get(name) is not None]
+        if rates:
+            clamps[name] = dict(zip(STATE_NAMES, np.mean(rates, axis=0).tolist(), strict=True))
+    return clamps
 
 
 def _error_distribution(episodes: list[dict]) -> dict:
@@ -569,6 +596,7 @@ def write_reports(output_dir: Path, results: dict) -> None:
             format_mean_std(task["summary"].get(f"{name}_median", {}), 100, 1) for name, _ in PROGRESS_KEYS.values()
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += _clamp_lines(results)
     latency = compute["latency"]
 
     def ms(role):
@@ -593,6 +621,25 @@ def write_reports(output_dir: Path, results: dict) -> None:
     ]
     atomic_write(output_dir / "results.md", lambda file: file.write("\n".join(lines) + "\n"))
     plot_results(output_dir, results)
+
+
+def _clamp_lines(results: dict, threshold: float = 0.01) -> list[str]:
+    """Markdown: per task, the dimensions the safety clip held on ≥ ``threshold`` of the steps (mean over
+    episodes), largest first — which joint runs into its limit, which one moves at its speed bound."""
+    lines = ["", "Safety clamps by dimension (% of steps, mean over episodes; ≥ 1 % shown):", "",
+             "| task | at a joint limit | at the speed bound |", "| --- | --- | --- |"]  # fmt: skip
+    rows = 0
+    for name, task in results["tasks"].items():
+        clamps = task["summary"].get("safety_clamps_per_dim") or {}
+        if not clamps:
+            continue
+        cells = []
+        for key in CLAMP_KEYS.values():
+            rates = sorted(clamps.get(key, {}).items(), key=lambda item: -item[1])
+            cells.append(", ".join(f"{dim} {100 * rate:.1f}" for dim, rate in rates if rate >= threshold) or "–")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        rows += 1
+    return lines if rows else []
 
 
 def plot_results(output_dir: Path, results: dict) -> None:
