@@ -109,7 +109,14 @@ def test_interrupted_recording_leaves_a_loadable_dataset(tmp_path):
 
     root = tmp_path / "dataset"
     process = subprocess.Popen(
-        _record_command(root, 50, 1.0), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV
+        _record_command(root, 50, 1.0),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+        # A shell without job control starts background jobs with SIGINT ignored, and an ignored signal stays ignored
+        # across exec: Python then installs no KeyboardInterrupt handler. Give the recorder Ctrl-C's default.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(process.stdout), daemon=True)  # never lets the pipe fill

@@ -85,6 +85,7 @@ def check_policy_path(path) -> str:
 
 def needs_environment_state(policy_path, revision: str | None = None) -> bool:
     """Whether the checkpoint's policy reads `observation.environment_state` (the env must then provide it)."""
+    import lerobot.policies  # noqa: F401  (registers LeRobot's own policy configs: act, diffusion, ...)
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.utils.constants import OBS_ENV_STATE
 
