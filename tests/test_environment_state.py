@@ -169,3 +169,5 @@ def test_saivla_eval_gives_the_env_state_to_checkpoints_that_read_it(generated, 
         observation, _ = env.reset(seed=0)
         driver.reset()
         assert driver.act(env, observation).shape == (16,)
+    with pytest.raises(FileNotFoundError, match="pretrained_model"):  # a wrong path: said before its config is read
+        PolicyDriver(tmp_path / "no_such_checkpoint", "move_by_distance", (32, 32))

@@ -219,7 +219,8 @@ class PolicyDriver:
                  policy_overrides: dict | None = None) -> None:  # fmt: skip
         from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
 
-        config = EvalConfig(policy_path=str(policy_path), output_dir=Path("unused"), suites={suite: [0]},
+        policy_path = check_policy_path(policy_path)  # a clear error for a wrong path before its config is read
+        config = EvalConfig(policy_path=policy_path, output_dir=Path("unused"), suites={suite: [0]},
                             device=device, policy_overrides=dict(policy_overrides or {}))  # fmt: skip
         env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
                                              observation_width=image_size[1],
