@@ -161,7 +161,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--n-action-steps", type=int, default=10, help="Actions executed before re-planning.")
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--episodes", type=int, default=10, help="Per task and run (seeds 1000·run + episode).")
-    parser.add_argument("--episode-length", type=int, default=None, help="Horizon override (smoke runs).")
+    parser.add_argument(
+        "--episode-length",
+        type=int,
+        default=None,
+        help="Horizon override of the MLP's episodes (smoke runs; the blind peer keeps the task's).",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output-dir", type=Path, default=Path(__file__).parent / "results")
     parser.add_argument("--name", default="state_bc")
