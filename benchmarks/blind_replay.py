@@ -58,20 +58,28 @@ def run_episode(suite: str, task_id: int, seed: int, actions: np.ndarray, env=No
     """Play a (T, D) target sequence open loop (holding its last target), returning the eval runner's metrics.
     ``env``: a `SaiVLABimanualEnv` of that task to reuse (reset here); default: a fresh one, closed after."""
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-    from lerobot_saivla.eval.runner import PROGRESS_KEYS, _track_progress
 
     own = env is None
     env = env or SaiVLABimanualEnv(suite, task_id, 16, 16)  # the observation is never looked at: tiny renders
-    _, info = env.reset(seed=seed)
+    result = run_controller(env, seed, lambda step, _: actions[min(step, len(actions) - 1)], env.spec_task.max_steps)
+    if own:
+        env.close()
+    return result
+
+
+def run_controller(env, seed: int, act, max_steps: int) -> dict:
+    """One episode of ``act(step, observation) -> (D,) target`` in ``env`` (reset here with ``seed``): success,
+    position error and the progress short of success, folded as `saivla eval` folds them."""
+    from lerobot_saivla.eval.runner import PROGRESS_KEYS, _track_progress
+
+    observation, info = env.reset(seed=seed)
     progress, running = [{}], np.zeros(1, dtype=bool)  # `saivla eval`'s progress fold, for one env
     _track_progress(progress, {key: [info[key]] for key in PROGRESS_KEYS if key in info}, running)
-    for step in range(env.spec_task.max_steps):
-        _, _, terminated, _, info = env.step(actions[min(step, len(actions) - 1)].astype(np.float32))
+    for step in range(max_steps):
+        observation, _, terminated, _, info = env.step(np.asarray(act(step, observation), dtype=np.float32))
         _track_progress(progress, {key: [info[key]] for key in PROGRESS_KEYS if key in info}, running)
         if terminated:
             break
-    if own:
-        env.close()
     return {"success": bool(info["is_success"]), "position_error": info.get("position_error"), **progress[0]}
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
-from blind_replay import _median, mean_trajectory, run_episode, task_actions
+from blind_replay import _median, mean_trajectory, run_controller, run_episode, task_actions
 from torch import nn
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -119,20 +119,14 @@ def train(model: StateMLP, frames: dict, steps: int, batch_size: int, lr: float,
 def run_closed_loop(model: StateMLP, env, task: int, seed: int, n_action_steps: int, max_steps: int) -> dict:
     """One episode: plan K targets from the observation, execute the first ``n_action_steps``, re-plan. Metrics as
     `saivla eval` folds them (success, position error, progress short of success)."""
-    from lerobot_saivla.eval.runner import PROGRESS_KEYS, _track_progress
+    plan = []
 
-    observation, info = env.reset(seed=seed)
-    progress, running = [{}], np.zeros(1, dtype=bool)
-    _track_progress(progress, {key: [info[key]] for key in PROGRESS_KEYS if key in info}, running)
-    plan = None
-    for step in range(max_steps):
+    def act(step: int, observation: dict) -> np.ndarray:
         if step % n_action_steps == 0:
-            plan = model.plan(observation["agent_pos"], observation["environment_state"], task)
-        observation, _, terminated, _, info = env.step(plan[step % n_action_steps].astype(np.float32))
-        _track_progress(progress, {key: [info[key]] for key in PROGRESS_KEYS if key in info}, running)
-        if terminated:
-            break
-    return {"success": bool(info["is_success"]), "position_error": info.get("position_error"), **progress[0]}
+            plan[:] = model.plan(observation["agent_pos"], observation["environment_state"], task)
+        return plan[step % n_action_steps]
+
+    return run_controller(env, seed, act, max_steps)
 
 
 def _row(suite: str, task_id: int, controller: str, results: list[dict], **extra) -> dict:

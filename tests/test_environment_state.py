@@ -144,6 +144,7 @@ def test_saivla_reads_the_environment_state_as_its_own_token(generated):
 
 
 def test_saivla_eval_gives_the_env_state_to_checkpoints_that_read_it(generated, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.act.configuration_act import ACTConfig
 
@@ -156,7 +157,7 @@ def test_saivla_eval_gives_the_env_state_to_checkpoints_that_read_it(generated, 
                     n_encoder_layers=1, n_decoder_layers=1, chunk_size=4, n_action_steps=4, latent_dim=8)  # fmt: skip
     for name, config in (("saivla", SaiVLAConfig(**TINY_POLICY_OVERRIDES)), ("act", act)):
         checkpoint = save_checkpoint(config, meta, tmp_path / name)
-        assert needs_environment_state(checkpoint)
+        assert needs_environment_state(PreTrainedConfig.from_pretrained(checkpoint))
         results = evaluate(
             EvalConfig(policy_path=str(checkpoint), output_dir=tmp_path / f"eval_{name}",
                        suites={"move_by_distance": [1]}, runs=1, episodes=1, batch_size=1, image_size=(32, 32),

@@ -83,13 +83,11 @@ def check_policy_path(path) -> str:
     return path
 
 
-def needs_environment_state(policy_path, revision: str | None = None) -> bool:
-    """Whether the checkpoint's policy reads `observation.environment_state` (the env must then provide it)."""
-    import lerobot.policies  # noqa: F401  (registers LeRobot's own policy configs: act, diffusion, ...)
-    from lerobot.configs.policies import PreTrainedConfig
+def needs_environment_state(policy_config) -> bool:
+    """Whether a policy (its config) reads `observation.environment_state`: the env must then provide it."""
     from lerobot.utils.constants import OBS_ENV_STATE
 
-    return OBS_ENV_STATE in (PreTrainedConfig.from_pretrained(policy_path, revision=revision).input_features or {})
+    return OBS_ENV_STATE in (policy_config.input_features or {})
 
 
 def load_policy(config: EvalConfig, env_config):
@@ -207,6 +205,8 @@ class PolicyDriver:
     """A checkpoint (saivla, ACT, …) driving one unwrapped `SaiVLABimanualEnv` step by step, processed exactly as
     `rollout_batch` processes a vector env (policy and env processors; the sim's ROI visibility where saivla decodes a
     chunk). Used where the policy shares an episode with something else (the expert taking over, DAgger labels).
+    A checkpoint that reads the environment state (`needs_environment_state`) needs an env built with
+    ``environment_state=True``.
 
     Args:
         policy_path: a `pretrained_model` folder or Hub id.
@@ -219,12 +219,10 @@ class PolicyDriver:
                  policy_overrides: dict | None = None) -> None:  # fmt: skip
         from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
 
-        policy_path = check_policy_path(policy_path)  # a clear error for a wrong path before its config is read
-        config = EvalConfig(policy_path=policy_path, output_dir=Path("unused"), suites={suite: [0]},
+        config = EvalConfig(policy_path=str(policy_path), output_dir=Path("unused"), suites={suite: [0]},
                             device=device, policy_overrides=dict(policy_overrides or {}))  # fmt: skip
         env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
-                                             observation_width=image_size[1],
-                                             environment_state=needs_environment_state(policy_path))  # fmt: skip
+                                             observation_width=image_size[1])  # fmt: skip
         self.policy, *self.processors = load_policy(config, env_config)
         self.roi_visibility = config.roi_occlusion and bool(getattr(self.policy, "use_roi", False))
 
@@ -373,13 +371,12 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     _check_settings(config)
     done = {(r["suite"], r["task_id"], r["run"], r["episode"]) for r in _repair(episodes_path)}
     joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
-    environment_state = needs_environment_state(check_policy_path(config.policy_path), config.revision)
     env_config = SaiVLABimanualEnvConfig(
         task=",".join(config.suites), observation_height=config.image_size[0],
         observation_width=config.image_size[1], episode_length=config.episode_length,
-        environment_state=environment_state,
     )  # fmt: skip
     policy, *processors = load_policy(config, env_config)
+    environment_state = needs_environment_state(policy.config)  # the envs below then provide it
     roi_visibility = config.roi_occlusion and bool(getattr(policy, "use_roi", False))
     probe = PolicyProbe(policy)
     jobs = [
