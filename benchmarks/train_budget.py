@@ -133,6 +133,8 @@ def train_command(args, name: str, variant: str, seed: int) -> list[str]:
             f"--dataset.root={args.dataset_root}", f"--output_dir={output}", f"--steps={args.max_steps}",
             f"--batch_size={args.batch_size}", "--num_workers=0", f"--save_freq={args.save_freq}", "--log_freq=50",
             f"--seed={seed}", "--wandb.enable=false", f"--job_name={name}"]  # fmt: skip
+    if args.amp:  # every variant: the same precision for saivla and its peer
+        command.append("--policy.use_amp=true")
     if variant in NEEDS_CACHE:  # policy settings of a first launch; a resumed run keeps its saved config
         command += [f"--policy.{field}={value}" for field, value in _pairs(args.saivla_train_override)]
     episodes = training_episodes(args)
@@ -508,7 +510,7 @@ def report(args, state: dict) -> None:
         "",
         f"Command: `{command_line()}`  ",
         f"Dataset `{args.dataset_root}`; training budget {args.budget_cpu_min:g} CPU-minutes per run (one thread, "
-        f"batch {args.batch_size}; {budget_line}). "
+        f"batch {args.batch_size}{', bf16 autocast' * args.amp}; {budget_line}). "
         + (f"Stage-A cache built once in {state['cache']['wall_s'] / 60:.1f} min. " if state["cache"] else "")
         + f"Evaluation: {args.runs} runs × {args.episodes} episodes per task and seed, 256² main view; mean ± std "
         "over (seed, run) pairs."
@@ -561,6 +563,13 @@ def main() -> None:
     parser.add_argument("--parallel", type=int, default=2, help="Trainings / evaluations at a time.")
     parser.add_argument("--max-steps", type=int, default=100_000, help="lerobot-train --steps (the budget stops it).")
     parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument(
+        "--amp",
+        action="store_true",
+        help="Train every variant with bf16 autocast on the CPU (--policy.use_amp=true; saivla's CPU "
+        "preset step ~1.6x faster, benchmarks/results/train_step.md). Evaluation follows the "
+        "checkpoint's setting, as lerobot-eval does.",
+    )
     parser.add_argument("--save-freq", type=int, default=250)
     parser.add_argument("--tasks", nargs="+", default=["put_in_pot:0,1,2", "move_by_distance:0,1,2"])
     parser.add_argument("--train-on-eval-tasks", action="store_true",

@@ -4,7 +4,9 @@ same batches, one thread. This is what sets how many steps a CPU budget buys.
 
 Variants: ``saivla`` (the CPU preset as shipped), ``saivla_attention_dropout`` (the same with
 ``--policy.attention_dropout=0.1``: attention dropout forces PyTorch's math attention path on CPU; it was the
-default before the fused-kernel change), ``saivla_roi_off`` and ``act`` (LeRobot ACT as `train_budget.py` trains it).
+default before the fused-kernel change), ``saivla_roi_off``, ``saivla_bf16`` / ``act_bf16`` (``--policy.use_amp=true``:
+the forward under bf16 autocast, as `lerobot-train` runs it through Accelerate), ``saivla_small`` (the preset at half
+width and depth: d 128, 2 + 2 layers, no dropout) and ``act`` (LeRobot ACT as `train_budget.py` trains it).
 Reported: CPU seconds per step of this process (`time.process_time`, so other jobs on the machine do not inflate it),
 wall seconds, and each variant's ratio to ACT.
 
@@ -34,7 +36,32 @@ os.environ.setdefault("SVT_LOG", "1")
 from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
 from train_budget import BIN, CPU_PRESET, VARIANTS
 
-EXTRA = {"saivla_attention_dropout": ("saivla", ["--policy.attention_dropout=0.1"])}
+SMALL = [
+    "--policy.dim_model=128",
+    "--policy.dim_feedforward=512",
+    "--policy.n_layers=2",
+    "--policy.dropout=0",
+    "--policy.vision_dim=128",
+    "--policy.vision_layers=2",
+    "--policy.vision_heads=2",
+]
+EXTRA = {
+    "saivla_attention_dropout": ("saivla", ["--policy.attention_dropout=0.1"]),
+    "saivla_bf16": ("saivla", ["--policy.use_amp=true"]),
+    "saivla_small": ("saivla", SMALL),
+    "act_bf16": ("act", ["--policy.use_amp=true"]),
+}
+
+
+DESCRIPTIONS = {
+    "saivla": "the CPU preset (`configs/policy/saivla_cpu.json`)",
+    "saivla_attention_dropout": "attention dropout 0.1 (Cerebellum, its ViT, ROI fusion, Pons): CPU math attention",
+    "saivla_roi_off": "without the wrist ROIs",
+    "saivla_bf16": "bf16 autocast (`--policy.use_amp=true`)",
+    "saivla_small": "d 128, 2 Cerebellum + 2 ViT layers, ViT width 128, no dropout",
+    "act": "LeRobot ACT (no pretrained backbone)",
+    "act_bf16": "ACT under bf16 autocast",
+}
 
 
 def prepare_dataset(args) -> None:
@@ -89,7 +116,8 @@ def measure(args, variant: str) -> dict:
     cpu, wall = [], []
     for index, batch in enumerate(batches):
         cpu_start, wall_start = time.process_time(), time.perf_counter()
-        loss, _ = policy.forward(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.policy.use_amp):  # as Accelerate's bf16 mode
+            loss, _ = policy.forward(batch)
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
@@ -106,8 +134,9 @@ def main() -> None:
     parser.add_argument("--dataset-root", type=Path, default=None)
     parser.add_argument("--repo-id", default="local/saivla_train_step")
     parser.add_argument("--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "saivla_train_step")
-    parser.add_argument("--variants", nargs="+", default=["saivla", "saivla_attention_dropout", "saivla_roi_off",
-                                                          "act"], choices=sorted({*VARIANTS, *EXTRA}))  # fmt: skip
+    parser.add_argument("--variants", nargs="+", choices=sorted({*VARIANTS, *EXTRA}),
+                        default=["saivla", "saivla_attention_dropout", "saivla_roi_off", "saivla_bf16", "saivla_small",
+                                 "act", "act_bf16"])  # fmt: skip
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--steps", type=int, default=6)
@@ -132,13 +161,15 @@ def main() -> None:
         f"after {args.warmup} warm-up steps, same batches for every variant. torch {torch.__version__}, "
         f"{os.cpu_count()} CPUs on the machine. CPU s = this process's CPU time (robust to other jobs).",
         "",
-        "| variant | trainable params | CPU s / step | wall s / step | CPU time vs ACT |",
-        "| --- | --- | --- | --- | --- |",
+        "| variant | what | trainable params | CPU s / step | ms / sample | wall s / step | CPU time vs ACT (fp32) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for variant, row in results.items():
         ratio = f"{row['cpu_s_per_step'] / reference['cpu_s_per_step']:.2f}×" if reference else "–"
-        lines.append(f"| {variant} | {row['trainable_parameters'] / 1e6:.1f} M | {row['cpu_s_per_step']:.2f} | "
-                     f"{row['wall_s_per_step']:.2f} | {ratio} |")  # fmt: skip
+        lines.append(f"| {variant} | {DESCRIPTIONS[variant]} | {row['trainable_parameters'] / 1e6:.1f} M | "
+                     f"{row['cpu_s_per_step']:.2f} | "
+                     f"{1000 * row['cpu_s_per_step'] / args.batch_size:.0f} | {row['wall_s_per_step']:.2f} | "
+                     f"{ratio} |")  # fmt: skip
     payload = {"command": command_line(), "torch": torch.__version__, "batch_size": args.batch_size,
                "results": results}  # fmt: skip
     write_report(args.output_dir, "train_step", payload, "\n".join(lines) + "\n")

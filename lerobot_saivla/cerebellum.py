@@ -216,8 +216,9 @@ class ParaCATHead(nn.Module):
         self.proj = nn.Linear(dim, 3)
 
     def forward(self, z: Tensor) -> Tensor:
-        """z: (B, K, D, d) → logits (B, K, D, 3)."""
-        return self.proj(z)
+        """z: (B, K, D, d) → logits (B, K, D, 3), float32 also under bf16 autocast (`--policy.use_amp`): the loss and
+        the executor's thresholds read the probabilities."""
+        return self.proj(z).float()
 
 
 class Cerebellum(nn.Module):
@@ -276,7 +277,7 @@ class Cerebellum(nn.Module):
         if num_rois:  # wrist ROIs (paper §ROI): shared ViT, own modality, main-view tokens cross-attend to them
             from lerobot_saivla.roi import ROIFusion
 
-            self.roi_fusion = ROIFusion(dim_model, n_heads, num_rois, dropout)
+            self.roi_fusion = ROIFusion(dim_model, n_heads, num_rois, attention_dropout)
 
     def _modality(self, name: str) -> Tensor:
         return self.modality_embeddings[MODALITIES.index(name)]

@@ -65,13 +65,17 @@ class SaiVLAConfig(PreTrainedConfig):
         n_heads: attention heads of the Cerebellum transformer (paper: 8).
         n_layers: L, depth of the encoder-only Cerebellum transformer (paper: 6).
         dim_feedforward: feed-forward width of the Cerebellum transformer blocks.
-        dropout: dropout in the Cerebellum transformer (residual and feed-forward paths).
-        attention_dropout: dropout on the attention weights of the Cerebellum and its ViT. 0 (default) keeps
+        dropout: dropout in the Cerebellum transformer (residual and feed-forward paths) and the Pons GLU.
+        attention_dropout: dropout on the attention weights of the Cerebellum, its ViT and ROI fusion, and the Pons
+            cross-layer attention. 0 (default) keeps
             PyTorch's fused attention kernels; with dropout on the weights CPU attention falls back to the math
             path (`benchmarks/train_step.py`: a CPU-preset training step ~1.2x slower at 0.1).
         image_size: (H, W) of the main view fed to the Cerebellum ViT (paper: 1028x800 resized to 256x256).
         patch_size: ViT patch size (paper: 16).
         use_roi: use the two geometry-tied wrist ROIs when calibration is available (ablation A2 turns it off).
+        use_environment_state: read `observation.environment_state` (privileged object state) as a second state
+            token when the dataset has it; false drops it from the input features (a vision-only policy trained on
+            a dataset recorded with ``--environment-state``).
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
         roi_calibration: the main camera's calibration (K, R, t, width, height) the wrist ROIs are projected
             with; filled from the dataset's ``meta/saivla.json`` when ``use_roi`` and saved. Without it (datasets
@@ -195,6 +199,7 @@ class SaiVLAConfig(PreTrainedConfig):
     freeze_text_encoder: bool = True  # paper default: frozen
     text_max_length: int = 32  # instruction tokens fed to the Cerebellum
     use_roi: bool = True  # two geometry-tied wrist ROIs when calibration exists (ablation A2: off)
+    use_environment_state: bool = True  # read observation.environment_state when the dataset has it
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
     roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved
     roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
@@ -358,7 +363,10 @@ class SaiVLAConfig(PreTrainedConfig):
 
     def validate_features(self) -> None:
         """The policy needs an `action` output and at least one camera; the state and the environment state
-        (`observation.environment_state`, a second state token) are optional."""
+        (`observation.environment_state`, a second state token) are optional. With ``use_environment_state``
+        false the environment state is removed from the input features (so from the saved config too)."""
+        if not self.use_environment_state and self.input_features and OBS_ENV_STATE in self.input_features:
+            self.input_features = {k: v for k, v in self.input_features.items() if k != OBS_ENV_STATE}
         action = self.action_feature
         if action is None:
             raise ValueError(

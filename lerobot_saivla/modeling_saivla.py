@@ -144,6 +144,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             config.pons_num_context_tokens,
             config.n_heads,
             config.dropout,
+            attention_dropout=config.attention_dropout,
         )
         text_encoder = CerebellumTextEncoder(
             config.text_encoder_id, frozen=config.freeze_text_encoder, max_length=config.text_max_length

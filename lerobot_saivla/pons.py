@@ -43,7 +43,10 @@ class PonsAdapter(nn.Module):
         dim_model: d, the width of the context tokens (the Cerebellum's width).
         num_context_tokens: Nc (paper: 24).
         n_heads: heads of the cross-layer attention.
-        dropout: dropout in the fusion blocks.
+        dropout: dropout in the GLU feed-forward (residual path).
+        attention_dropout: dropout on the cross-layer attention weights. 0 (default) keeps PyTorch's fused attention
+            kernel; with dropout on the weights CPU attention falls back to the math path (the CPU preset's Pons
+            forward + backward took ~2x as long with 0.1).
     """
 
     def __init__(
@@ -53,6 +56,7 @@ class PonsAdapter(nn.Module):
         num_context_tokens: int = 24,
         n_heads: int = 8,
         dropout: float = 0.0,
+        attention_dropout: float = 0.0,
     ) -> None:
         super().__init__()
         if not layer_dims:
@@ -63,7 +67,9 @@ class PonsAdapter(nn.Module):
         self.layer_embeddings = nn.Parameter(torch.zeros(len(self.layer_dims), dim_model))
         self.glu = PonsGLU(dim_model, 2 * dim_model, dropout)
         self.fusion_norm = nn.LayerNorm(dim_model)
-        self.cross_layer_attention = nn.MultiheadAttention(dim_model, n_heads, dropout=dropout, batch_first=True)
+        self.cross_layer_attention = nn.MultiheadAttention(
+            dim_model, n_heads, dropout=attention_dropout, batch_first=True
+        )
         self.queries = nn.Parameter(torch.randn(num_context_tokens, dim_model) / math.sqrt(dim_model))
         self.key_projection = nn.Linear(dim_model, dim_model)  # W_k
         self.value_projection = nn.Linear(dim_model, dim_model)  # W_v

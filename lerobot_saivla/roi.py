@@ -133,11 +133,11 @@ class ROIFusion(torch.nn.Module):
     to the main view). The ROI tokens are also returned, to be placed among the visual tokens of the sequence.
     """
 
-    def __init__(self, dim: int, n_heads: int, num_rois: int = 2, dropout: float = 0.0) -> None:
+    def __init__(self, dim: int, n_heads: int, num_rois: int = 2, attention_dropout: float = 0.0) -> None:
         super().__init__()
         self.query_norm = torch.nn.LayerNorm(dim)
         self.key_norm = torch.nn.LayerNorm(dim)
-        self.attention = torch.nn.MultiheadAttention(dim, n_heads, dropout=dropout, batch_first=True)
+        self.attention = torch.nn.MultiheadAttention(dim, n_heads, dropout=attention_dropout, batch_first=True)
         self.modality_embedding = torch.nn.Parameter(torch.randn(dim) * 0.02)
         self.roi_embeddings = torch.nn.Parameter(torch.zeros(num_rois, dim))
 

@@ -99,7 +99,7 @@ def test_the_generator_records_the_environment_state_of_every_frame(generated, t
         GeneratorConfig(root=tmp_path / "x", tasks={"fold_cloth": [0]}, environment_state=True)
 
 
-def _policy(root):
+def _policy(root, **overrides):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy
 
@@ -110,7 +110,7 @@ def _policy(root):
         "local/saivla_bimanual", root=root, delta_timestamps={"action": [i / 20 for i in range(4)]}
     )
     torch.manual_seed(0)
-    return make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta), dataset
+    return make_policy(SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides}), ds_meta=dataset.meta), dataset
 
 
 def test_saivla_reads_the_environment_state_as_its_own_token(generated):
@@ -141,6 +141,31 @@ def test_saivla_reads_the_environment_state_as_its_own_token(generated):
     del batch[OBS_ENV_STATE]
     with pytest.raises(ValueError, match="environment_state"):
         policy.forward(batch)
+
+
+def test_use_environment_state_false_trains_a_vision_only_policy_on_the_same_dataset(generated, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_saivla.eval.runner import needs_environment_state
+
+    policy, dataset = _policy(generated[0], use_environment_state=False)
+    assert policy.env_state_dim == 0 and policy.cerebellum.env_state_projection is None
+    assert OBS_ENV_STATE not in policy.config.input_features and OBS_ENV_STATE in dataset.meta.features
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    frames = [dataset[i] for i in (0, 40)]
+    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
+    batch["task"] = [f["task"] for f in frames]
+    batch = preprocessor(batch)
+    policy.eval()
+    with torch.no_grad():
+        context = policy._context_tokens(batch)
+        base = policy._chunk_logits(batch, context)
+        moved = policy._chunk_logits({**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE] + 1.0}, context)
+    torch.testing.assert_close(base, moved)  # the column is in the batch but never read
+    policy.save_pretrained(tmp_path / "vision_only")
+    assert not needs_environment_state(PreTrainedConfig.from_pretrained(tmp_path / "vision_only"))
 
 
 def test_saivla_eval_gives_the_env_state_to_checkpoints_that_read_it(generated, tmp_path):

@@ -87,23 +87,30 @@ def test_resume_continues_from_the_checkpoint(trained):
     assert _optimizer_step(output / "checkpoints" / "000006") == 6
 
 
-def test_checkpoint_loads_like_lerobot_eval_and_predicts_actions(trained):
+def _load_like_lerobot_eval(model_dir: Path, dataset_root: Path):
+    """config, policy, (preprocessor, postprocessor), dataset frame 3 and its observation as a batch of one, loaded
+    as `lerobot-eval` loads a checkpoint."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()  # as lerobot-eval does before it parses the checkpoint's config
-    base, output = trained
-    model_dir = output / "checkpoints" / "000004" / "pretrained_model"
     config = PreTrainedConfig.from_pretrained(model_dir)
     config.pretrained_path = model_dir
-    dataset = LeRobotDataset("local/saivla_tiny", root=base / "dataset")
+    dataset = LeRobotDataset("local/saivla_tiny", root=dataset_root)
     policy = make_policy(config, ds_meta=dataset.meta)
-    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(model_dir))
     frame = dataset[3]
     observation = {k: v[None] for k, v in frame.items() if k.startswith("observation.")}
     observation["task"] = [frame["task"]]
+    return config, policy, make_pre_post_processors(config, pretrained_path=str(model_dir)), frame, observation
+
+
+def test_checkpoint_loads_like_lerobot_eval_and_predicts_actions(trained):
+    base, output = trained
+    config, policy, (preprocessor, postprocessor), frame, observation = _load_like_lerobot_eval(
+        output / "checkpoints" / "000004" / "pretrained_model", base / "dataset"
+    )
     policy.reset()
     actions = []
     for _ in range(6):
@@ -113,3 +120,39 @@ def test_checkpoint_loads_like_lerobot_eval_and_predicts_actions(trained):
     # Targets stay within one ternary step per control step of the measured state.
     step = torch.tensor(config.tokenizer_calibration["step"])
     assert ((actions[0][0] - frame["observation.state"]).abs() <= step + 1e-6).all()
+
+
+def test_bf16_autocast_training_and_evaluation_on_cpu(tmp_path):
+    """`--policy.use_amp=true` trains saivla under bf16 autocast on the CPU (Accelerate's mixed precision, as
+    `train_budget.py --amp` runs it); the checkpoint keeps the setting and `saivla eval`'s inference context turns
+    autocast on for it, as `lerobot-eval` does, with float32 ParaCAT logits and actions."""
+    import re
+
+    from lerobot_saivla.eval.runner import inference_context
+
+    make_tiny_dataset(tmp_path / "dataset", num_episodes=1, episode_length=12)
+    result = _run(
+        [
+            "--policy.type=saivla", "--policy.push_to_hub=false", "--policy.use_amp=true",
+            "--dataset.repo_id=local/saivla_tiny", f"--dataset.root={tmp_path / 'dataset'}",
+            f"--output_dir={tmp_path / 'out'}", "--wandb.enable=false", "--steps=2", "--save_freq=2", "--log_freq=1",
+            "--batch_size=2", "--num_workers=0", *_policy_flags(),
+        ]
+    )  # fmt: skip
+    losses = [float(value) for value in re.findall(r" loss:([0-9.e+-]+)", result.stdout + result.stderr)]
+    assert len(losses) == 2 and all(0 < loss < 10 for loss in losses)
+    config, policy, (preprocessor, postprocessor), _, observation = _load_like_lerobot_eval(
+        tmp_path / "out" / "checkpoints" / "000002" / "pretrained_model", tmp_path / "dataset"
+    )
+    assert config.use_amp
+    policy.reset()
+    with inference_context(policy):
+        assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        batch = preprocessor(dict(observation))
+        logits = policy._chunk_logits(batch, policy._context_tokens(batch))  # (1, K, D, 3)
+        chunk = policy.predict_action_chunk(batch)
+        action = postprocessor(policy.select_action(batch))
+    assert not torch.is_autocast_enabled("cpu")
+    assert logits.dtype == torch.float32 and torch.isfinite(logits).all()
+    assert chunk.dtype == torch.float32 and torch.isfinite(chunk).all()
+    assert action.dtype == torch.float32 and action.shape == (1, 4) and torch.isfinite(action).all()

@@ -77,6 +77,12 @@ def test_forward_returns_a_finite_loss_and_leaves_the_batch_unchanged(policy, da
             assert batch[key] == value, key
 
 
+def test_attention_dropout_reaches_the_pons_not_the_residual_dropout(dataset):
+    policy = _policy(dataset, dropout=0.3, attention_dropout=0.1)
+    assert policy.pons.cross_layer_attention.dropout == 0.1 and policy.pons.glu.dropout.p == 0.3
+    assert _policy(dataset, dropout=0.3).pons.cross_layer_attention.dropout == 0.0
+
+
 def test_only_pons_and_cerebellum_train_and_the_loss_decreases_on_one_batch(dataset):
     policy = _policy(dataset)
     batch = _batch(dataset, policy)

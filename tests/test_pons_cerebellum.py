@@ -158,6 +158,29 @@ def test_attention_dropout_is_its_own_setting_and_off_by_default():
     assert torch.allclose(noisy.eval()(x), noisy(x))  # off at inference
 
 
+def test_pons_and_roi_fusion_take_attention_dropout_not_residual_dropout():
+    """The Pons GLU and the Cerebellum keep `dropout` on their residual paths, but attention weights (Pons cross-layer
+    attention, ROI fusion) are dropped only with `attention_dropout`: at 0 a training forward of the Pons is
+    deterministic when its GLU dropout is off, so CPU attention keeps its fused kernel."""
+    from lerobot_saivla.roi import ROIFusion
+
+    torch.manual_seed(0)
+    states, mask = [torch.randn(2, 7, 12) for _ in range(3)], torch.ones(2, 7, dtype=torch.bool)
+    pons = PonsAdapter([12, 12, 12], dim_model=16, num_context_tokens=5, n_heads=2, dropout=0.5).train()
+    assert pons.cross_layer_attention.dropout == 0.0 and pons.glu.dropout.p == 0.5
+    quiet = PonsAdapter([12, 12, 12], dim_model=16, num_context_tokens=5, n_heads=2).train()
+    torch.testing.assert_close(quiet(states, mask), quiet(states, mask))
+    noisy = PonsAdapter([12, 12, 12], 16, 5, n_heads=2, attention_dropout=0.5).train()
+    assert not torch.allclose(noisy(states, mask), noisy(states, mask))
+    assert ROIFusion(16, 2, attention_dropout=0.3).attention.dropout == 0.3
+    cerebellum = Cerebellum(
+        action_dim=2, chunk_size=2, state_dim=0, num_views=1, dim_model=16, n_heads=2, n_layers=1,
+        dim_feedforward=32, dropout=0.4, image_size=(32, 32), patch_size=8, vision_dim=8, vision_layers=1,
+        vision_heads=2, text_dim=0, num_rois=2, attention_dropout=0.2,
+    )  # fmt: skip
+    assert cerebellum.roi_fusion.attention.dropout == 0.2
+
+
 def test_wrist_rois_are_tokenized_on_their_own_patch_grid():
     """A 16² ROI gives (16/8)² = 4 tokens with the ViT's positions interpolated, not the 16 of a resized 32² view."""
     torch.manual_seed(0)

@@ -8,6 +8,7 @@ breakdown) to the output folder.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -196,6 +197,17 @@ def decodes_next_step(policy) -> bool:
     return bool(getattr(executor, "needs_chunk", True))
 
 
+def inference_context(policy) -> contextlib.ExitStack:
+    """`torch.inference_mode`, plus autocast on the policy's device when its config asks for mixed precision
+    (``use_amp``), as `lerobot-eval` runs a policy: a checkpoint trained with ``--policy.use_amp=true`` is evaluated
+    at the precision it was trained in."""
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.inference_mode())
+    if getattr(policy.config, "use_amp", False):
+        stack.enter_context(torch.autocast(device_type=torch.device(policy.config.device or "cpu").type))
+    return stack
+
+
 def batch_of_one(observation: dict) -> dict:
     """One env's observation → a batch of one (nested dicts kept)."""
     return {key: batch_of_one(value) if isinstance(value, dict) else value[None] for key, value in observation.items()}
@@ -229,16 +241,16 @@ class PolicyDriver:
     def reset(self) -> None:
         self.policy.reset()
 
-    @torch.inference_mode()
     def act(self, env, observation: dict) -> np.ndarray:
         """The (16,) target the policy sends for ``observation`` (``env``'s latest)."""
         preprocessor, postprocessor, env_pre, env_post = self.processors
         info = {}
         if self.roi_visibility and decodes_next_step(self.policy):
             info["roi_visibility"] = env.hand_visibility()[None]  # (1, 2)
-        batch = policy_inputs(batch_of_one(observation), [env.task_description], info, preprocessor, env_pre)
-        action = env_post({"action": postprocessor(self.policy.select_action(batch))})["action"]
-        return action[0].to("cpu").numpy().astype(np.float32)
+        with inference_context(self.policy):
+            batch = policy_inputs(batch_of_one(observation), [env.task_description], info, preprocessor, env_pre)
+            action = env_post({"action": postprocessor(self.policy.select_action(batch))})["action"]
+        return action[0].to("cpu", torch.float32).numpy()
 
 
 def rollout_batch(
@@ -280,10 +292,10 @@ def rollout_batch(
         if roi_visibility and (logging_step or decodes_next_step(policy)):
             info = {**info, "roi_visibility": np.stack(env.call("hand_visibility"))}  # (B, 2)
         batch = policy_inputs(observation, list(env.call("task_description")), info, preprocessor, env_pre)
-        with torch.inference_mode():
+        with inference_context(policy):
             action = policy.select_action(batch)
         action = env_post({"action": postprocessor(action)})["action"]
-        action = action.to("cpu").numpy()
+        action = action.to("cpu", torch.float32).numpy()  # float32 also from a bf16-autocast policy
         if logging_step:
             image = np.asarray(observation["pixels"]["main"][0])
             rois = (batch[ROI_BOXES_KEY][0], batch[ROI_CONFIDENCE_KEY][0]) if ROI_BOXES_KEY in batch else None
