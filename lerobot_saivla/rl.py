@@ -106,7 +106,7 @@ class CerebellumRL:
 
     def __init__(self, config: RLConfig) -> None:
         from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
-        from lerobot_saivla.eval.runner import EvalConfig, load_policy
+        from lerobot_saivla.eval.runner import EvalConfig, load_policy, needs_environment_state
 
         self.config = config
         eval_config = EvalConfig(policy_path=config.policy_path, output_dir=config.output_dir, device=config.device)
@@ -116,6 +116,7 @@ class CerebellumRL:
             raise ValueError(f"Cerebellum-only RL fine-tunes saivla checkpoints; {config.policy_path} is "
                              f"{self.policy.config.type!r}.")  # fmt: skip
         self.policy.eval()  # no dropout; gradients still flow into the trainable parameters
+        self.environment_state = needs_environment_state(self.policy.config)  # privileged-state checkpoints
         self.reference = copy.deepcopy(self.policy.cerebellum).requires_grad_(False)  # the BC policy, for the KL
         self.parameters = trainable_parameters(self.policy, config.head_only)
         self.optimizer = torch.optim.AdamW(self.parameters, lr=config.learning_rate, weight_decay=0.0)
@@ -127,7 +128,8 @@ class CerebellumRL:
         from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 
         height, width = self.config.image_size
-        return [SaiVLABimanualEnv(self.config.suite, task_id, height, width) for _ in range(self.config.num_envs)]
+        return [SaiVLABimanualEnv(self.config.suite, task_id, height, width, environment_state=self.environment_state)
+                for _ in range(self.config.num_envs)]  # fmt: skip
 
     def _batch(self, observations: list[dict], envs: list, tasks: list[str]) -> dict:
         """The policy's batch at a chunk boundary; an ROI policy also gets each hand's visibility, rendered here
@@ -136,6 +138,8 @@ class CerebellumRL:
 
         stacked = {"pixels": {"main": np.stack([o["pixels"]["main"] for o in observations])},
                    "agent_pos": np.stack([o["agent_pos"] for o in observations])}  # fmt: skip
+        if self.environment_state:
+            stacked["environment_state"] = np.stack([o["environment_state"] for o in observations])
         info = {"roi_visibility": np.stack([env.hand_visibility() for env in envs])} if self.policy.use_roi else {}
         return policy_inputs(stacked, tasks, info, self.preprocessor, self.env_pre)
 

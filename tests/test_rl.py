@@ -100,6 +100,29 @@ def test_head_only_rl_changes_only_the_paracat_head(checkpoint, tmp_path):
     assert changed and all(key.startswith("head.") for key in changed)
 
 
+def test_rl_feeds_the_environment_state_to_a_checkpoint_that_reads_it(tmp_path):
+    """A BC checkpoint trained with the privileged object pose (`--environment-state` data) is fine-tuned in envs
+    that report it; the token's projection is part of the Cerebellum and trains with it."""
+    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
+
+    root = tmp_path / "dataset"
+    generate_dataset(GeneratorConfig(root=root, tasks={"move_by_distance": [0]}, episodes_per_task=1,
+                                     image_size=(32, 32), video=False, workers=1, environment_state=True))  # fmt: skip
+    dataset = LeRobotDataset("local/saivla_bimanual", root=root)
+    torch.manual_seed(0)
+    policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta)
+    assert policy.env_state_dim == 10
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    for part in (policy, preprocessor, postprocessor):
+        part.save_pretrained(tmp_path / "bc")
+    trainer = CerebellumRL(_config(tmp_path / "bc", tmp_path / "rl", iterations=1))
+    assert trainer.environment_state
+    before = trainer.policy.cerebellum.env_state_projection.weight.detach().clone()
+    (entry,) = trainer.run(progress=False)
+    assert np.isfinite(entry["loss"])
+    assert not torch.equal(trainer.policy.cerebellum.env_state_projection.weight, before)
+
+
 def test_factorised_log_probs_and_kl():
     logits = torch.randn(2, 3, 4, 3)
     decisions = torch.randint(0, 3, (2, 3, 4))
