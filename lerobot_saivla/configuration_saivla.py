@@ -67,9 +67,9 @@ class SaiVLAConfig(PreTrainedConfig):
         dim_feedforward: feed-forward width of the Cerebellum transformer blocks.
         dropout: dropout in the Cerebellum transformer (residual and feed-forward paths) and the Pons GLU.
         attention_dropout: dropout on the attention weights of the Cerebellum, its ViT and ROI fusion, and the Pons
-            cross-layer attention. 0 (default) keeps
-            PyTorch's fused attention kernels; with dropout on the weights CPU attention falls back to the math
-            path (`benchmarks/train_step.py`: a CPU-preset training step ~1.2x slower at 0.1).
+            cross-layer attention. 0 (default) keeps PyTorch's fused attention kernels; with dropout on the weights
+            CPU attention falls back to the math path (`benchmarks/train_step.py`: a CPU-preset training step ~1.35x
+            slower at 0.1).
         image_size: (H, W) of the main view fed to the Cerebellum ViT (paper: 1028x800 resized to 256x256).
         patch_size: ViT patch size (paper: 16).
         use_roi: use the two geometry-tied wrist ROIs when calibration is available (ablation A2 turns it off).

@@ -46,7 +46,7 @@ class PonsAdapter(nn.Module):
         dropout: dropout in the GLU feed-forward (residual path).
         attention_dropout: dropout on the cross-layer attention weights. 0 (default) keeps PyTorch's fused attention
             kernel; with dropout on the weights CPU attention falls back to the math path (the CPU preset's Pons
-            forward + backward took ~2x as long with 0.1).
+            forward took ~2x as long with 0.1, a whole training step ~4 % longer).
     """
 
     def __init__(
