@@ -113,20 +113,55 @@ def measure(args, variant: str) -> dict:
         batches.append(preprocessor(raw))
         if len(batches) == args.warmup + args.steps:
             break
-    cpu, wall = [], []
+    modules = forward_timers(policy)
+    cpu, wall, phases = [], [], {"forward": [], "backward": [], "optimizer": []}
     for index, batch in enumerate(batches):
+        for timer in modules.values():
+            timer["step"] = 0.0
         cpu_start, wall_start = time.process_time(), time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.policy.use_amp):  # as Accelerate's bf16 mode
             loss, _ = policy.forward(batch)
+        forward_end = time.process_time()
         loss.backward()
+        backward_end = time.process_time()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         if index >= args.warmup:
             cpu.append(time.process_time() - cpu_start)
             wall.append(time.perf_counter() - wall_start)
+            for phase, seconds in zip(phases, (forward_end - cpu_start, backward_end - forward_end,
+                                               time.process_time() - backward_end), strict=True):  # fmt: skip
+                phases[phase].append(seconds)
+            for timer in modules.values():
+                timer["steps"].append(timer["step"])
     parameters = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     return {"cpu_s_per_step": statistics.median(cpu), "wall_s_per_step": statistics.median(wall),
-            "steps": len(cpu), "trainable_parameters": parameters}  # fmt: skip
+            "steps": len(cpu), "trainable_parameters": parameters,
+            "phase_cpu_s": {phase: statistics.median(values) for phase, values in phases.items()},
+            "forward_cpu_s_by_module": {name: statistics.median(t["steps"]) for name, t in modules.items()},
+            }  # fmt: skip
+
+
+def forward_timers(policy) -> dict[str, dict]:
+    """CPU time of each saivla part's forward per step (Pons, Cerebellum ViT on the main view and the ROIs, ROI
+    fusion, Cerebellum blocks), through forward hooks; {} for other policies."""
+    from torch.nn import ModuleList
+
+    parts = {"pons": getattr(policy, "pons", None)}
+    cerebellum = getattr(policy, "cerebellum", None)
+    if cerebellum is not None:
+        parts |= {"vit": cerebellum.vit, "roi_fusion": cerebellum.roi_fusion, "cerebellum_blocks": cerebellum.blocks}
+    timers = {}
+    for name, module in parts.items():
+        if module is None:
+            continue
+        timer = timers[name] = {"step": 0.0, "steps": [], "start": []}
+        blocks = list(module) if isinstance(module, ModuleList) else [module]
+        for block in blocks:
+            block.register_forward_pre_hook(lambda *_, t=timer: t["start"].append(time.process_time()))
+            block.register_forward_hook(lambda *_, t=timer: t.__setitem__("step", t["step"] + time.process_time()
+                                                                          - t["start"].pop()))  # fmt: skip
+    return timers
 
 
 def main() -> None:
@@ -141,6 +176,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--output-dir", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--name", default="train_step", help="Report file stem in --output-dir.")
     args = parser.parse_args()
     args.work_dir.mkdir(parents=True, exist_ok=True)
     prepare_dataset(args)
@@ -170,9 +206,18 @@ def main() -> None:
                      f"{row['cpu_s_per_step']:.2f} | "
                      f"{1000 * row['cpu_s_per_step'] / args.batch_size:.0f} | {row['wall_s_per_step']:.2f} | "
                      f"{ratio} |")  # fmt: skip
+    lines += ["", "Where the CPU time of a step goes (medians; forward parts measured with forward hooks):", "",
+              "| variant | forward s | backward s | optimizer s | forward: Pons | ViT | ROI fusion | Cerebellum "
+              "blocks |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for variant, row in results.items():
+        parts = row["forward_cpu_s_by_module"]
+        lines.append(f"| {variant} | " + " | ".join(f"{row['phase_cpu_s'][p]:.2f}" for p in ("forward", "backward",
+                     "optimizer")) + " | " + " | ".join(f"{parts[p]:.3f}" if p in parts else "–" for p in
+                     ("pons", "vit", "roi_fusion", "cerebellum_blocks")) + " |")  # fmt: skip
     payload = {"command": command_line(), "torch": torch.__version__, "batch_size": args.batch_size,
                "results": results}  # fmt: skip
-    write_report(args.output_dir, "train_step", payload, "\n".join(lines) + "\n")
+    write_report(args.output_dir, args.name, payload, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
