@@ -119,11 +119,12 @@ def train(model: StateMLP, frames: dict, steps: int, batch_size: int, lr: float,
 def run_closed_loop(model: StateMLP, env, task: int, seed: int, n_action_steps: int, max_steps: int) -> dict:
     """One episode: plan K targets from the observation, execute the first ``n_action_steps``, re-plan. Metrics as
     `saivla eval` folds them (success, position error, progress short of success)."""
-    plan = []
+    plan = None  # (K, D) targets of the latest plan
 
     def act(step: int, observation: dict) -> np.ndarray:
+        nonlocal plan
         if step % n_action_steps == 0:
-            plan[:] = model.plan(observation["agent_pos"], observation["environment_state"], task)
+            plan = model.plan(observation["agent_pos"], observation["environment_state"], task)
         return plan[step % n_action_steps]
 
     return run_controller(env, seed, act, max_steps)

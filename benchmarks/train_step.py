@@ -57,6 +57,7 @@ DESCRIPTIONS = {
     "saivla": "the CPU preset (`configs/policy/saivla_cpu.json`)",
     "saivla_attention_dropout": "attention dropout 0.1 (Cerebellum, its ViT, ROI fusion, Pons): CPU math attention",
     "saivla_roi_off": "without the wrist ROIs",
+    "saivla_soft_labels": "labels smoothed over 5 steps (`--policy.label_window=5`)",
     "saivla_bf16": "bf16 autocast (`--policy.use_amp=true`)",
     "saivla_small": "d 128, 2 Cerebellum + 2 ViT layers, ViT width 128, no dropout",
     "act": "LeRobot ACT (no pretrained backbone)",
