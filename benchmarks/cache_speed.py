@@ -5,7 +5,7 @@ weights (timing only); plus Stage-A build time and cache size per episode.
 The policy is the CPU preset (configs/policy/saivla_cpu.json) with the Cerebrum swapped in. A step is forward +
 backward + AdamW update; the live step also runs the Cerebrum (under no_grad, as in training without a cache).
 
-    python benchmarks/cache_speed.py --output-dir benchmarks/results
+    python -m benchmarks.cache_speed --output-dir benchmarks/results
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+from benchmarks.report import BENCHMARK_RESULTS, CPU_PRESET, command_line, write_report
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -79,7 +79,7 @@ def make_random_cerebrum(directory: Path, text: dict, vision: dict) -> tuple[Pat
 def policy_config(cerebrum_id: str, **overrides):
     from lerobot_saivla.configuration_saivla import SaiVLAConfig
 
-    preset = json.loads(Path(__file__).parents[1].joinpath("configs/policy/saivla_cpu.json").read_text())["policy"]
+    preset = json.loads(CPU_PRESET.read_text())["policy"]
     preset.pop("type")
     preset = {k: tuple(v) if isinstance(v, list) else v for k, v in preset.items()}
     return SaiVLAConfig(**{**preset, "cerebrum_model_id": cerebrum_id, **overrides})
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--cerebrums", nargs="*", default=list(RANDOM_CEREBRUMS), help="Random-weight configurations to time."
     )
-    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--output-dir", type=Path, default=BENCHMARK_RESULTS)
     args = parser.parse_args(argv)
     torch.set_num_threads(os.cpu_count() or 1)
     from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID

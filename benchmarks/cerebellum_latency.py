@@ -8,7 +8,7 @@ decisions, so its cost per forward is what execute-and-reuse amortises over K co
 for the CPU preset and the paper defaults. Latency is the median of repeated runs after warm-up (torch threads
 fixed); FLOPs come from torch's FlopCounterMode on the math attention path (the fused CPU kernels count 0).
 
-    python benchmarks/cerebellum_latency.py --output-dir benchmarks/results
+    python -m benchmarks.cerebellum_latency --output-dir benchmarks/results
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ import time
 from pathlib import Path
 
 import torch
-from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmarks.report import BENCHMARK_RESULTS, command_line, write_report
 from lerobot_saivla.cerebellum import Cerebellum
 from lerobot_saivla.pons import PonsAdapter
 
@@ -223,7 +223,7 @@ def to_markdown(report: dict) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--output-dir", type=Path, default=BENCHMARK_RESULTS)
     parser.add_argument("--presets", nargs="*", choices=list(PRESETS), default=None)
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--action-dim", type=int, default=16)

@@ -4,7 +4,7 @@ with LeRobot's gym-aloha (ViperX meshes, one 480×640 camera) as the peer when a
 One core: the process is pinned to CPU 0 and Mesa's llvmpipe renders with one thread (LP_NUM_THREADS=1).
 gym-aloha pins mujoco < 3.9 and so lives in its own venv (`--aloha-python`); it runs pinned the same way.
 
-    python benchmarks/env_speed.py --aloha-python /path/to/aloha_venv/bin/python --output-dir benchmarks/results
+    python -m benchmarks.env_speed --aloha-python /path/to/aloha_venv/bin/python --output-dir benchmarks/results
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+from benchmarks.report import BENCHMARK_RESULTS, command_line, write_report
 
 os.environ["LP_NUM_THREADS"] = "1"
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -41,7 +41,7 @@ def measure(height: int, width: int, steps: int, wrist_cameras: bool = False) ->
     import numpy as np
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-    from lerobot_saivla.envs.model import HOME_STATE
+    from lerobot_saivla.robot.model import HOME_STATE
 
     env = SaiVLABimanualEnv("put_in_pot", 0, height, width, wrist_cameras=wrist_cameras)
     env.reset(seed=0)
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--aloha-python", default=None, help="A Python with gym-aloha installed (the peer).")
-    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--output-dir", type=Path, default=BENCHMARK_RESULTS)
     args = parser.parse_args(argv)
     os.sched_setaffinity(0, {0})
     import mujoco

@@ -3,7 +3,7 @@
 
 Seeds are drawn from the generators' range (≥ 1 000 000), disjoint from evaluation seeds.
 
-    python benchmarks/expert_success.py --seeds 20 --output-dir benchmarks/results
+    python -m benchmarks.expert_success --seeds 20 --output-dir benchmarks/results
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+from benchmarks.report import BENCHMARK_RESULTS, command_line, write_report
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -29,25 +29,27 @@ from lerobot_saivla.envs.tasks import TASKS
 def run_task(suite: str, task_id: int, seeds: int) -> dict:
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.rollout import run_episode
 
     env = SaiVLABimanualEnv(suite, task_id, 16, 16)
+    expert = None
+
+    def plan(env) -> None:  # after each reset: a fresh expert plans the new scene
+        nonlocal expert
+        expert = ScriptedExpert(env)
+        expert.reset()
+
     episodes = []
     for index in range(seeds):
         seed = EVAL_SEED_LIMIT + 10_000 * task_id + index
-        env.reset(seed=seed)
-        expert = ScriptedExpert(env)
-        expert.reset()
-        info, steps = {}, 0
-        while steps < env.spec_task.max_steps:
-            _, _, terminated, _, info = env.step(expert.act())
-            steps += 1
-            if terminated:
-                break
+        episode = run_episode(env, lambda env, observation, step: expert.act(), seed,
+                              max_steps=env.spec_task.max_steps, reset=plan)  # fmt: skip
+        info = episode.info
         episodes.append(
             {
                 "seed": seed,
                 "success": bool(info["is_success"]),
-                "steps": steps,
+                "steps": episode.steps,
                 "position_error": info.get("position_error"),
                 "orientation_error": info.get("orientation_error"),
                 "fold_error": info.get("fold_error"),
@@ -109,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="Rerun only --suites and keep the other suites' rows of the existing JSON (their command is kept too).",
     )
-    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--output-dir", type=Path, default=BENCHMARK_RESULTS)
     parser.add_argument(
         "--render-only", action="store_true", help="Rewrite the Markdown from the existing JSON, run nothing."
     )

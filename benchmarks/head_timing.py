@@ -6,7 +6,7 @@ policy (the optional `bench` extra) as external references. Matched conditions: 
 batch, trunk depth / width and observation tokens. Median of repeated runs; FLOPs (torch's flop counter, math
 attention) and token counts beside each latency; training steps/s at a matched batch.
 
-    python benchmarks/head_timing.py --output-dir benchmarks/results
+    python -m benchmarks.head_timing --output-dir benchmarks/results
 """
 
 from __future__ import annotations
@@ -21,13 +21,12 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
 
+from benchmarks.report import BENCHMARK_RESULTS, CPU_PRESET, command_line, write_report
 from lerobot_saivla.cerebellum import Cerebellum
 from lerobot_saivla.eval.flops import count_flops
 from lerobot_saivla.eval.heads import IterativeActionHead, PerStepParaCAT
 
-PRESET = Path(__file__).parents[1] / "configs/policy/saivla_cpu.json"
 ACTION_DIM, TEXT_TOKENS, TEXT_DIM = 16, 32, 384  # sim D; MiniLM tokens (encoded once per task, outside the head)
 
 
@@ -133,10 +132,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--train-batch", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--steps", type=int, default=10, help="Integration / denoising steps of the iterative heads.")
-    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--output-dir", type=Path, default=BENCHMARK_RESULTS)
     args = parser.parse_args(argv)
     torch.set_num_threads(os.cpu_count() or 1)
-    policy = json.loads(PRESET.read_text())["policy"]
+    policy = json.loads(CPU_PRESET.read_text())["policy"]
     trunk = make_trunk(policy)
     context, views, text, state = inputs(policy, args.batch)
     prefix_tokens = trunk.observation_prefix(context, views, text, state)[0].shape[1]

@@ -2,7 +2,7 @@
 `lerobot-record` with the `saivla_sim` robot and the `saivla_expert` teleoperator (paced at the 20 Hz control rate),
 same task, same 256² main view, same machine, in one run. Both write a LeRobotDataset v3 with images (no video).
 
-    python benchmarks/recording_speed.py --output-dir benchmarks/results
+    python -m benchmarks.recording_speed --output-dir benchmarks/results
 """
 
 from __future__ import annotations
@@ -12,15 +12,13 @@ import json
 import os
 import platform
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
+from benchmarks.report import BENCHMARK_RESULTS, BIN, command_line, write_report
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-BIN = Path(sys.executable).parent
 
 
 def _frames(root: Path) -> int:
@@ -66,7 +64,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=8, help="Generator episodes (about 260 frames each).")
     parser.add_argument("--record-seconds", type=float, default=30.0, help="Length of the lerobot-record episode.")
     parser.add_argument("--size", type=int, default=256)
-    parser.add_argument("--output-dir", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--output-dir", type=Path, default=BENCHMARK_RESULTS)
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         rows = [

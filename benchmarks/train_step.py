@@ -1,20 +1,21 @@
-"""CPU cost of one Stage-B training step (forward + backward + AdamW) of the policies `train_budget.py` compares,
-through the real LeRobot path: `make_dataset` → `make_policy` → the policy's preprocessor → `policy.forward`, on the
+"""CPU cost of one Stage-B training step (forward + backward + AdamW) of the training variants (`VARIANTS`: the
+`lerobot-train` flags of each policy, which `experiments/train_budget.py` trains under one CPU budget), through the
+real LeRobot path: `make_dataset` → `make_policy` → the policy's preprocessor → `policy.forward`, on the
 same batches, one thread. This is what sets how many steps a CPU budget buys.
 
 Variants: ``saivla`` (the CPU preset as shipped), ``saivla_attention_dropout`` (the same with
 ``--policy.attention_dropout=0.1``: attention dropout forces PyTorch's math attention path on CPU; it was the
 default before the fused-kernel change), ``saivla_roi_off``, ``saivla_bf16`` / ``act_bf16`` (``--policy.use_amp=true``:
 the forward under bf16 autocast, as `lerobot-train` runs it through Accelerate), ``saivla_small`` (the preset at half
-width and depth: d 128, 2 + 2 layers, no dropout) and ``act`` (LeRobot ACT as `train_budget.py` trains it).
+width and depth: d 128, 2 + 2 layers, no dropout) and ``act`` (LeRobot ACT as `experiments/train_budget.py` trains it).
 Reported: CPU seconds per step of this process (`time.process_time`, so other jobs on the machine do not inflate it),
 wall seconds, and each variant's ratio to ACT.
 
 Without ``--dataset-root`` a small 256² dataset (2 episodes of move_by_distance/0) is generated with `saivla generate`
 and its Stage-A cache built in ``--work-dir``.
 
-    python benchmarks/train_step.py --output-dir benchmarks/results
-    python benchmarks/train_step.py --dataset-root /work/runs/standard_256 --repo-id local/saivla_standard \
+    python -m benchmarks.train_step --output-dir benchmarks/results
+    python -m benchmarks.train_step --dataset-root $RUNS/standard_256 --repo-id local/saivla_standard \
         --output-dir benchmarks/results
 """
 
@@ -29,13 +30,27 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("SVT_LOG", "1")
+from benchmarks.report import BENCHMARK_RESULTS, BIN, CPU_PRESET, command_line, write_report
 
-from _report import command_line, write_report  # benchmarks/_report.py (the script's directory)
-from train_budget import BIN, CPU_PRESET, VARIANTS
 
+def _saivla(args, extra=()) -> list[str]:
+    return [f"--config_path={CPU_PRESET}", f"--policy.cerebrum_cache={args.work_dir / 'cache'}", *extra]
+
+
+VARIANTS = {
+    "saivla": lambda args: _saivla(args),
+    "saivla_roi_off": lambda args: _saivla(args, ["--policy.use_roi=false"]),
+    "saivla_soft_labels": lambda args: _saivla(args, ["--policy.label_window=5"]),
+    "act": lambda args: [
+        "--policy.type=act",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null",
+    ],
+}
+"""Training variant → its policy flags of `lerobot-train` (``args.work_dir``: where the Stage-A cache is)."""
+NEEDS_CACHE = {"saivla", "saivla_roi_off", "saivla_soft_labels"}
+"""The variants that train on a Stage-A cache (``<work-dir>/cache``)."""
 SMALL = [
     "--policy.dim_model=128",
     "--policy.dim_feedforward=512",
@@ -166,6 +181,9 @@ def forward_timers(policy) -> dict[str, dict]:
 
 
 def main() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("SVT_LOG", "1")
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset-root", type=Path, default=None)
     parser.add_argument("--repo-id", default="local/saivla_train_step")
@@ -176,7 +194,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--steps", type=int, default=6)
-    parser.add_argument("--output-dir", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--output-dir", type=Path, default=BENCHMARK_RESULTS)
     parser.add_argument("--name", default="train_step", help="Report file stem in --output-dir.")
     args = parser.parse_args()
     args.work_dir.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,9 @@ Subcommands:
     demo       the whole system end to end: sim data → Stage-A cache → lerobot-train → evaluation → report.
     rl         Cerebellum-only reinforcement learning in the sim from a behaviour-cloned checkpoint.
     publish    push a checkpoint folder (weights, config, processors, our model card, an evaluation) to the Hub.
+
+Each subcommand imports its module when it runs (the only function-level imports of the package's own modules),
+so ``saivla --help`` and LeRobot's plugin discovery never load the sim, the VLM or the training stack.
 """
 
 from __future__ import annotations

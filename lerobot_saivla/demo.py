@@ -24,6 +24,12 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from lerobot_saivla.cache.build import build_cache
+from lerobot_saivla.configuration_saivla import load_policy_preset, preset_path
+from lerobot_saivla.eval.runner import EvalConfig, evaluate, format_mean_std, write_reports
+from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
+from lerobot_saivla.utils.io import atomic_write, atomic_write_json
+
 STATE_FILE = "demo_state.json"
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
@@ -137,8 +143,6 @@ def _load_state(config: DemoConfig) -> dict:
 
 
 def _save_state(config: DemoConfig, state: dict) -> None:
-    from lerobot_saivla.recording.meta import atomic_write_json
-
     atomic_write_json(config.output_dir / STATE_FILE, state)
 
 
@@ -175,14 +179,10 @@ _STAGE_TITLES = {
 
 
 def _policy_config(config: DemoConfig):
-    from lerobot_saivla.configuration_saivla import load_policy_preset, preset_path
-
     return load_policy_preset(preset_path(config.preset), config.policy_overrides)
 
 
 def _run_data(config: DemoConfig) -> dict:
-    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
-
     tasks, per_suite = parse_task_list(config.tasks)
     generator = GeneratorConfig(
         root=config.dataset_root,
@@ -207,8 +207,6 @@ def _run_data(config: DemoConfig) -> dict:
 
 
 def _run_cache(config: DemoConfig) -> dict:
-    from lerobot_saivla.cache.build import build_cache
-
     manifest = build_cache(_policy_config(config), config.dataset_root, config.cache_dir, repo_id="local/saivla_demo")
     if not manifest["complete"]:
         raise RuntimeError(f"The Stage-A cache in {config.cache_dir} is incomplete; rerun `saivla demo` to resume.")
@@ -220,8 +218,6 @@ def _run_cache(config: DemoConfig) -> dict:
 def train_command(config: DemoConfig, resume: bool = True) -> list[str]:
     """The `lerobot-train` command of the train stage; with ``resume``, after a kill, the one that continues from
     the last checkpoint."""
-    from lerobot_saivla.configuration_saivla import preset_path
-
     bin_dir = Path(sys.executable).parent
     if resume and (config.checkpoint / "train_config.json").is_file():
         return [str(bin_dir / "lerobot-train"), f"--config_path={config.checkpoint / 'train_config.json'}",
@@ -289,8 +285,6 @@ def read_losses(log_path: Path, log_freq: int) -> list[tuple[int, float]]:
 
 
 def _run_eval(config: DemoConfig) -> dict:
-    from lerobot_saivla.eval.runner import EvalConfig, evaluate, write_reports
-    from lerobot_saivla.recording.generate import parse_task_list
 
     suites, _ = parse_task_list(config.tasks)
     eval_config = EvalConfig(
@@ -311,8 +305,6 @@ def _run_eval(config: DemoConfig) -> dict:
 
 
 def _run_report(config: DemoConfig, state: dict, command: str) -> dict:
-    from lerobot_saivla.eval.runner import format_mean_std
-    from lerobot_saivla.recording.meta import atomic_write, atomic_write_json
 
     stages = state["stages"]
     results = json.loads(Path(stages["eval"]["results"]).read_text())

@@ -35,7 +35,7 @@ chunk's decisions say how to move from where the robot is. At every chunk the ex
 dimension's target back to within ``reanchor_tolerance``·δ of the measured state (a clamp, not a reset), and
 integrates from there. Arm joints use 0 by default: the target restarts on the measured state, as the labels do;
 integrating on the last command instead adds the tracking lag twice (the labels already catch it up), which the
-ternary oracle measures as the largest loss of the interface (`benchmarks/ternary_oracle.py`). Grippers use
+ternary oracle measures as the largest loss of the interface (`experiments/ternary_oracle.py`). Grippers use
 ``gripper_reanchor_tolerance`` (5δ): a closed hand holding an object stays open by the object's width, and a reset
 would release the squeeze at every chunk; the clamp keeps up to 5δ of it and bounds the wind-up. The EMA's debt
 (the α/(1-α)·u it would still execute) is cancelled too (``restart_ema``): it is in the new chunk's labels, which
@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from lerobot_saivla.validation import check_finite, check_shape
+from lerobot_saivla.utils.validation import check_finite, check_shape
 
 DECODINGS: tuple[str, ...] = ("hysteresis", "sigma_delta")
 """Ways `TernaryExecutor` turns a step's class probabilities into a decision (see the module docstring)."""

@@ -16,47 +16,41 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from lerobot.configs.types import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_saivla.cache.build import prompt_fields_for
-from lerobot_saivla.cache.identity import cadence_frames
+from lerobot_saivla.cache.identity import cache_identity, cadence_frames, identity_differences
+from lerobot_saivla.cache.store import CacheError, CacheReader
+from lerobot_saivla.calibration import calibrate_config, state_denormalization
 from lerobot_saivla.cerebellum import Cerebellum, CerebellumTextEncoder
-from lerobot_saivla.cerebrum.model import FrozenCerebrum, read_cerebrum_text_config
+from lerobot_saivla.cerebrum.model import FrozenCerebrum
+from lerobot_saivla.cerebrum.prompts import prompt_fields_for
+from lerobot_saivla.checkpoint import HUB_DOWNLOAD_KWARGS, resolve_checkpoint
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
 from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
+from lerobot_saivla.model_card import render_model_card, train_command_from_config
 from lerobot_saivla.pons import PonsAdapter
 from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
-from lerobot_saivla.tokenizer import (
-    TernaryActionTokenizer,
-    TernaryCalibration,
-    calibrate_ternary_tokenizer,
-    infer_dim_kinds,
-)
-from lerobot_saivla.validation import check_finite
+from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
+from lerobot_saivla.utils.validation import check_finite
 
 logger = logging.getLogger(__name__)
 
 TASK = "task"
 INDEX = "index"  # global frame index: LeRobot's preprocessor keeps it (it drops frame_index)
 ACTION_IS_PAD = "action_is_pad"
-_EPS = 1e-8  # LeRobot's normalizer epsilon, to undo its normalization exactly
 
 
 def _stored_trust_remote_code(folder: Path) -> bool:
     return bool(json.loads((Path(folder) / "config.json").read_text()).get("cerebrum_trust_remote_code"))
-
-
-def read_cerebrum_hidden_size(model_id: str, revision: str | None, trust_remote_code: bool) -> int:
-    """Width of the VLM's hidden states from its config file alone (no weights are loaded)."""
-    return int(read_cerebrum_text_config(model_id, revision, trust_remote_code).hidden_size)
 
 
 def executor_config(config: SaiVLAConfig, conservative: bool = False) -> ExecutorConfig:
@@ -111,8 +105,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 "are per-step deltas, set --policy.delta_actions=true."
             )
 
-        if config.tokenizer_calibration is None:
-            config.tokenizer_calibration = self._calibrate(dataset_meta).to_dict()
+        calibrate_config(config, dataset_meta)  # what the policy learns from its dataset, where still unset
         calibration = TernaryCalibration.from_dict(config.tokenizer_calibration)
         if calibration.action_dim != self.action_dim:
             raise ValueError(
@@ -121,22 +114,15 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.tokenizer = TernaryActionTokenizer(calibration)
         self.register_buffer("class_weights", torch.tensor(calibration.class_weights, dtype=torch.float32))
         self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))  # τ schedule, survives resume
-        self._register_state_stats(dataset_stats)
-
-        if config.prompt_fields is None and getattr(dataset_meta, "root", None) is not None:
-            from lerobot_saivla.cache.build import load_prompt_table
-
-            config.prompt_fields = load_prompt_table(dataset_meta.root)
-        # A checkpoint trained on a cache is evaluated elsewhere, where the cache folder may not exist: it is then
-        # only needed (and its absence an error) when a batch carries dataset frame indices, i.e. in training.
-        self.use_roi = self._resolve_roi(dataset_meta)
-        self._cache = None
-        if config.cerebrum_cache and Path(config.cerebrum_cache).exists():
-            self._cache = self._open_cache()
-        if config.cerebrum_hidden_size is None:
-            config.cerebrum_hidden_size = read_cerebrum_hidden_size(
-                config.cerebrum_model_id, config.cerebrum_revision, config.cerebrum_trust_remote_code
-            )
+        # Undo the preprocessor's state normalization: the tokenizer and the executor work in physical units.
+        state_shift, state_scale = state_denormalization(config, dataset_stats, self.state_dim)
+        self.register_buffer("state_shift", state_shift)
+        self.register_buffer("state_scale", state_scale)
+        self.use_roi = self._roi_usable()
+        # The Stage-A cache is opened on the first batch that carries dataset frame indices (`use_cache`).
+        self._cache: CacheReader | None = None
+        self._cache_interval: int | None = None
+        self._live_features = False  # `use_cache(False)`: never open the cache
         n_cerebrum_layers = len(config.cerebrum_layer_indices or config.cerebrum_layer_fractions)
         self.pons = PonsAdapter(
             [config.cerebrum_hidden_size] * n_cerebrum_layers,
@@ -187,66 +173,12 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     # Construction helpers.
 
-    def _calibrate(self, dataset_meta) -> TernaryCalibration:
-        config = self.config
-        kinds = infer_dim_kinds(config.action_feature_names, self.action_dim, config.action_dim_kinds)
-        root = getattr(dataset_meta, "root", None)
-        if root is None:
-            raise ValueError(
-                "The ternary tokenizer is calibrated from the dataset's episodes, but no dataset metadata was "
-                "given. Build the policy with `make_policy(cfg, ds_meta=...)` (lerobot-train does), load a "
-                "checkpoint, or set `tokenizer_calibration` in the config."
-            )
-        from lerobot_saivla.dataset_io import load_episode_columns
-
-        keys = [ACTION] if config.delta_actions else [ACTION, OBS_STATE]
-        episodes = load_episode_columns(root, keys)
-        calibration = calibrate_ternary_tokenizer(
-            [a.float() for a in episodes[ACTION]],
-            None if config.delta_actions else [s.float() for s in episodes[OBS_STATE]],
-            kinds,
-            joint_step_deg=config.joint_step_deg,
-            cartesian_step_mm=config.cartesian_step_mm,
-            gripper_step=config.gripper_step,
-            delta_actions=config.delta_actions,
-            class_weight_min=config.class_weight_min,
-            class_weight_max=config.class_weight_max,
-            chunk_size=config.chunk_size,
-            smoothing_window=config.tokenizer_smoothing_window,
-        )
-        logger.info("Calibrated the ternary tokenizer on %d episodes from %s", len(episodes[ACTION]), root)
-        return calibration
-
-    def _register_state_stats(self, dataset_stats) -> None:
-        """Buffers that undo the preprocessor's state normalization (the executor integrates in physical units)."""
-        width = max(self.state_dim, 1)
-        shift, scale = torch.zeros(width), torch.ones(width)
-        mode = self.config.normalization_mapping.get("STATE", NormalizationMode.IDENTITY)
-        stats = (dataset_stats or {}).get(OBS_STATE)
-        if self.state_dim and stats is not None and mode is not NormalizationMode.IDENTITY:
-            as_tensor = {k: torch.as_tensor(v, dtype=torch.float32).flatten() for k, v in stats.items()}
-            if mode is NormalizationMode.MEAN_STD:
-                shift, scale = as_tensor["mean"], as_tensor["std"] + _EPS
-            elif mode is NormalizationMode.MIN_MAX:  # x_norm = 2 (x - min) / (max - min) - 1
-                span = (as_tensor["max"] - as_tensor["min"]).clamp_min(_EPS)
-                shift, scale = as_tensor["min"] + span / 2, span / 2
-            else:
-                raise ValueError(f"SaiVLA undoes MEAN_STD, MIN_MAX or IDENTITY state normalization, not {mode}.")
-        self.register_buffer("state_shift", shift)
-        self.register_buffer("state_scale", scale)
-
-    def _resolve_roi(self, dataset_meta) -> bool:
-        """Wrist ROIs are on when asked for, the state is the bimanual sim's 16-D one (forward kinematics) and the
-        main camera is calibrated (from the config, else the dataset's meta/saivla.json); otherwise off, logged."""
+    def _roi_usable(self) -> bool:
+        """Wrist ROIs are on when asked for, the main camera is calibrated (`calibrate_config`) and the state is the
+        bimanual sim's 16-D one (its forward kinematics); otherwise off, logged."""
         config = self.config
         if not config.use_roi:
             return False
-        if config.roi_calibration is None and getattr(dataset_meta, "root", None) is not None:
-            from lerobot_saivla.recording.meta import load_saivla_meta
-            from lerobot_saivla.roi import roi_calibration_from_meta
-
-            camera = self.image_keys[0].removeprefix("observation.images.")
-            config.roi_calibration = roi_calibration_from_meta(load_saivla_meta(dataset_meta.root), camera)
         if config.roi_calibration is None or self.state_dim != 16:
             logger.info(
                 "SaiVLA: wrist ROIs are off (no main-camera calibration in the dataset meta, or a state other than "
@@ -255,12 +187,24 @@ class SaiVLAPolicy(PreTrainedPolicy):
             return False
         return True
 
-    def _open_cache(self):
-        """The Stage-A cache, after checking it was built for exactly this Cerebrum configuration."""
-        from lerobot_saivla.cache.identity import cache_identity, identity_differences
-        from lerobot_saivla.cache.store import CacheError, CacheReader
+    @property
+    def cache(self) -> CacheReader | None:
+        """The Stage-A cache the Cerebrum features come from, or None (live Cerebrum)."""
+        return self._cache
 
+    def use_cache(self, enabled: bool = True) -> CacheReader | None:
+        """Take the Cerebrum features of frames that carry their dataset index from the config's Stage-A cache
+        (``enabled``; opened and checked against this policy's Cerebrum configuration, a `CacheError` otherwise), or
+        compute them live (``enabled=False``). Training opens the cache by itself on its first batch."""
+        self._live_features = not enabled
+        self._cache = self._open_cache() if enabled else None
+        return self._cache
+
+    def _open_cache(self) -> CacheReader:
+        """The Stage-A cache, after checking it was built for exactly this Cerebrum configuration."""
         config = self.config
+        if not config.cerebrum_cache:
+            raise CacheError("This policy has no Stage-A cache configured (--policy.cerebrum_cache=<dir>).")
         reader = CacheReader(config.cerebrum_cache, max_episodes=config.cerebrum_cache_max_episodes)
         cached = reader.identity
         expected = cache_identity(config, self.cerebrum_image_keys, every_frame=cached["cadence"]["every_frame"])
@@ -326,8 +270,6 @@ class SaiVLAPolicy(PreTrainedPolicy):
         missing ones randomly initialised). Safetensors only; a missing file or a config whose shapes do not fit
         the weights raises a `CheckpointError` / `ValueError` that says so. The frozen Cerebrum is not loaded here:
         it is fetched by its own id on the first live Cerebrum call, so a cache-driven evaluation never needs it."""
-        from lerobot_saivla.hub import HUB_DOWNLOAD_KWARGS, resolve_checkpoint
-
         hub_kwargs = {k: kwargs.pop(k) for k in HUB_DOWNLOAD_KWARGS if k in kwargs}
         for unused in ("proxies", "resume_download"):
             kwargs.pop(unused, None)
@@ -366,11 +308,6 @@ class SaiVLAPolicy(PreTrainedPolicy):
     ):
         """Our model card (`hub_cards/saivla_model_card.md`) for `push_model_to_hub`; renders offline. The training
         command is the running `lerobot-train` command line (else rebuilt from ``cfg``)."""
-        import shlex
-        import sys
-
-        from lerobot_saivla.hub import render_model_card, train_command_from_config
-
         command = None
         if Path(sys.argv[0]).name in ("lerobot-train", "lerobot_train.py"):
             command = shlex.join(["lerobot-train", *sys.argv[1:]])
@@ -426,9 +363,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         check_finite(ACTION, actions)
         action_is_pad = batch.get(ACTION_IS_PAD)
 
-        anchor = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
+        anchor = None if self.config.delta_actions else self.physical_state(batch)
         targets = self.tokenizer.encode(actions, anchor, action_is_pad)
-        logits = self._chunk_logits(batch, self._context_tokens(batch))
+        logits = self.chunk_logits(batch, self.context_tokens(batch))
         output = paracat_loss(
             logits,
             targets.labels,
@@ -456,14 +393,14 @@ class SaiVLAPolicy(PreTrainedPolicy):
         running executor's state."""
         batch = dict(batch)
         self._validate_observation(batch)
-        logits = self._chunk_logits(batch, self._context_tokens(batch))
+        logits = self.chunk_logits(batch, self.context_tokens(batch))
         executor = TernaryExecutor(
             self.tokenizer.step.to(logits.device),
             executor_config(self.config),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
             class_weights=self.class_weights,  # already on the logits' device
         )
-        measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
+        measured = None if self.config.delta_actions else self.physical_state(batch)
         return executor.rollout_chunk(logits, measured)
 
     @torch.no_grad()
@@ -474,24 +411,27 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self._validate_observation(batch)
         if self.executor.needs_chunk:
             if self._context is None or self._chunks_since_cerebrum >= self.config.cerebrum_interval:
-                self._context = self._context_tokens(batch)
+                self._context = self.context_tokens(batch)
                 self._chunks_since_cerebrum = 0
             if self.use_roi:  # low-confidence ROIs: conservative decoding for this chunk (paper §ROI)
                 self.set_roi_confidence(batch[ROI_CONFIDENCE_KEY])
-            logits = self._chunk_logits(batch, self._context)
+            logits = self.chunk_logits(batch, self._context)
             self._chunks_since_cerebrum += 1
-            measured = None if self.config.delta_actions else self._raw_state(batch[OBS_STATE])
+            measured = None if self.config.delta_actions else self.physical_state(batch)
             self.executor.start_chunk(logits, measured)
         return self.executor.step()
 
     # Internals.
 
-    def _context_tokens(self, batch: dict[str, Tensor]) -> Tensor:
+    def context_tokens(self, batch: dict[str, Tensor]) -> Tensor:
         """Cerebrum (frozen, float16 features; or their Stage-A cache, looked up by frame index) → Pons → C
         (B, Nc, d)."""
         device = batch[self.image_keys[0]].device
-        if self._cache is None and self.config.cerebrum_cache and INDEX in batch and self.training:
-            self._cache = self._open_cache()  # raises a clear CacheError when the folder is missing
+        if self._cache is None and self.config.cerebrum_cache and INDEX in batch and not self._live_features:
+            # A checkpoint trained on a cache is evaluated elsewhere, where the cache folder may not exist: it is
+            # then needed (and its absence a clear CacheError) only in training.
+            if self.training or Path(self.config.cerebrum_cache).exists():
+                self._cache = self._open_cache()
         if self._cache is not None and INDEX in batch:
             indices = batch[INDEX].reshape(-1).cpu()
             variants = None
@@ -505,7 +445,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.cerebrum_calls += 1
         return self.pons(features.hidden_states, features.attention_mask.to(views.device))
 
-    def _chunk_logits(self, batch: dict[str, Tensor], context: Tensor, cerebellum: nn.Module | None = None) -> Tensor:
+    def chunk_logits(self, batch: dict[str, Tensor], context: Tensor, cerebellum: nn.Module | None = None) -> Tensor:
         """(B, K, D, 3) logits of this policy's Cerebellum, or of another one with the same architecture (the frozen
         behaviour-cloning reference of Cerebellum-only RL)."""
         size = tuple(self.config.image_size)
@@ -543,8 +483,10 @@ class SaiVLAPolicy(PreTrainedPolicy):
         ]  # fmt: skip
         return torch.stack(crops, dim=1), batch[ROI_CONFIDENCE_KEY]
 
-    def _raw_state(self, normalized: Tensor) -> Tensor:
-        return normalized * self.state_scale + self.state_shift  # (B, S) physical units
+    def physical_state(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, S) the measured ``observation.state`` of a preprocessed batch in physical units (rad, m): the
+        preprocessor's normalization undone (`calibration.state_denormalization`)."""
+        return batch[OBS_STATE] * self.state_scale + self.state_shift
 
     def _validate_observation(self, batch: dict[str, Tensor]) -> None:
         for key, feature in self.config.image_features.items():

@@ -29,7 +29,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lerobot_saivla.eval.metrics import jerk, jitter_rate
+from lerobot_saivla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, required_files
+from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
+from lerobot_saivla.eval.metrics import JITTER_DEADBAND, jerk, jitter_rate
+from lerobot_saivla.eval.runner import EvalConfig, load_policy, needs_environment_state, policy_inputs
+from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
+from lerobot_saivla.rollout import run_episodes
+from lerobot_saivla.utils.io import atomic_write_json
 
 ERROR_KEYS = ("position_error", "pot_distance", "fold_error")  # the task's error in info, whichever it reports
 
@@ -95,18 +102,95 @@ def kl_to_reference(logits: Tensor, reference: Tensor) -> Tensor:
 def chunk_penalties(targets: np.ndarray, previous: np.ndarray, dt: float, joint_dims: list[int]) -> tuple:
     """Mean |jerk| (rad/s³) and jitter rate (`lerobot_saivla.eval.metrics`, the evaluation's own definitions) of
     one env's chunk of targets (T, D), continued from its ``previous`` 3 targets."""
-    from lerobot_saivla.eval.runner import JITTER_DEADBAND
-
     path = np.concatenate([previous, targets])
     return jerk(path, dt, joint_dims)["mean_abs"], jitter_rate(path, JITTER_DEADBAND, joint_dims)
+
+
+class ChunkSampler:
+    """The RL rollout's `rollout.Controller` (and observer, `observe`): every K steps it samples a ternary chunk from
+    the trainable Cerebellum at temperature τ (the Cerebrum's context reused for N chunks), integrates it from the
+    commanded targets, and stores what the update needs (batch, context, decisions, reference logits, log-probs);
+    each step it adds the reward (progress, success), each chunk's end the jerk / jitter penalties."""
+
+    def __init__(self, run: CerebellumRL) -> None:
+        self.run, self.config, self.policy = run, run.config, run.policy
+        self.chunk_steps = int(self.policy.config.chunk_size)
+        self.joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+        self.chunks: list[dict] = []
+        self.context = None
+        self.current: dict | None = None  # the chunk being executed
+
+    def reset(self, envs, observations, infos) -> None:
+        n = len(envs)
+        self.envs, self.tasks = envs, [env.task_description for env in envs]
+        self.targets = torch.as_tensor(np.stack([o["agent_pos"] for o in observations]), dtype=torch.float32)
+        self.history = [np.repeat(self.targets[b : b + 1].numpy(), 3, axis=0) for b in range(n)]
+        self.errors = [_task_error(info) for info in infos]
+        self.success = np.zeros(n, dtype=bool)
+        self.stats = {"jerk": [[] for _ in range(n)], "jitter": [[] for _ in range(n)]}
+
+    def act(self, step, envs, observations, infos, running) -> np.ndarray:
+        k = step % self.chunk_steps
+        if k == 0:
+            self._sample_chunk(step // self.chunk_steps, observations, running)
+        return self.current["targets"][:, k].numpy()
+
+    def _sample_chunk(self, index: int, observations, running) -> None:
+        config, policy, run = self.config, self.policy, self.run
+        batch = run._batch(observations, self.envs, self.tasks)
+        with torch.no_grad():
+            if index % int(policy.config.cerebrum_interval) == 0:
+                self.context = policy.context_tokens(batch)
+            start = time.perf_counter()
+            logits = policy.chunk_logits(batch, self.context) / run.temperature  # (B, K, D, 3)
+            forward_s = time.perf_counter() - start
+            reference = policy.chunk_logits(batch, self.context, cerebellum=run.reference) / run.temperature
+        probs = torch.softmax(logits, -1)
+        decisions = torch.multinomial(probs.reshape(-1, 3), 1, generator=run.generator).reshape(probs.shape[:-1])
+        steps = (decisions - 1).float() * run.step_size  # (B, K, D): −δ, 0, +δ
+        self.current = {
+            "batch": batch, "context": self.context, "decisions": decisions, "reference": reference,
+            "log_probs": decision_log_probs(logits, decisions), "mask": torch.as_tensor(running.copy()),
+            "rewards": np.full(len(self.envs), -config.reward_latency * forward_s),
+            "targets": self.targets[:, None] + steps.cumsum(dim=1),  # (B, K, D)
+        }  # fmt: skip
+
+    def observe(self, transition) -> None:
+        config, rewards = self.config, self.current["rewards"]
+        for b in np.flatnonzero(transition.running):
+            info = transition.infos[b]
+            error = _task_error(info)
+            if error is not None and self.errors[b] is not None:
+                rewards[b] += config.reward_progress * (self.errors[b] - error)
+            self.errors[b] = error
+            if info.get("is_success"):
+                self.success[b] = True
+                rewards[b] += config.reward_success
+        if transition.step % self.chunk_steps == self.chunk_steps - 1:
+            self.finish_chunk()
+
+    def finish_chunk(self) -> None:
+        """Close the chunk being executed (at its K-th step, or when every episode ended before): penalties, then
+        re-anchor the integration on the env's commanded targets (the executor's anchor, clipped by the env)."""
+        if self.current is None:
+            return
+        chunk, self.current = self.current, None
+        for b in np.flatnonzero(chunk["mask"].numpy()):
+            executed = chunk["targets"][b].numpy()
+            chunk_jerk, chunk_jitter = chunk_penalties(executed, self.history[b], 1.0 / CONTROL_FPS, self.joint_dims)
+            self.history[b] = np.concatenate([self.history[b], executed])[-3:]
+            chunk["rewards"][b] -= self.config.reward_jerk * chunk_jerk + self.config.reward_jitter * chunk_jitter
+            self.stats["jerk"][b].append(chunk_jerk)
+            self.stats["jitter"][b].append(chunk_jitter)
+        self.targets = torch.as_tensor(np.stack([env.commanded_target for env in self.envs]), dtype=torch.float32)
+        del chunk["targets"]
+        self.chunks.append(chunk)
 
 
 class CerebellumRL:
     """One RL run (`RLConfig`); `run()` does every iteration and returns the per-iteration log."""
 
     def __init__(self, config: RLConfig) -> None:
-        from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
-        from lerobot_saivla.eval.runner import EvalConfig, load_policy, needs_environment_state
 
         self.config = config
         eval_config = EvalConfig(policy_path=config.policy_path, output_dir=config.output_dir, device=config.device)
@@ -125,8 +209,6 @@ class CerebellumRL:
         self.generator = torch.Generator().manual_seed(config.seed)
 
     def _envs(self, task_id: int) -> list:
-        from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-
         height, width = self.config.image_size
         return [SaiVLABimanualEnv(self.config.suite, task_id, height, width, environment_state=self.environment_state)
                 for _ in range(self.config.num_envs)]  # fmt: skip
@@ -134,8 +216,6 @@ class CerebellumRL:
     def _batch(self, observations: list[dict], envs: list, tasks: list[str]) -> dict:
         """The policy's batch at a chunk boundary; an ROI policy also gets each hand's visibility, rendered here
         (the only step that reads it) rather than on every env step."""
-        from lerobot_saivla.eval.runner import policy_inputs
-
         stacked = {"pixels": {"main": np.stack([o["pixels"]["main"] for o in observations])},
                    "agent_pos": np.stack([o["agent_pos"] for o in observations])}  # fmt: skip
         if self.environment_state:
@@ -144,75 +224,24 @@ class CerebellumRL:
         return policy_inputs(stacked, tasks, info, self.preprocessor, self.env_pre)
 
     def rollout(self, task_id: int, iteration: int) -> dict:
-        """``num_envs`` episodes of up to ``chunks`` chunks; returns the stored chunks and episode statistics."""
-        from lerobot_saivla.envs.model import CONTROL_FPS, STATE_NAMES
-
-        config, policy = self.config, self.policy
+        """``num_envs`` episodes of up to ``chunks`` chunks (`rollout.run_episodes`, `ChunkSampler` choosing the
+        targets); returns the stored chunks and episode statistics."""
+        config = self.config
         envs = self._envs(task_id)
         seeds = [config.seed + 1000 * iteration + 100 * task_id + e for e in range(len(envs))]
-        observations, infos = zip(*(env.reset(seed=s) for env, s in zip(envs, seeds, strict=True)), strict=True)
-        observations, infos = list(observations), list(infos)
-        tasks = [env.task_description for env in envs]
-        joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
-        n = len(envs)
-        targets = torch.as_tensor(np.stack([o["agent_pos"] for o in observations]), dtype=torch.float32)
-        history = [np.repeat(targets[b : b + 1].numpy(), 3, axis=0) for b in range(n)]
-        errors = [_task_error(info) for info in infos]
-        alive = np.ones(n, dtype=bool)
-        success = np.zeros(n, dtype=bool)
-        stats = {"jerk": [[] for _ in range(n)], "jitter": [[] for _ in range(n)]}
-        chunks, context = [], None
-        for c in range(config.chunks):
-            if not alive.any():
-                break
-            batch = self._batch(observations, envs, tasks)
-            with torch.no_grad():
-                if c % int(policy.config.cerebrum_interval) == 0:
-                    context = policy._context_tokens(batch)
-                start = time.perf_counter()
-                logits = policy._chunk_logits(batch, context) / self.temperature  # (B, K, D, 3)
-                forward_s = time.perf_counter() - start
-                reference = policy._chunk_logits(batch, context, cerebellum=self.reference) / self.temperature
-            probs = torch.softmax(logits, -1)
-            decisions = torch.multinomial(probs.reshape(-1, 3), 1, generator=self.generator).reshape(probs.shape[:-1])
-            steps = (decisions - 1).float() * self.step_size  # (B, K, D): −δ, 0, +δ
-            chunk_targets = targets[:, None] + steps.cumsum(dim=1)
-            rewards = np.full(n, -config.reward_latency * forward_s)
-            was_alive = alive.copy()
-            for k in range(chunk_targets.shape[1]):
-                for b, env in enumerate(envs):
-                    if not alive[b]:
-                        continue
-                    observations[b], _, terminated, truncated, infos[b] = env.step(chunk_targets[b, k].numpy())
-                    error = _task_error(infos[b])
-                    if error is not None and errors[b] is not None:
-                        rewards[b] += config.reward_progress * (errors[b] - error)
-                    errors[b] = error
-                    if infos[b].get("is_success"):
-                        success[b] = True
-                        rewards[b] += config.reward_success
-                    if terminated or truncated:
-                        alive[b] = False
-            for b in np.flatnonzero(was_alive):
-                executed = chunk_targets[b].numpy()
-                chunk_jerk, chunk_jitter = chunk_penalties(executed, history[b], 1.0 / CONTROL_FPS, joint_dims)
-                history[b] = np.concatenate([history[b], executed])[-3:]
-                rewards[b] -= config.reward_jerk * chunk_jerk + config.reward_jitter * chunk_jitter
-                stats["jerk"][b].append(chunk_jerk)
-                stats["jitter"][b].append(chunk_jitter)
-            # Integrate on the commanded targets (the executor's anchor), re-anchored to the env's clipped ones.
-            targets = torch.as_tensor(np.stack([env.commanded_target for env in envs]), dtype=torch.float32)
-            chunks.append({"batch": batch, "context": context, "decisions": decisions, "reference": reference,
-                           "log_probs": decision_log_probs(logits, decisions), "rewards": rewards,
-                           "mask": torch.as_tensor(was_alive)})  # fmt: skip
+        sampler = ChunkSampler(self)
+        chunk_steps = int(self.policy.config.chunk_size)
+        run_episodes(envs, sampler, seeds, max_steps=config.chunks * chunk_steps, observers=[sampler.observe])
+        sampler.finish_chunk()
         for env in envs:
             env.close()
+        known = [error for error in sampler.errors if error is not None]
         return {
-            "chunks": chunks,
-            "success": float(success.mean()),
-            "jerk": float(np.mean([np.mean(v) for v in stats["jerk"] if v])),
-            "jitter": float(np.mean([np.mean(v) for v in stats["jitter"] if v])),
-            "final_error": float(np.mean(known)) if (known := [e for e in errors if e is not None]) else None,
+            "chunks": sampler.chunks,
+            "success": float(sampler.success.mean()),
+            "jerk": float(np.mean([np.mean(v) for v in sampler.stats["jerk"] if v])),
+            "jitter": float(np.mean([np.mean(v) for v in sampler.stats["jitter"] if v])),
+            "final_error": float(np.mean(known)) if known else None,
         }
 
     def update(self, chunks: list[dict]) -> dict:
@@ -233,7 +262,7 @@ class CerebellumRL:
                 alive = returns[c][mask.numpy()]
                 advantage = torch.zeros(len(mask))
                 advantage[mask] = torch.as_tensor((alive - alive.mean()) / (alive.std() + 1e-6), dtype=torch.float32)
-                logits = self.policy._chunk_logits(chunk["batch"], chunk["context"]) / self.temperature
+                logits = self.policy.chunk_logits(chunk["batch"], chunk["context"]) / self.temperature
                 ratio = (decision_log_probs(logits, chunk["decisions"]) - chunk["log_probs"]).exp()  # (B, K, D)
                 weight = advantage[:, None, None]
                 surrogate = torch.minimum(ratio * weight, ratio.clamp(1 - config.clip, 1 + config.clip) * weight)
@@ -250,8 +279,6 @@ class CerebellumRL:
 
     def save(self, name: str) -> Path:
         """The policy + the source checkpoint's processors at ``output_dir/checkpoints/<name>/pretrained_model``."""
-        from lerobot_saivla.hub import CONFIG_FILE, WEIGHTS_FILE, required_files
-
         target = self.config.output_dir / "checkpoints" / name / "pretrained_model"
         self.policy.save_pretrained(target)
         source = Path(self.config.policy_path)
@@ -278,8 +305,6 @@ class CerebellumRL:
 
     def run(self, progress: bool = True) -> list[dict]:
         from tqdm import tqdm
-
-        from lerobot_saivla.recording.meta import atomic_write_json
 
         config = self.config
         config.output_dir.mkdir(parents=True, exist_ok=True)

@@ -21,53 +21,8 @@ from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
-from lerobot_saivla.envs.model import ARMS
-
-HAND_RADIUS_M = 0.09  # m: the sphere around the grasp centre that a wrist ROI must contain (fingers + palm)
-MIN_DEPTH_M = 0.05  # m: closer than this to the camera (or behind it) is not a valid projection
-
-
-@dataclass
-class ROIGeometry:
-    """Boxes and the per-ROI geometric quantities the confidence is made of."""
-
-    boxes: np.ndarray  # (B, 2, 4) u, v, half width, half height (px)
-    depth: np.ndarray  # (B, 2) m along the optical axis
-    in_frame: np.ndarray  # (B, 2) fraction of the box area inside the image, 0..1
-    depth_valid: np.ndarray  # (B, 2) bool
-
-
-def roi_geometry(
-    states: np.ndarray, calibration: dict, hand_radius: float = HAND_RADIUS_M, min_half_size: float = 4.0
-) -> ROIGeometry:
-    """Project both grasp centres of ``states`` into the camera of ``calibration`` (K, R, t, width, height).
-
-    The half size of each square box is the projected hand radius f · r / depth (so it shrinks as the hand
-    moves away), at least ``min_half_size`` pixels."""
-    from lerobot_saivla.envs.bimanual_env import project_points
-    from lerobot_saivla.envs.kinematics import forward_kinematics
-
-    states = np.atleast_2d(np.asarray(states, dtype=np.float64))
-    poses = forward_kinematics(states)
-    focal = float(np.asarray(calibration["K"])[0, 0])
-    width, height = int(calibration["width"]), int(calibration["height"])
-    batch = states.shape[0]
-    boxes = np.zeros((batch, len(ARMS), 4))
-    depth = np.zeros((batch, len(ARMS)))
-    for index, arm in enumerate(ARMS):
-        uv, z = project_points(poses[arm]["position"].reshape(batch, 3), calibration)
-        depth[:, index] = z
-        valid = z > MIN_DEPTH_M
-        half = np.where(valid, focal * hand_radius / np.maximum(z, MIN_DEPTH_M), 0.0)
-        half = np.maximum(half, min_half_size)
-        boxes[:, index] = np.stack([np.where(valid, uv[:, 0], -1e6), np.where(valid, uv[:, 1], -1e6), half, half], 1)
-    u0, u1 = boxes[..., 0] - boxes[..., 2], boxes[..., 0] + boxes[..., 2]
-    v0, v1 = boxes[..., 1] - boxes[..., 3], boxes[..., 1] + boxes[..., 3]
-    inside_u = np.clip(np.minimum(u1, width) - np.maximum(u0, 0.0), 0.0, None)
-    inside_v = np.clip(np.minimum(v1, height) - np.maximum(v0, 0.0), 0.0, None)
-    in_frame = inside_u * inside_v / np.maximum((u1 - u0) * (v1 - v0), 1e-9)
-    depth_valid = depth > MIN_DEPTH_M
-    return ROIGeometry(boxes=boxes, depth=depth, in_frame=np.where(depth_valid, in_frame, 0.0), depth_valid=depth_valid)
+from lerobot_saivla.robot.camera import HAND_RADIUS_M, ROIGeometry, roi_confidence, roi_geometry
+from lerobot_saivla.robot.kinematics import ROBOT_MODEL_ID
 
 
 def crop_rois(images: Tensor, boxes: Tensor | np.ndarray, size: tuple[int, int]) -> Tensor:
@@ -87,41 +42,6 @@ def crop_rois(images: Tensor, boxes: Tensor | np.ndarray, size: tuple[int, int])
     source = images[:, None].expand(-1, rois, -1, -1, -1).flatten(0, 1)  # (B·R, C, H, W)
     crops = F.grid_sample(source, grid.flatten(0, 1), mode="bilinear", padding_mode="zeros", align_corners=False)
     return crops.unflatten(0, (batch, rois))  # (B, R, C, h, w)
-
-
-def occlusion_free(
-    depth_buffer: np.ndarray, geometry: ROIGeometry, margin: float = 0.03, own: np.ndarray | None = None
-) -> np.ndarray:
-    """(B, 2) fraction of 3×3 probe pixels around each projected grasp centre where the rendered depth is not in
-    front of the hand by more than ``margin`` m (1 = unoccluded). depth_buffer: (B, H, W) metres along the axis;
-    own: optional (B, 2, H, W) bool, pixels that show that hand itself (a segmentation buffer), never occluding."""
-    batch, height, width = depth_buffer.shape
-    result = np.zeros(geometry.depth.shape)
-    offsets = np.array([-1, 0, 1]) * 0.25
-    for b in range(batch):
-        for r in range(geometry.depth.shape[1]):
-            if not geometry.depth_valid[b, r]:
-                continue
-            u, v, half, _ = geometry.boxes[b, r]
-            hits, total = 0, 0
-            for du in offsets:
-                for dv in offsets:
-                    col, row = int(u + du * half), int(v + dv * half)
-                    if 0 <= col < width and 0 <= row < height:
-                        total += 1
-                        itself = own is not None and own[b, r, row, col]
-                        hits += bool(itself or depth_buffer[b, row, col] >= geometry.depth[b, r] - margin)
-            result[b, r] = hits / total if total else 0.0
-    return result
-
-
-def roi_confidence(geometry: ROIGeometry, calibrated: bool = True, unoccluded: np.ndarray | None = None) -> np.ndarray:
-    """(B, 2) confidence in [0, 1]: in-frame fraction × depth validity × (unoccluded fraction when a depth buffer
-    is available) × calibration presence."""
-    confidence = geometry.in_frame * geometry.depth_valid
-    if unoccluded is not None:
-        confidence = confidence * unoccluded
-    return confidence * float(calibrated)
 
 
 class ROIFusion(torch.nn.Module):
@@ -247,8 +167,6 @@ class SaiVLAROIStep(ObservationProcessorStep):
 def roi_calibration_from_meta(meta: dict | None, camera: str) -> dict | None:
     """The main camera's calibration from a dataset's ``meta/saivla.json`` when its state is our robot's (the
     forward kinematics must fit it) and the camera has extrinsics; else None (ROIs off)."""
-    from lerobot_saivla.envs.kinematics import ROBOT_MODEL_ID
-
     meta = meta or {}
     calibration = (meta.get("camera_calibration") or {}).get(camera)
     if meta.get("robot_model_id") != ROBOT_MODEL_ID or calibration is None or calibration.get("R") is None:

@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from lerobot_saivla.validation import check_finite, check_shape
+from lerobot_saivla.utils.validation import check_finite, check_shape
 
 DIM_KINDS: tuple[str, ...] = ("joint", "cartesian", "gripper")
 """Kinds of action dimensions; each kind has its own ternary step δ."""

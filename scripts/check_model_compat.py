@@ -1,6 +1,6 @@
 """Check the bimanual MJCF / MjSpec build against another MuJoCo release (the package allows 3.x and 4.x).
 
-Loads `lerobot_saivla/envs/model.py` by path, so any Python with only `mujoco` and `numpy` can run it — e.g. a venv
+Loads `lerobot_saivla/robot/model.py` by path, so any Python with only `mujoco` and `numpy` can run it — e.g. a venv
 with LeRobot's aloha extra, which pins mujoco < 3.9:
 
     /path/to/other_venv/bin/python scripts/check_model_compat.py
@@ -13,7 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-MODEL_PY = Path(__file__).resolve().parents[1] / "lerobot_saivla" / "envs" / "model.py"
+MODEL_PY = Path(__file__).resolve().parents[1] / "lerobot_saivla" / "robot" / "model.py"
 
 
 def main() -> int:

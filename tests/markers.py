@@ -2,8 +2,8 @@
 
 import mujoco
 
-from lerobot_saivla.envs.model import ARMS, build_bimanual_spec
 from lerobot_saivla.envs.tasks import OBJECTS
+from lerobot_saivla.robot.model import ARMS, build_bimanual_spec
 
 MARKER_GROUP = 5  # geom group that only the markers use: rendering just this group, nothing occludes them
 

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from lerobot_saivla.recording.meta import atomic_write, atomic_write_json
+from lerobot_saivla.utils.io import atomic_write, atomic_write_json
 
 
 def test_atomic_write_keeps_the_old_file_on_failure_and_uses_the_umask(tmp_path):

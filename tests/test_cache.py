@@ -16,10 +16,11 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_saivla import SaiVLAConfig
-from lerobot_saivla.cache.build import build_cache, prompt_fields_for
+from lerobot_saivla.cache.build import build_cache
 from lerobot_saivla.cache.store import CacheError, CacheReader, merge_shards, read_manifest, write_manifest
 from lerobot_saivla.cache.validate import validate_cache
 from lerobot_saivla.cerebrum import FrozenCerebrum
+from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_CEREBRUM_IMAGE_SIZE, TINY_POLICY_OVERRIDES
 
@@ -124,19 +125,24 @@ def test_stage_b_trains_from_the_cache_without_the_vlm_and_matches_the_live_poli
     # Same inputs: the frames at Cerebrum calls, where the cache's staleness is zero.
     eval_batch = _batch(dataset, preprocessor, (0, 8, 20, 40))
     with_cache = policy.predict_action_chunk(eval_batch)
-    cache, policy._cache = policy._cache, None
+    assert policy.cache is not None
+    policy.use_cache(False)  # the live Cerebrum on the same frames
     live = policy.predict_action_chunk(eval_batch)
-    policy._cache = cache
-    assert policy.cerebrum_calls == 1
+    assert policy.cache is None and policy.cerebrum_calls == 1
     torch.testing.assert_close(with_cache, live, atol=1e-5, rtol=0)
 
 
 def test_training_refuses_a_cache_built_for_another_prompt_template(cache_dir, sim_root):
     dataset = LeRobotDataset(REPO_ID, root=sim_root, delta_timestamps={"action": [i / 20 for i in range(4)]})
+    concise = make_policy(_config(cerebrum_cache=str(cache_dir), prompt_template="concise"), ds_meta=dataset.meta)
     with pytest.raises(CacheError, match=r"(?s)another Cerebrum configuration.*prompt_id: cache has 'json-v1'"):
-        make_policy(_config(cerebrum_cache=str(cache_dir), prompt_template="concise"), ds_meta=dataset.meta)
-    with pytest.raises(CacheError, match="layers: cache has"):
-        make_policy(_config(cerebrum_cache=str(cache_dir), cerebrum_layer_indices=[2, 5]), ds_meta=dataset.meta)
+        concise.use_cache()
+    other_layers = make_policy(
+        _config(cerebrum_cache=str(cache_dir), cerebrum_layer_indices=[2, 5]), ds_meta=dataset.meta
+    )
+    preprocessor, _ = make_pre_post_processors(other_layers.config, dataset_stats=dataset.meta.stats)
+    with pytest.raises(CacheError, match="layers: cache has"):  # the first training batch opens the cache
+        other_layers.forward(_batch(dataset, preprocessor, (0, 8)))
 
 
 def test_validator_names_every_corrupted_file(cache_dir, tmp_path):

@@ -1,4 +1,4 @@
-"""benchmarks/dagger.py end to end on a tiny dataset: expert takeovers from a start checkpoint aggregated into a copy
+"""experiments/dagger.py end to end on a tiny dataset: expert takeovers from a start checkpoint aggregated into a copy
 of its dataset, two fine-tunings of that checkpoint by the real `lerobot-train` (the original data vs the aggregated
 data), all three evaluated by `saivla eval`, one report."""
 
@@ -10,13 +10,11 @@ from pathlib import Path
 
 import pytest
 
+from experiments import dagger, dagger_rounds
 from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
-sys.path.insert(0, str(REPO / "benchmarks"))
-import dagger  # noqa: E402  (benchmarks/ is a script folder, not a package)
-import dagger_rounds  # noqa: E402
 
 
 def _start_checkpoint(dataset_root: Path, directory: Path, optimizer_step: int) -> Path:
@@ -51,9 +49,9 @@ def test_ratio_is_empty_without_a_control_arm():
 
 
 def test_arms_without_dagger_are_refused(tmp_path):
-    command = [sys.executable, str(REPO / "benchmarks" / "dagger.py"), "--dataset-root", str(tmp_path), "--policy-path",
+    command = [sys.executable, "-m", "experiments.dagger", "--dataset-root", str(tmp_path), "--policy-path",
                str(tmp_path), "--work-dir", str(tmp_path / "work"), "--arms", "control"]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, timeout=120, env=ENV)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, env=ENV, cwd=REPO)
     assert result.returncode == 2 and "--arms must include dagger" in result.stderr
     assert not (tmp_path / "work").exists()  # refused before anything was made
 
@@ -97,19 +95,19 @@ def test_rounds_chain_counts_takeovers_and_fine_tuning_cumulatively():
 
 @pytest.mark.integration
 def test_dagger_aggregates_takeovers_fine_tunes_both_arms_and_reports(tmp_path):
-    from lerobot_saivla.recording.meta import load_saivla_meta
+    from lerobot_saivla.utils.dataset import load_saivla_meta
 
     root, work, results = tmp_path / "dataset", tmp_path / "work", tmp_path / "results"
     generate_dataset(GeneratorConfig(root=root, repo_id="local/saivla_sim_tiny", tasks={"move_by_distance": [1]},
                                      episodes_per_task=1, image_size=(32, 32), video=False))  # fmt: skip
     start = _start_checkpoint(root, tmp_path / "start", optimizer_step=100)
-    command = [sys.executable, str(REPO / "benchmarks" / "dagger.py"), "--dataset-root", str(root), "--repo-id",
+    command = [sys.executable, "-m", "experiments.dagger", "--dataset-root", str(root), "--repo-id",
                "local/saivla_sim_tiny", "--policy-path", str(start), "--work-dir", str(work), "--tasks",
                "move_by_distance:1", "--takeover-episodes", "1", "--takeover-steps", "3", "3", "--budget-cpu-min", "30",
                "--max-steps", "2", "--save-freq", "1", "--batch-size", "2", "--fine-tune-override",
                "temperature_anneal_steps=7", "--runs", "1", "--episodes", "1", "--eval-batch-size", "1",
                "--episode-length", "4", "--name", "tiny_dagger", "--output-dir", str(results)]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, timeout=1500, env=ENV)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=1500, env=ENV, cwd=REPO)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
 
     meta = load_saivla_meta(work / "dataset")  # the copy: the plain episode + one takeover from the start checkpoint
@@ -135,7 +133,7 @@ def test_dagger_aggregates_takeovers_fine_tunes_both_arms_and_reports(tmp_path):
 
     # Rerun: the copy, both fine-tunings and the evaluations are done, so nothing runs again.
     states = {arm: (work / arm / "state.json").read_text() for arm in ("control", "dagger")}
-    again = subprocess.run(command, capture_output=True, text=True, timeout=900, env=ENV)
+    again = subprocess.run(command, capture_output=True, text=True, timeout=900, env=ENV, cwd=REPO)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {arm: (work / arm / "state.json").read_text() for arm in ("control", "dagger")} == states
     assert len(load_saivla_meta(work / "dataset")["episodes"]) == 2

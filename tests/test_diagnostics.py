@@ -1,16 +1,13 @@
-"""Diagnostic benchmarks: observation-blind replays (benchmarks/blind_replay.py) and the ParaCAT head's fit to the
-expert's next chunk on dataset frames and in the live sim (benchmarks/head_fit.py)."""
+"""Diagnostic experiments: observation-blind replays (experiments/blind_replay.py) and the ParaCAT head's fit to the
+expert's next chunk on dataset frames and in the live sim (experiments/head_fit.py)."""
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import blind_replay  # benchmarks/ is a script folder, not a package
-import head_fit
+from experiments import blind_replay, head_fit
 
 pytestmark = pytest.mark.integration
 

@@ -62,7 +62,7 @@ def test_wheel_ships_the_embedded_model(tmp_path):
     assert "lerobot_policy_saivla.py" in names
     for file in embedded_cerebrum_dir().iterdir():
         assert f"lerobot_saivla/cerebrum/assets/tiny_qwen3_vl/{file.name}" in names
-    assert {"lerobot_saivla/envs/assets/panda_arm.xml", "lerobot_saivla/envs/assets/scene.xml"} <= names
+    assert {"lerobot_saivla/robot/assets/panda_arm.xml", "lerobot_saivla/robot/assets/scene.xml"} <= names
     assert "lerobot_saivla/hub_cards/saivla_model_card.md" in names
     shipped = {f"lerobot_saivla/presets/{p.parent.name}/{p.name}" for p in (REPO / "configs").glob("*/*.json")}
     assert shipped and shipped <= names  # every preset, so `saivla demo` runs from a wheel

@@ -11,10 +11,12 @@ from gymnasium.utils.env_checker import check_env
 
 import lerobot_saivla.envs  # noqa: F401  (registers the gym ids)
 from lerobot_saivla.envs import GYM_IDS
-from lerobot_saivla.envs.bimanual_env import MAX_TARGET_STEP, SaiVLABimanualEnv, project_points
+from lerobot_saivla.envs.bimanual_env import MAX_TARGET_STEP, SaiVLABimanualEnv
 from lerobot_saivla.envs.expert import GRIPPER_STEP, JOINT_STEP, ScriptedExpert
-from lerobot_saivla.envs.kinematics import forward_kinematics
-from lerobot_saivla.envs.model import (
+from lerobot_saivla.envs.tasks import MOVE_TOLERANCE, OBJECTS, TASKS
+from lerobot_saivla.robot.camera import project_points
+from lerobot_saivla.robot.kinematics import forward_kinematics
+from lerobot_saivla.robot.model import (
     ACTION_HIGH,
     ACTION_LOW,
     ARMS,
@@ -24,7 +26,6 @@ from lerobot_saivla.envs.model import (
     build_bimanual_spec,
     compile_bimanual_model,
 )
-from lerobot_saivla.envs.tasks import MOVE_TOLERANCE, OBJECTS, TASKS
 from tests.markers import marker_scene, render_marker_segmentation
 
 SIZE = 48
@@ -155,7 +156,7 @@ def test_actions_are_clipped_to_limits_and_per_step_change(env):
 
 
 def test_a_hand_commanded_past_open_saturates_without_a_safety_intervention(env):
-    from lerobot_saivla.envs.model import HAND_INDEX
+    from lerobot_saivla.robot.model import HAND_INDEX
 
     env.reset(seed=0)
     past_open = HOME_STATE.copy()  # the hands start fully open
@@ -352,3 +353,19 @@ def test_tasks_have_instructions_prompts_and_horizons():
         SaiVLABimanualEnv("put_in_pot", 10, SIZE, SIZE)
     with pytest.raises(ValueError, match="Unknown task suite"):
         SaiVLABimanualEnv("fold", 0, SIZE, SIZE)
+
+
+def test_a_shadow_env_copies_the_state_and_target_and_then_steps_identically():
+    env, shadow = SaiVLABimanualEnv("move_by_distance", 0, 16, 16), SaiVLABimanualEnv("move_by_distance", 0, 16, 16)
+    observation, _ = env.reset(seed=5)
+    shadow.reset(seed=5)
+    target = observation["agent_pos"] + 0.02
+    for _ in range(3):
+        env.step(target)
+    shadow.copy_state_from(env)
+    np.testing.assert_array_equal(shadow.commanded_target, env.commanded_target)
+    ahead, _, _, _, _ = shadow.step(target + 0.01)
+    again, _, _, _, _ = env.step(target + 0.01)
+    np.testing.assert_array_equal(ahead["agent_pos"], again["agent_pos"])
+    with pytest.raises(ValueError, match="same task"):
+        SaiVLABimanualEnv("put_in_pot", 0, 16, 16).copy_state_from(env)

@@ -12,7 +12,7 @@ import torch
 
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.envs.expert import ScriptedExpert
-from lerobot_saivla.envs.model import ENVIRONMENT_STATE_NAMES
+from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 pytestmark = pytest.mark.integration
@@ -134,9 +134,9 @@ def test_saivla_reads_the_environment_state_as_its_own_token(generated):
     assert torch.isfinite(loss) and policy.cerebellum.env_state_projection.weight.grad.abs().sum() > 0
     policy.eval()
     with torch.no_grad():
-        context = policy._context_tokens(batch)
-        base = policy._chunk_logits(batch, context)
-        moved = policy._chunk_logits({**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE] + 1.0}, context)
+        context = policy.context_tokens(batch)
+        base = policy.chunk_logits(batch, context)
+        moved = policy.chunk_logits({**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE] + 1.0}, context)
     assert not torch.allclose(base, moved)  # the token reaches the action queries
     del batch[OBS_ENV_STATE]
     with pytest.raises(ValueError, match="environment_state"):
@@ -160,9 +160,9 @@ def test_use_environment_state_false_trains_a_vision_only_policy_on_the_same_dat
     batch = preprocessor(batch)
     policy.eval()
     with torch.no_grad():
-        context = policy._context_tokens(batch)
-        base = policy._chunk_logits(batch, context)
-        moved = policy._chunk_logits({**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE] + 1.0}, context)
+        context = policy.context_tokens(batch)
+        base = policy.chunk_logits(batch, context)
+        moved = policy.chunk_logits({**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE] + 1.0}, context)
     torch.testing.assert_close(base, moved)  # the column is in the batch but never read
     policy.save_pretrained(tmp_path / "vision_only")
     assert not needs_environment_state(PreTrainedConfig.from_pretrained(tmp_path / "vision_only"))

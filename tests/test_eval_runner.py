@@ -11,8 +11,8 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_saivla import SaiVLAConfig
-from lerobot_saivla.envs.model import STATE_NAMES
 from lerobot_saivla.eval.runner import EPISODES_FILE, EvalConfig, PolicyDriver, evaluate
+from lerobot_saivla.robot.model import STATE_NAMES
 from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
 

@@ -16,9 +16,9 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_saivla import SaiVLAConfig
+from lerobot_saivla.checkpoint import PICKLE_SUFFIXES, CheckpointError, resolve_checkpoint
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
 from lerobot_saivla.eval.runner import EvalConfig, load_policy
-from lerobot_saivla.hub import PICKLE_SUFFIXES, CheckpointError, resolve_checkpoint
 from lerobot_saivla.modeling_saivla import SaiVLAPolicy
 from lerobot_saivla.roi import SaiVLAROIStep
 from tests.offline_hub import capture_uploads, place_in_hf_cache, read_commits

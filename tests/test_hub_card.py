@@ -5,7 +5,7 @@ import yaml
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_saivla import SaiVLAConfig
-from lerobot_saivla.hub import render_model_card
+from lerobot_saivla.model_card import render_model_card
 
 
 @pytest.fixture

@@ -149,7 +149,7 @@ def test_bf16_autocast_training_and_evaluation_on_cpu(tmp_path):
     with inference_context(policy):
         assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
         batch = preprocessor(dict(observation))
-        logits = policy._chunk_logits(batch, policy._context_tokens(batch))  # (1, K, D, 3)
+        logits = policy.chunk_logits(batch, policy.context_tokens(batch))  # (1, K, D, 3)
         chunk = policy.predict_action_chunk(batch)
         action = postprocessor(policy.select_action(batch))
     assert not torch.is_autocast_enabled("cpu")

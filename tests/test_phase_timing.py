@@ -1,14 +1,12 @@
-"""benchmarks/phase_timing.py: the phase steps of an episode in the real sim; what a half-speed controller reads as."""
+"""experiments/phase_timing.py: the phase steps of an episode in the real sim; what a half-speed controller reads as."""
 
 import os
-import sys
-from pathlib import Path
 
 import pytest
 
+from experiments import phase_timing
+
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import phase_timing  # benchmarks/ is a script folder, not a package
 
 
 def _slowed(expert, every: int):
@@ -16,9 +14,9 @@ def _slowed(expert, every: int):
     same motions, ``every`` times slower)."""
     calls = [0]
 
-    def act(env, observation):
+    def act(env, observation, step):
         calls[0] += 1
-        return expert.act() if (calls[0] - 1) % every == 0 else env._target.copy()
+        return expert.act() if (calls[0] - 1) % every == 0 else env.commanded_target
 
     return act
 
@@ -31,9 +29,10 @@ def test_expert_phases_come_in_order_and_a_half_speed_expert_succeeds_only_past_
     horizon = env.spec_task.max_steps
     steps = 2 * horizon
     expert = ScriptedExpert(env)
-    fast = phase_timing.run_episode(env, lambda env, observation: expert.act(), 0, steps, 0.03, expert.reset)
+    fast = phase_timing.run_episode(env, lambda env, observation, step: expert.act(), 0, steps, 0.03,
+                                    lambda env: expert.reset())  # fmt: skip
     slow_expert = ScriptedExpert(env)
-    slow = phase_timing.run_episode(env, _slowed(slow_expert, 2), 0, steps, 0.03, slow_expert.reset)
+    slow = phase_timing.run_episode(env, _slowed(slow_expert, 2), 0, steps, 0.03, lambda env: slow_expert.reset())
     env.close()
 
     assert fast["success"] and fast["success_extended"] and not fast["diverged"]

@@ -134,7 +134,7 @@ def test_select_action_chunks_and_cerebrum_cadence(policy, dataset):
     chunk = policy.predict_action_chunk(observation)
     assert chunk.shape == (4, k, 4)
     # Targets move at most δ per step from the measured state (EMA of ternary steps).
-    state = policy._raw_state(observation["observation.state"])
+    state = policy.physical_state(observation)
     step = policy.tokenizer.step
     assert ((chunk[:, 0] - state).abs() <= step + 1e-6).all()
 

@@ -10,11 +10,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from lerobot_saivla.envs.ik import rotation_error
-from lerobot_saivla.envs.kinematics import forward_kinematics
-from lerobot_saivla.envs.model import ARMS, HOME_STATE, JOINT_LOWER, JOINT_UPPER
 from lerobot_saivla.recording import SaiVLAPoseStreamConfig
 from lerobot_saivla.recording.pose_stream import PoseToJointMapper
+from lerobot_saivla.robot.ik import rotation_error
+from lerobot_saivla.robot.kinematics import forward_kinematics
+from lerobot_saivla.robot.model import ARMS, HOME_STATE, JOINT_LOWER, JOINT_UPPER
 
 REACH_TOLERANCE_M = 0.005  # mapped targets put each hand within 5 mm of the streamed pose
 ORIENTATION_TOLERANCE_RAD = math.radians(2.0)

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
-from lerobot_saivla.envs.kinematics import ROBOT_MODEL_ID
 from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
-from lerobot_saivla.recording.meta import load_saivla_meta
 from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
+from lerobot_saivla.robot.kinematics import ROBOT_MODEL_ID
+from lerobot_saivla.utils.dataset import load_saivla_meta
 
 BIN = Path(sys.executable).parent
 TASK = "put the red cube into the pot"
@@ -271,8 +271,8 @@ def test_generator_rerun_recording_draws_the_end_effectors_on_the_main_view(gene
 
 
 def test_push_schedule_moves_arm_joints_only_in_seeded_spread_out_pushes():
-    from lerobot_saivla.envs.model import STATE_NAMES
     from lerobot_saivla.recording.generate import push_schedule
+    from lerobot_saivla.robot.model import STATE_NAMES
 
     joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
     grippers = [i for i, name in enumerate(STATE_NAMES) if "gripper" in name]
@@ -296,8 +296,8 @@ def test_push_schedule_moves_arm_joints_only_in_seeded_spread_out_pushes():
 
 def test_pushed_demonstrations_record_the_experts_clean_recovery(tmp_path):
     from lerobot_saivla.envs.expert import JOINT_STEP
-    from lerobot_saivla.envs.model import STATE_NAMES
     from lerobot_saivla.recording.generate import push_schedule, run_demonstration
+    from lerobot_saivla.robot.model import STATE_NAMES
 
     joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
     seed = 1_000_000
@@ -355,9 +355,9 @@ def test_takeover_records_the_experts_recovery_from_where_the_policy_left_the_ro
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import JOINT_STEP
-    from lerobot_saivla.envs.model import HOME_STATE
     from lerobot_saivla.eval.runner import PolicyDriver
     from lerobot_saivla.recording.generate import run_demonstration, takeover_step
+    from lerobot_saivla.robot.model import HOME_STATE
 
     _, checkpoint = takeover_base
     seed = 1_000_007

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-from lerobot_saivla.envs.model import ARMS, HOME_STATE
-from lerobot_saivla.roi import crop_rois, occlusion_free, roi_confidence, roi_geometry
+from lerobot_saivla.robot.camera import occlusion_free, roi_confidence, roi_geometry
+from lerobot_saivla.robot.model import ARMS, HOME_STATE
+from lerobot_saivla.roi import crop_rois
 from tests.markers import marker_scene, render_marker_segmentation
 
 ROI = (64, 64)
@@ -255,7 +256,7 @@ def test_the_sim_reports_an_occluded_hand_and_the_policy_then_decodes_conservati
     from lerobot.policies.factory import make_policy
 
     from lerobot_saivla import SaiVLAConfig
-    from lerobot_saivla.envs.kinematics import forward_kinematics
+    from lerobot_saivla.robot.kinematics import forward_kinematics
     from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY, SaiVLAROIStep
     from tests.tiny_models import TINY_POLICY_OVERRIDES
 

@@ -1,15 +1,11 @@
-"""benchmarks/state_bc.py: behaviour cloning from the robot state + the privileged object pose, closed loop."""
+"""experiments/state_bc.py: behaviour cloning from the robot state + the privileged object pose, closed loop."""
 
 import os
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
 os.environ.setdefault("MUJOCO_GL", "egl")
 pytestmark = pytest.mark.integration
 
@@ -25,14 +21,14 @@ def dataset(tmp_path_factory):
 
 
 def test_the_chunk_targets_are_the_next_actions_as_offsets_from_the_state(dataset):
-    from state_bc import load_frames
+    from experiments.state_bc import load_frames
 
     root, episode = dataset
     frames = load_frames(root, chunk=5)
     length = episode["length"]
     assert frames["tasks"] == [("move_by_distance", 1)] and frames["state"].shape == (length, 16)
     assert frames["env_state"].shape == (length, 10) and frames["target"].shape == (length, 5, 16)
-    from lerobot_saivla.dataset_io import load_episode_columns
+    from lerobot_saivla.utils.dataset import load_episode_columns
 
     columns = load_episode_columns(root, ["observation.state", "action"])
     state, action = columns["observation.state"][0].numpy(), columns["action"][0].numpy()
@@ -44,8 +40,7 @@ def test_an_mlp_fit_to_one_demonstration_replays_it_closed_loop(dataset):
     """Trained on one episode, the MLP re-plans from the sim's state and the object's pose every 10 steps and
     brings the hand from ~50 cm to the cube of that episode's scene: targets, anchoring and chunk execution are
     consistent end to end (whether the grasp then holds is what the benchmark measures)."""
-    from state_bc import StateMLP, load_frames, run_closed_loop, train
-
+    from experiments.state_bc import StateMLP, load_frames, run_closed_loop, train
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 
     root, episode = dataset
@@ -63,7 +58,7 @@ def test_an_mlp_fit_to_one_demonstration_replays_it_closed_loop(dataset):
 def test_the_benchmark_reports_a_curve_next_to_the_blind_peer(dataset, tmp_path):
     import json
 
-    import state_bc
+    from experiments import state_bc
 
     root, _ = dataset
     report = state_bc.main(["--dataset-root", str(root), "--tasks", "move_by_distance:1", "--eval-at-steps", "20",

@@ -1,16 +1,12 @@
-"""benchmarks/ternary_oracle.py's phase-blind head: what a head that knows a motion's speed but not its labels'
+"""experiments/ternary_oracle.py's phase-blind head: what a head that knows a motion's speed but not its labels'
 sigma-delta phase predicts, and what each decoder makes of it."""
 
 import math
-import sys
-from pathlib import Path
 
 import torch
 
+from experiments import ternary_oracle
 from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import ternary_oracle  # benchmarks/ is a script folder, not a package
 
 
 def test_the_phase_blind_head_predicts_the_weighted_duty_cycle_and_only_sigma_delta_executes_it():

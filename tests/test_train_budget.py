@@ -1,4 +1,4 @@
-"""benchmarks/train_budget.py end to end on a tiny dataset: the Stage-A cache, saivla and ACT trained by the real
+"""experiments/train_budget.py end to end on a tiny dataset: the Stage-A cache, saivla and ACT trained by the real
 `lerobot-train`, both evaluated by `saivla eval` (saivla with an inference override) and one report."""
 
 import json
@@ -9,12 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from experiments import train_budget
 from tests.tiny_dataset import make_sim_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
-sys.path.insert(0, str(REPO / "benchmarks"))
-import train_budget  # noqa: E402  (benchmarks/ is a script folder, not a package)
 
 
 def _checkpoint_tree(output: Path, steps: list[int], last: int) -> None:
@@ -81,14 +80,14 @@ def test_training_overrides_must_be_name_value_pairs():
 def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     root, work, results = tmp_path / "dataset", tmp_path / "work", tmp_path / "results"
     make_sim_dataset(root, suite="move_by_distance", task_id=1, num_episodes=1, episode_length=24)
-    command = [sys.executable, str(REPO / "benchmarks" / "train_budget.py"), "--dataset-root", str(root),
+    command = [sys.executable, "-m", "experiments.train_budget", "--dataset-root", str(root),
                "--repo-id", "local/saivla_sim_tiny", "--work-dir", str(work), "--variants", "saivla", "act",
                "--budget-cpu-min", "30", "--max-steps", "2", "--save-freq", "1", "--batch-size", "2",
                "--tasks", "move_by_distance:1", "--runs", "1", "--episodes", "1", "--eval-batch-size", "1",
                "--episode-length", "4", "--saivla-eval-override", "reanchor_steps=0", "--name", "tiny",
                "--saivla-train-override", "temperature_anneal_steps=7",
                "--output-dir", str(results)]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, timeout=1200, env=ENV)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=1200, env=ENV, cwd=REPO)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
 
     state = json.loads((work / "state.json").read_text())
@@ -119,14 +118,16 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     # Rerun: every run is trained and every episode evaluated, so nothing runs again; the reports are rewritten with
     # the FLOPs and latency measured the first time (nothing is measured now).
     compute = json.loads((work / "eval" / "saivla_seed1000" / "results.json").read_text())["compute"]
-    again = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV)
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV, cwd=REPO)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert json.loads((work / "state.json").read_text())["runs"] == state["runs"]
     rewritten = json.loads((work / "eval" / "saivla_seed1000" / "results.json").read_text())
     assert rewritten["compute"] == compute and rewritten["compute"]["C_flops_per_s"] > 0
 
     # The learning curve: both checkpoints of each run (the first after CPU mark 0 and the last) evaluated cheaply.
-    curve = subprocess.run([*command, "--stages", "curve"], capture_output=True, text=True, timeout=900, env=ENV)
+    curve = subprocess.run(
+        [*command, "--stages", "curve"], capture_output=True, text=True, timeout=900, env=ENV, cwd=REPO
+    )
     assert curve.returncode == 0, curve.stdout[-3000:] + curve.stderr[-3000:]
     rows = json.loads((results / "tiny_curve.json").read_text())["rows"]
     assert sorted((row["variant"], row["step"]) for row in rows) == [
@@ -147,7 +148,7 @@ def test_train_budget_trains_evaluates_and_reports_saivla_and_act(tmp_path):
     tagged[tagged.index("tiny")] = "tiny_sd"
     tagged += ["--stages", "curve", "--eval-tag", "sd", "--curve-include", str(results / "tiny_curve.json"),
                "--curve-include-variants", "act"]  # fmt: skip
-    curve = subprocess.run(tagged, capture_output=True, text=True, timeout=900, env=ENV)
+    curve = subprocess.run(tagged, capture_output=True, text=True, timeout=900, env=ENV, cwd=REPO)
     assert curve.returncode == 0, curve.stdout[-3000:] + curve.stderr[-3000:]
     report = json.loads((results / "tiny_sd_curve.json").read_text())
     assert sorted((row["variant"], row["step"]) for row in report["rows"]) == [("saivla@sd", 1), ("saivla@sd", 2)]

@@ -84,7 +84,7 @@ def make_sim_dataset(
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
-    from lerobot_saivla.envs.model import STATE_NAMES
+    from lerobot_saivla.robot.model import STATE_NAMES
 
     height, width = image_size
     features = {
@@ -115,7 +115,8 @@ def make_sim_dataset(
             observation, *_ = env.step(action)
         dataset.save_episode()
     dataset.finalize()
-    from lerobot_saivla.recording.meta import base_meta, write_saivla_meta
+    from lerobot_saivla.recording.meta import base_meta
+    from lerobot_saivla.utils.dataset import write_saivla_meta
 
     write_saivla_meta(root, base_meta(env, list(STATE_NAMES)))
     env.close()

@@ -32,6 +32,12 @@ from lerobot_saivla.cache.store import (
     write_episode,
     write_manifest,
 )
+from lerobot_saivla.calibration import calibrate_from_meta
+from lerobot_saivla.cerebrum.model import FrozenCerebrum
+from lerobot_saivla.cerebrum.prompts import prompt_fields_for
+from lerobot_saivla.robot.camera import roi_confidence
+from lerobot_saivla.roi import make_roi_step
+from lerobot_saivla.utils.dataset import load_saivla_meta
 
 logger = logging.getLogger(__name__)
 
@@ -52,24 +58,6 @@ def variant_seed(prompt_seed: int, episode: int, frame: int, variant: int) -> in
     """Process-independent seed of one augmented prompt."""
     digest = hashlib.sha256(f"{prompt_seed}:{episode}:{frame}:{variant}".encode()).digest()
     return int.from_bytes(digest[:7], "little")
-
-
-def load_prompt_table(dataset_root: str | Path) -> dict | None:
-    """{task: prompt fields} from the dataset's meta/saivla.json (None for datasets without it)."""
-    from lerobot_saivla.recording.meta import load_saivla_meta
-
-    meta = load_saivla_meta(dataset_root)
-    if not meta or not meta.get("tasks"):
-        return None
-    return {task: entry["prompt_fields"] for task, entry in meta["tasks"].items() if entry.get("prompt_fields")}
-
-
-def prompt_fields_for(task: str, table: dict | None):
-    from lerobot_saivla.cerebrum.prompts import PromptFields
-
-    if table and task in table:
-        return PromptFields.from_dict(table[task])
-    return PromptFields.from_task(task)
 
 
 def resolve_cerebrum_image_keys(config, camera_keys: list[str]) -> list[str]:
@@ -100,8 +88,6 @@ def build_cache(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    from lerobot_saivla.cerebrum.model import FrozenCerebrum
-
     if not 0 <= shard_index < num_shards:
         raise ValueError(f"shard_index must be in 0..{num_shards - 1}, got {shard_index}.")
     if variants < 0 or batch_size < 1:
@@ -112,8 +98,7 @@ def build_cache(
     repo_id = repo_id or f"local/{Path(dataset_root).name}"
     dataset = LeRobotDataset(repo_id, root=dataset_root)
     dataset_root = Path(dataset.root)
-    if config.prompt_fields is None:
-        config.prompt_fields = load_prompt_table(dataset_root)
+    calibrate_from_meta(config, dataset_root, dataset.meta.camera_keys[0])  # as the policy's calibration does
     image_keys = resolve_cerebrum_image_keys(config, list(dataset.meta.camera_keys))
     identity = cache_identity(config, image_keys, every_frame=every_frame)
     interval = identity["cadence"]["interval_frames"]
@@ -131,13 +116,8 @@ def build_cache(
             f"{manifest_path} was built for another Cerebrum configuration (version hash "
             f"{manifest.get('version_hash', '?')[:12]} ≠ {version_hash(identity)[:12]}); use a new --output."
         )
-    from lerobot_saivla.recording.meta import load_saivla_meta
-    from lerobot_saivla.roi import make_roi_step, roi_calibration_from_meta, roi_confidence
-
     saivla_meta = load_saivla_meta(dataset_root) or {}
     main_key = dataset.meta.camera_keys[0]
-    if config.use_roi and config.roi_calibration is None:  # as the policy resolves it (`SaiVLAPolicy._resolve_roi`)
-        config.roi_calibration = roi_calibration_from_meta(saivla_meta, main_key.removeprefix("observation.images."))
     roi_step = make_roi_step(config, main_key) if tuple(dataset.meta.features[OBS_STATE]["shape"]) == (16,) else None
     if manifest is None:
         manifest = {

@@ -7,6 +7,10 @@ from __future__ import annotations
 import hashlib
 import json
 
+from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID, EMBEDDED_CEREBRUM_REVISION
+from lerobot_saivla.cerebrum.model import read_cerebrum_text_config, resolve_layer_indices
+from lerobot_saivla.cerebrum.prompts import PromptBuilder
+
 IMAGE_PREPROCESSING = {"version": 1, "resize": "bilinear+antialias", "range": "uint8 0..255", "layout": "views"}
 """How frames become Cerebrum pixels (`FrozenCerebrum._prepare_view`); bump the version when that changes."""
 
@@ -20,9 +24,6 @@ def prompt_table_hash(prompt_table: dict | None) -> str | None:
 
 def cache_identity(config, image_keys: list[str], *, every_frame: bool = False) -> dict:
     """Everything that changes the cached features, from a `SaiVLAConfig` and the Cerebrum's cameras."""
-    from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID, EMBEDDED_CEREBRUM_REVISION
-    from lerobot_saivla.cerebrum.model import read_cerebrum_text_config, resolve_layer_indices
-    from lerobot_saivla.cerebrum.prompts import PromptBuilder
 
     revision = config.cerebrum_revision
     if config.cerebrum_model_id == EMBEDDED_CEREBRUM_ID:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_saivla.recording.meta import atomic_write, atomic_write_json
+from lerobot_saivla.utils.io import atomic_write, atomic_write_json
 
 CACHE_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"

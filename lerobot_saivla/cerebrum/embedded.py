@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES, PromptBuilder, PromptFields
+
 EMBEDDED_CEREBRUM_ID = "embedded:tiny-qwen3-vl"
 """Model id that selects the shipped model (``:`` cannot occur in a Hub id, so it never shadows one)."""
 
@@ -90,8 +92,6 @@ def embedded_cerebrum_dir() -> Path:
 
 def _tokenizer_corpus() -> list[str]:
     """Deterministic corpus: the prompt templates and the vocabulary of tabletop manipulation instructions."""
-    from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES, PromptBuilder, PromptFields
-
     objects = [
         "red cube",
         "blue cube",

@@ -24,6 +24,9 @@ import random
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot_saivla.utils.dataset import load_saivla_meta
 
 PROMPT_FIELDS: tuple[str, ...] = ("goal", "constraints", "objects", "failure_cases", "environment")
 """Canonical order of the JSON prompt fields (paper Appendix)."""
@@ -238,3 +241,19 @@ class PromptBuilder:
         if isinstance(value, str):
             return value or "none"
         return ", ".join(value) if value else "none"
+
+
+def load_prompt_table(dataset_root: str | Path) -> dict | None:
+    """{task: prompt fields} from the dataset's meta/saivla.json (None for datasets without it)."""
+    meta = load_saivla_meta(dataset_root)
+    if not meta or not meta.get("tasks"):
+        return None
+    return {task: entry["prompt_fields"] for task, entry in meta["tasks"].items() if entry.get("prompt_fields")}
+
+
+def prompt_fields_for(task: str, table: dict | None) -> PromptFields:
+    """The JSON prompt fields of ``task``: its row of the dataset's prompt table, else defaults from the task string
+    (goal = task, the rest empty)."""
+    if table and task in table:
+        return PromptFields.from_dict(table[task])
+    return PromptFields.from_task(task)

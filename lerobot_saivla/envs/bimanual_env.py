@@ -41,7 +41,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_saivla.envs.model import (
+from lerobot_saivla.envs.tasks import (
+    CLOTH_REST_SPEED,
+    FOLD_TOLERANCE,
+    MOVE_TOLERANCE,
+    POT_INNER_RADIUS,
+    POT_RIM_HEIGHT,
+    TaskSpec,
+    get_task,
+)
+from lerobot_saivla.robot.camera import camera_calibration_from_model, occlusion_free, roi_geometry
+from lerobot_saivla.robot.model import (
     ACTION_DIM,
     ACTION_HIGH,
     ACTION_LOW,
@@ -56,15 +66,6 @@ from lerobot_saivla.envs.model import (
     BimanualIndex,
     compile_bimanual_model,
 )
-from lerobot_saivla.envs.tasks import (
-    CLOTH_REST_SPEED,
-    FOLD_TOLERANCE,
-    MOVE_TOLERANCE,
-    POT_INNER_RADIUS,
-    POT_RIM_HEIGHT,
-    TaskSpec,
-    get_task,
-)
 
 MAX_TARGET_STEP = np.concatenate([JOINT_VELOCITY_LIMIT / CONTROL_FPS, [0.01]] * 2).astype(np.float32)
 """Largest change of the commanded target per control step (rad for joints, m for the hands)."""
@@ -74,34 +75,6 @@ WORKSPACE_LOW = np.array([-0.7, -0.65, 0.02])  # m: box for the grasp centre; z 
 WORKSPACE_HIGH = np.array([0.6, 0.65, 1.0])
 GUARD_BISECTIONS = 8  # the workspace guard keeps 1 - 2⁻⁸ of an arm's step at most short of the boundary
 DEFAULT_IMAGE_SIZE = (800, 1028)  # (H, W): the paper's main view, captured at 1028x800
-
-
-def camera_calibration_from_model(model, data, camera: str, height: int, width: int) -> dict[str, object]:
-    """Exact pinhole calibration of a MuJoCo camera for an (height, width) image, OpenCV convention.
-
-    K = [[f, 0, cx], [0, f, cy], [0, 0, 1]] with f = (H / 2) / tan(fovy / 2), cx = W / 2, cy = H / 2 (pixel
-    centres at half-integers: pixel (u, v) covers [u, u + 1) x [v, v + 1)). Extrinsics map world to camera:
-    x_cam = R x_world + t, with the camera's z forward, x right and y down in the image.
-    """
-    cam = model.camera(camera)
-    fovy = math.radians(float(cam.fovy[0]))
-    focal = (height / 2.0) / math.tan(fovy / 2.0)
-    intrinsics = np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
-    # MuJoCo cameras look along -z with +y up; OpenCV looks along +z with +y down: flip y and z.
-    cam_to_world = data.cam_xmat[cam.id].reshape(3, 3)  # columns: camera axes in world
-    rotation = np.diag([1.0, -1.0, -1.0]) @ cam_to_world.T
-    translation = -rotation @ data.cam_xpos[cam.id]
-    return {"K": intrinsics, "R": rotation, "t": translation, "width": width, "height": height, "convention": "opencv"}
-
-
-def project_points(points: np.ndarray, calibration: dict) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) → pixel coordinates (N, 2) (u right, v down) and depth (N,) along the optical axis."""
-    cam = points @ np.asarray(calibration["R"]).T + np.asarray(calibration["t"])  # (N, 3)
-    depth = cam[:, 2]
-    pixels = cam @ np.asarray(calibration["K"]).T  # (N, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = pixels[:, :2] / pixels[:, 2:3]
-    return uv, depth
 
 
 class SaiVLABimanualEnv(gym.Env):
@@ -215,6 +188,17 @@ class SaiVLABimanualEnv(gym.Env):
         """(16,) the joint / hand targets the position actuators track now (the last action after the safety
         clipping; the home pose after reset)."""
         return self._target.copy()
+
+    def copy_state_from(self, other: SaiVLABimanualEnv) -> None:
+        """Make this env's sim state (MuJoCo data) and commanded target those of ``other``, an env of the same task
+        reset with the same seed (same objects and pot): a shadow copy to plan in without touching ``other``."""
+        if other.suite != self.suite or other.task_id != self.task_id:
+            raise ValueError(
+                f"copy_state_from needs an env of the same task: this one is {self.suite}:{self.task_id}, the other "
+                f"{other.suite}:{other.task_id}."
+            )
+        self._mujoco.mj_copyData(self.data, other.model, other.data)
+        self._target = other.commanded_target
 
     # Task text, as LeRobot's evaluation loop asks for it (`env.call("task_description")`).
 
@@ -460,8 +444,6 @@ class SaiVLABimanualEnv(gym.Env):
         """(2,) left / right: fraction of 3×3 probe pixels around each hand's projected grasp centre that nothing
         hides: the main camera's depth buffer is not in front of the grasp centre, or the segmentation buffer shows
         the hand itself there (1 = unoccluded; 0 behind the camera or out of view)."""
-        from lerobot_saivla.roi import occlusion_free, roi_geometry
-
         if self._depth_renderer is None:
             height, width = self.image_size
             depth, segmentation = (self._mujoco.Renderer(self.model, height=height, width=width) for _ in range(2))

@@ -13,8 +13,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_saivla.envs import GYM_IDS
-from lerobot_saivla.envs.model import ACTION_DIM, ARMS, CONTROL_FPS, ENVIRONMENT_STATE_NAMES
 from lerobot_saivla.envs.tasks import TASKS
+from lerobot_saivla.robot.model import ACTION_DIM, ARMS, CONTROL_FPS, ENVIRONMENT_STATE_NAMES
 
 EVAL_SEED_LIMIT = 1_000_000
 """Evaluation seeds (lerobot-eval's --seed and the per-episode offsets) stay below this; the dataset generators

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lerobot_saivla.envs.ik import ArmIK
-from lerobot_saivla.envs.model import (
+from lerobot_saivla.robot.ik import ArmIK
+from lerobot_saivla.robot.model import (
     ARM_JOINT_SLICES,
     GRIPPER_CLOSED,
     GRIPPER_OPEN,

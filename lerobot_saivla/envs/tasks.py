@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lerobot_saivla.envs.model import ClothSpec, ObjectSpec
+from lerobot_saivla.robot.model import ClothSpec, ObjectSpec
 
 OBJECTS: dict[str, ObjectSpec] = {
     "red cube": ObjectSpec("red_cube", "box", (0.02, 0.02, 0.02), (0.85, 0.12, 0.1, 1.0)),

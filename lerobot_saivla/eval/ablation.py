@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from lerobot_saivla.eval.runner import EvalConfig, evaluate
+from lerobot_saivla.utils.io import atomic_write, atomic_write_json
 
 # Stability controls off: no hysteresis memory, no EMA, no entropy cap (the entropy of 3 classes never exceeds
 # ln 3), and no return-to-zero margin (None: the paper's literal hysteresis).
@@ -152,8 +153,6 @@ def write_ablation_report(output_dir: Path, report: dict) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from lerobot_saivla.recording.meta import atomic_write, atomic_write_json
 
     factor = report["factor"]
     atomic_write_json(output_dir / f"ablation_{factor}.json", report)

@@ -23,6 +23,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
+
 
 def success_rate(successes: Sequence[bool]) -> float:
     if len(successes) == 0:
@@ -97,3 +99,102 @@ def mean_std(values: Sequence[float]) -> dict[str, float]:
     if len(array) == 0:
         return {"mean": float("nan"), "std": float("nan"), "n": 0}
     return {"mean": float(array.mean()), "std": float(array.std(ddof=1)) if len(array) > 1 else 0.0, "n": len(array)}
+
+
+# Per-episode records of a rollout (`lerobot_saivla.rollout.run_episodes` observer).
+
+JITTER_DEADBAND = 1e-4  # rad: executed deltas below this count as "holding still" (float noise is not jitter)
+CLAMP_KEYS = {  # env info key ((D,) bool every step) → episode record (per-dimension rate of steps)
+    "joint_limit_clamped": "joint_limit_rate_per_dim",
+    "speed_limit_clamped": "speed_limit_rate_per_dim",
+}
+PROGRESS_KEYS = {  # env info key (m, every step) → (episode record, how the episode's steps fold into it)
+    "hand_object_distance": ("closest_approach", min),
+    "object_displacement": ("object_moved", max),
+    "object_lift": ("object_lifted", max),
+}
+SIM_JOINT_DIMS = tuple(i for i, name in enumerate(STATE_NAMES) if "gripper" not in name)
+FINAL_KEYS = ("position_error", "orientation_error", "fold_error", "physics_diverged")
+"""Task errors read from the info of an episode's last step."""
+
+
+def _item(value):
+    return value.item() if hasattr(value, "item") else value
+
+
+class EpisodeMetrics:
+    """Folds the steps of a batch of episodes into `saivla eval`'s per-episode records: success, steps, jitter and
+    jerk of the accepted targets, intervention and hand-saturation rates, per-dimension clamp rates, the task's
+    final errors and its progress short of success (closest approach, object moved / lifted).
+
+    Pass it as an observer to `run_episodes`, then call `records` with the episodes it returned. The target path
+    starts at the measured state of the first observation (``agent_pos``) and follows the actions sent.
+
+    Args:
+        num_envs: B, the batch's size.
+        joint_dims: the action dimensions jitter and jerk are measured on (default: the bimanual sim's arm joints).
+        fps: control rate (jerk's dt = 1 / fps; default: the sim's `CONTROL_FPS`).
+    """
+
+    def __init__(
+        self, num_envs: int, joint_dims: Sequence[int] | None = SIM_JOINT_DIMS, fps: float = CONTROL_FPS
+    ) -> None:
+        self.num_envs, self.joint_dims, self.fps = num_envs, joint_dims, fps
+        self.targets: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+        self.flags: list[list[bool]] = [[] for _ in range(num_envs)]  # per step: a safety intervention
+        self.saturated: list[list[bool]] = [[] for _ in range(num_envs)]  # per step: a hand clipped at open / closed
+        self.clamp_steps: dict[str, list] = {key: [None] * num_envs for key in CLAMP_KEYS}
+        self.progress: list[dict] = [{} for _ in range(num_envs)]  # best progress short of success so far
+        self.final: list[dict | None] = [None] * num_envs
+
+    def _fold_progress(self, b: int, info: dict) -> None:
+        for key, (name, keep) in PROGRESS_KEYS.items():
+            if key in info:
+                value, best = float(info[key]), self.progress[b].get(name)
+                self.progress[b][name] = value if best is None else keep(best, value)
+
+    def __call__(self, transition) -> None:
+        for b in np.flatnonzero(transition.running):
+            info = transition.infos[b]
+            if not self.targets[b]:
+                self.targets[b].append(np.asarray(transition.observations[b]["agent_pos"], dtype=np.float64))
+            self._fold_progress(b, info)
+            self.targets[b].append(np.asarray(transition.actions[b], dtype=np.float64))
+            self.flags[b].append(bool(info["safety_clamped"] or info["workspace_violation"] or info["action_rejected"]))
+            self.saturated[b].append(bool(info["hand_saturated"]))
+            for key in CLAMP_KEYS:
+                clamped = np.asarray(info[key], dtype=bool)
+                total = self.clamp_steps[key][b]
+                self.clamp_steps[key][b] = clamped.astype(float) if total is None else total + clamped
+            if transition.terminated[b] or transition.truncated[b]:
+                self.final[b] = {k: _item(info[k]) for k in ("is_success", *FINAL_KEYS) if k in info}
+                self.final[b]["steps"] = len(self.flags[b])
+
+    def records(self, episodes) -> list[dict]:
+        """One record per episode (`run_episodes`' list, same order as the envs)."""
+        records = []
+        for b, episode in enumerate(episodes):
+            self._fold_progress(b, episode.reset_info)
+            steps = len(self.flags[b])
+            # Cut by `max_steps` without the env ending it (a bare env has no time limit): its last info holds the
+            # task's errors; success would have ended the episode.
+            info = episode.info if steps else {}
+            last = {k: _item(info[k]) for k in ("is_success", *FINAL_KEYS) if k in info}
+            end = self.final[b] or {"is_success": False, **last, "steps": steps}
+            path = np.array(self.targets[b])
+            record = {
+                "seed": episode.seed,
+                "success": bool(end.get("is_success", False)),
+                "steps": end["steps"],
+                "jitter": jitter_rate(path, JITTER_DEADBAND, self.joint_dims),
+                "jerk": jerk(path, 1.0 / self.fps, self.joint_dims),
+                "intervention_rate": intervention_rate(self.flags[b]),
+                "hand_saturation_rate": intervention_rate(self.saturated[b]),
+            }
+            for key, name in CLAMP_KEYS.items():  # per dimension: fraction of steps the safety clip held it
+                total = self.clamp_steps[key][b]
+                record[name] = (total / max(1, steps)).tolist() if total is not None else None
+            record.update({k: end.get(k) for k in FINAL_KEYS})
+            record.update({name: self.progress[b].get(name) for name, _ in PROGRESS_KEYS.values()})
+            records.append(record)
+        return records

@@ -1,7 +1,7 @@
 """Counts, times and FLOP-counts a policy's Cerebrum calls and Cerebellum forwards during rollouts.
 
-For `SaiVLAPolicy` the Cerebrum side is `_context_tokens` (frozen VLM + Pons, run once every N chunks) and the
-Cerebellum side `_chunk_logits` (one forward per chunk); for any other LeRobot policy the forward is
+For `SaiVLAPolicy` the Cerebrum side is `context_tokens` (frozen VLM + Pons, run once every N chunks) and the
+Cerebellum side `chunk_logits` (one forward per chunk); for any other LeRobot policy the forward is
 `predict_action_chunk` and there is no Cerebrum. FLOPs are measured on the first call of each (per sample)."""
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ class PolicyProbe:
         self.flops_per_sample: dict[str, float | None] = {"cerebrum": None, "cerebellum": None}  # None: not seen
         self._count = count_flops_once
         if self.is_saivla:
-            self._wrap("_context_tokens", "cerebrum")
-            self._wrap("_chunk_logits", "cerebellum")
+            self._wrap("context_tokens", "cerebrum")
+            self._wrap("chunk_logits", "cerebellum")
         else:
             self._wrap("predict_action_chunk", "cerebellum")
 

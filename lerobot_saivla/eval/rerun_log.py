@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_saivla.envs.model import ARMS, STATE_NAMES
-from lerobot_saivla.recording.rerun_view import EE_COLORS
+from lerobot_saivla.envs.rerun_view import EE_COLORS
+from lerobot_saivla.robot.model import ARMS, STATE_NAMES
 
 
 class RolloutLogger:

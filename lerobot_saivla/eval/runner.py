@@ -20,23 +20,30 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_saivla.envs.model import ACTION_DIM
+from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT, SaiVLABimanualEnvConfig
 from lerobot_saivla.eval.metrics import (
+    CLAMP_KEYS,
+    PROGRESS_KEYS,
+    EpisodeMetrics,
     compute_budget,
     compute_normalized_success,
-    intervention_rate,
-    jerk,
-    jitter_rate,
     mean_std,
     success_rate,
 )
 from lerobot_saivla.eval.probe import PolicyProbe
+from lerobot_saivla.eval.rerun_log import RolloutLogger
+from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
+from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
+from lerobot_saivla.rollout import run_episodes, stack_observations
+from lerobot_saivla.utils.io import atomic_write, atomic_write_json
 
 logger = logging.getLogger(__name__)
 
+# Per-episode values summarised as a median over each run's episodes (None where a task has none).
+MEDIAN_KEYS = ("position_error", "orientation_error", *(name for name, _ in PROGRESS_KEYS.values()))
+
 EPISODES_FILE = "episodes.jsonl"
 SETTINGS_FILE = "eval_settings.json"  # what the episodes in EPISODES_FILE were produced with (checked on resume)
-JITTER_DEADBAND = 1e-4  # rad: executed deltas below this count as "holding still" (float noise is not jitter)
 
 
 @dataclass
@@ -58,8 +65,6 @@ class EvalConfig:
     roi_occlusion: bool = True  # saivla with ROIs: the sim's depth + segmentation buffers give the occlusion term
 
     def __post_init__(self) -> None:
-        from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
-
         self.output_dir = Path(self.output_dir)
         if self.runs < 1 or self.episodes < 1 or self.batch_size < 1:
             raise ValueError(f"runs, episodes and batch_size must be ≥ 1, got {self.runs}, {self.episodes}, "
@@ -133,8 +138,6 @@ def read_episodes(path: Path) -> list[dict]:
 
 def _check_settings(config: EvalConfig) -> None:
     """Refuse to resume ``output_dir`` with other settings than its episodes were produced with."""
-    from lerobot_saivla.recording.meta import atomic_write_json
-
     local = Path(config.policy_path)  # a local checkpoint by its real folder: `checkpoints/last` moves on
     resolved = str(local.resolve()) if local.exists() else str(config.policy_path)
     settings = json.loads(json.dumps({"policy_path": str(config.policy_path), "policy_resolved": resolved,
@@ -160,8 +163,6 @@ def _check_settings(config: EvalConfig) -> None:
 
 def _repair(path: Path) -> list[dict]:
     """Rewrite ``path`` with its whole records only, so that appends start on a fresh line."""
-    from lerobot_saivla.recording.meta import atomic_write
-
     records = read_episodes(path)
     if path.exists():
         atomic_write(path, lambda file: file.write("".join(json.dumps(r) + "\n" for r in records)))
@@ -180,8 +181,6 @@ def policy_inputs(observation: dict, tasks: list[str], info: dict, preprocessor,
     """A batched env observation → the policy's preprocessed batch, as lerobot-eval builds it, plus the sim's ROI
     visibility (B, 2) when the env reports it (the occlusion term of the ROI confidence)."""
     from lerobot.envs.utils import preprocess_observation
-
-    from lerobot_saivla.roi import ROI_VISIBILITY_KEY
 
     batch = preprocess_observation(observation)
     batch["task"] = tasks
@@ -229,8 +228,6 @@ class PolicyDriver:
 
     def __init__(self, policy_path, suite: str, image_size=(256, 256), device: str = "cpu",
                  policy_overrides: dict | None = None) -> None:  # fmt: skip
-        from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
-
         config = EvalConfig(policy_path=str(policy_path), output_dir=Path("unused"), suites={suite: [0]},
                             device=device, policy_overrides=dict(policy_overrides or {}))  # fmt: skip
         env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
@@ -253,6 +250,46 @@ class PolicyDriver:
         return action[0].to("cpu", torch.float32).numpy()
 
 
+class PolicyController:
+    """A policy and its processors as a `rollout.Controller` for a batch of sim envs, processed as `lerobot-eval`
+    processes a vector env (one batched `select_action` per step for all envs, ended ones included as placeholder
+    rows, as a vector env would keep stepping them).
+
+    ``roi_visibility``: ask the sim for each hand's unoccluded fraction (depth + segmentation renders, ~4× an env
+    step) on the steps that need it only: where the policy decodes a chunk, the only time it reads the ROI
+    confidence, and every step of a Rerun-logged episode (its confidence plot). ``rerun`` (a `RolloutLogger`) logs
+    env 0."""
+
+    def __init__(self, policy, processors, probe: PolicyProbe | None = None, rerun=None,
+                 roi_visibility: bool = False) -> None:  # fmt: skip
+        self.policy, self.processors, self.probe = policy, processors, probe
+        self.rerun, self.roi_visibility = rerun, roi_visibility
+        self._last_target = None  # env 0's previous target (the Rerun log's executed delta)
+
+    def reset(self, envs, observations, infos) -> None:
+        self.policy.reset()
+        self._last_target = np.asarray(observations[0]["agent_pos"], dtype=np.float64)
+
+    def act(self, step, envs, observations, infos, running) -> np.ndarray:
+        preprocessor, postprocessor, env_pre, env_post = self.processors
+        logging_step = self.rerun is not None and self.rerun.active and bool(running[0])
+        info = {}
+        if self.roi_visibility and (logging_step or decodes_next_step(self.policy)):
+            info["roi_visibility"] = np.stack([env.get_wrapper_attr("hand_visibility")() for env in envs])  # (B, 2)
+        tasks = [env.get_wrapper_attr("task_description") for env in envs]
+        batch = policy_inputs(stack_observations(observations), tasks, info, preprocessor, env_pre)
+        with inference_context(self.policy):
+            action = self.policy.select_action(batch)
+        action = env_post({"action": postprocessor(action)})["action"]
+        action = action.to("cpu", torch.float32).numpy()  # float32 also from a bf16-autocast policy
+        if logging_step:
+            image = np.asarray(observations[0]["pixels"]["main"])
+            rois = (batch[ROI_BOXES_KEY][0], batch[ROI_CONFIDENCE_KEY][0]) if ROI_BOXES_KEY in batch else None
+            self.rerun.log_step(step, image, action[0] - self._last_target, self.probe, self.policy, rois)
+            self._last_target = action[0].astype(np.float64)
+        return action
+
+
 def rollout_batch(
     env,
     policy,
@@ -264,118 +301,22 @@ def rollout_batch(
     rerun=None,
     roi_visibility: bool = False,
 ) -> list[dict]:
-    """Run one batch of episodes to the end; per-episode metrics. ``rerun`` (a `RolloutLogger`) logs env 0.
-
-    ``roi_visibility``: ask the sim for each hand's unoccluded fraction (depth + segmentation renders, ~4× an env
-    step) on the steps that need it only: where the policy decodes a chunk, the only time it reads the ROI
-    confidence, and every step of a Rerun-logged episode (its confidence plot)."""
+    """Run one batch of episodes of a vector env (its ``envs``, stepped by `rollout.run_episodes`) to the end;
+    per-episode metrics (`EpisodeMetrics`). ``rerun`` (a `RolloutLogger`) logs env 0; ``roi_visibility``: see
+    `PolicyController`."""
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
-    from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY
-
-    preprocessor, postprocessor, env_pre, env_post = processors
-    policy.reset()
-    observation, info = env.reset(seed=seeds, options={NEW_ROLLOUT_OPTION: True})
-    n = env.num_envs
-    targets = [[np.asarray(observation["agent_pos"][b], dtype=np.float64)] for b in range(n)]
-    flags = [[] for _ in range(n)]  # per env and step: a safety intervention
-    saturated = [[] for _ in range(n)]  # per env and step: a hand clipped at fully open / closed
-    clamp_steps = {key: np.zeros((n, ACTION_DIM)) for key in CLAMP_KEYS}  # per env and dim: steps held by the clip
-    final = [None] * n
-    progress = [{} for _ in range(n)]  # per env: the best progress short of success seen so far (PROGRESS_KEYS)
-    _track_progress(progress, info, np.zeros(n, dtype=bool))
-    done = np.zeros(n, dtype=bool)
-    max_steps = env.call("_max_episode_steps")[0]
-    step = 0
-    while not done.all() and step < max_steps:
-        logging_step = rerun is not None and rerun.active and not done[0]
-        if roi_visibility and (logging_step or decodes_next_step(policy)):
-            info = {**info, "roi_visibility": np.stack(env.call("hand_visibility"))}  # (B, 2)
-        batch = policy_inputs(observation, list(env.call("task_description")), info, preprocessor, env_pre)
-        with inference_context(policy):
-            action = policy.select_action(batch)
-        action = env_post({"action": postprocessor(action)})["action"]
-        action = action.to("cpu", torch.float32).numpy()  # float32 also from a bf16-autocast policy
-        if logging_step:
-            image = np.asarray(observation["pixels"]["main"][0])
-            rois = (batch[ROI_BOXES_KEY][0], batch[ROI_CONFIDENCE_KEY][0]) if ROI_BOXES_KEY in batch else None
-            rerun.log_step(step, image, action[0] - targets[0][-1], probe, policy, rois)
-        observation, _, terminated, truncated, info = env.step(action)
-        step += 1
-        _track_progress(progress, info, done)
-        for b in range(n):
-            if done[b]:
-                continue
-            targets[b].append(action[b].astype(np.float64))
-            flags[b].append(bool(info["safety_clamped"][b] or info["workspace_violation"][b]
-                                 or info["action_rejected"][b]))  # fmt: skip
-            saturated[b].append(bool(info["hand_saturated"][b]))
-            for key in CLAMP_KEYS:
-                clamp_steps[key][b] += np.asarray(info[key][b], dtype=bool)
-            if terminated[b] or truncated[b]:
-                done[b] = True
-                final[b] = {k: _item(info[k][b]) for k in ("is_success", "position_error", "orientation_error",
-                                                           "fold_error", "physics_diverged") if k in info}  # fmt: skip
-                final[b]["steps"] = len(flags[b])
-    records = []
-    for b in range(n):
-        path = np.array(targets[b])
-        end = final[b] or {"is_success": False, "steps": len(flags[b])}
-        records.append(
-            {
-                "seed": seeds[b],
-                "success": bool(end.get("is_success", False)),
-                "steps": end["steps"],
-                "jitter": jitter_rate(path, JITTER_DEADBAND, joint_dims),
-                "jerk": jerk(path, 1.0 / fps, joint_dims),
-                "intervention_rate": intervention_rate(flags[b]),
-                "hand_saturation_rate": intervention_rate(saturated[b]),
-                # Per dimension (STATE_NAMES order): fraction of steps the safety clip held it at a joint limit / at
-                # the speed bound.
-                **{name: (clamp_steps[key][b] / max(1, len(flags[b]))).tolist() for key, name in CLAMP_KEYS.items()},
-                **{k: end.get(k) for k in ("position_error", "orientation_error", "fold_error", "physics_diverged")},
-                **{name: progress[b].get(name) for name, _ in PROGRESS_KEYS.values()},
-            }
-        )
-    return records
-
-
-CLAMP_KEYS = {  # env info key ((B, 16) bool every step) → episode record (per-dimension rate of steps)
-    "joint_limit_clamped": "joint_limit_rate_per_dim",
-    "speed_limit_clamped": "speed_limit_rate_per_dim",
-}
-
-
-PROGRESS_KEYS = {  # env info key (m, every step) → (episode record, how the episode's steps fold into it)
-    "hand_object_distance": ("closest_approach", min),
-    "object_displacement": ("object_moved", max),
-    "object_lift": ("object_lifted", max),
-}
-# Per-episode values summarised as a median over each run's episodes (None where a task has none).
-MEDIAN_KEYS = ("position_error", "orientation_error", *(name for name, _ in PROGRESS_KEYS.values()))
-
-
-def _track_progress(progress: list[dict], info: dict, done: np.ndarray) -> None:
-    """Fold one step's progress info (object tasks only) into each running env's episode extremes."""
-    for key, (name, keep) in PROGRESS_KEYS.items():
-        if key not in info:
-            continue
-        for b, value in enumerate(np.asarray(info[key], dtype=float)):
-            if not done[b]:
-                best = progress[b].get(name)
-                progress[b][name] = float(value) if best is None else keep(best, float(value))
-
-
-def _item(value):
-    return value.item() if hasattr(value, "item") else value
+    envs = list(env.envs)
+    controller = PolicyController(policy, processors, probe, rerun, roi_visibility)
+    metrics = EpisodeMetrics(len(envs), joint_dims, fps)
+    episodes = run_episodes(envs, controller, seeds, max_steps=env.call("_max_episode_steps")[0],
+                            options={NEW_ROLLOUT_OPTION: True}, observers=[metrics])  # fmt: skip
+    return metrics.records(episodes)
 
 
 def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     """Run (or resume) the evaluation and write its reports; returns the results dict."""
     from tqdm import tqdm
-
-    from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
-    from lerobot_saivla.envs.model import CONTROL_FPS, STATE_NAMES
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     config.output_dir.mkdir(parents=True, exist_ok=True)
@@ -406,8 +347,6 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     timing = {"env_steps": 0, "wall_s": 0.0}
     rerun = None
     if config.rerun_path is not None:
-        from lerobot_saivla.eval.rerun_log import RolloutLogger
-
         rerun = RolloutLogger(config.rerun_path, config.rerun_episodes)
     for suite, task_id, run, episodes in jobs:
         key = (suite, task_id, len(episodes))
@@ -539,8 +478,6 @@ def _over(episodes: list[dict], key: str, statistic) -> float | None:
 def _clamps_per_dim(episodes: list[dict]) -> dict:
     """Per safety clip (joint limit, speed bound): {dimension name: mean over episodes of its rate of steps}, for
     the episodes that recorded it (evaluations since the per-dimension split; empty before)."""
-    from lerobot_saivla.envs.model import STATE_NAMES
-
     clamps = {}
     for name in CLAMP_KEYS.values():
         rates = [r[name] for r in episodes if r.get(name) is not None]
@@ -568,8 +505,6 @@ def format_mean_std(stat: dict, scale: float = 1.0, digits: int = 2) -> str:
 
 
 def write_reports(output_dir: Path, results: dict) -> None:
-    from lerobot_saivla.recording.meta import atomic_write, atomic_write_json
-
     atomic_write_json(output_dir / "results.json", results)
     compute = results["compute"]
     lines = [

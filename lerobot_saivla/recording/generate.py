@@ -34,8 +34,17 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
-from lerobot_saivla.envs.model import ACTION_DIM, STATE_NAMES
+from lerobot_saivla.envs.expert import ScriptedExpert
+from lerobot_saivla.envs.rerun_view import save_episode_recording
+from lerobot_saivla.envs.tasks import TASKS
+from lerobot_saivla.eval.runner import PolicyDriver, check_policy_path
+from lerobot_saivla.recording.meta import base_meta
+from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
+from lerobot_saivla.robot.model import ACTION_DIM, ENVIRONMENT_STATE_NAMES, STATE_NAMES
+from lerobot_saivla.rollout import run_episodes
+from lerobot_saivla.utils.dataset import load_saivla_meta, write_saivla_meta
 
 logger = logging.getLogger(__name__)
 
@@ -83,8 +92,6 @@ class GeneratorConfig:
         return (self.push_deg, self.push_every, self.push_steps) if self.push_deg > 0 else None
 
     def __post_init__(self) -> None:
-        from lerobot_saivla.envs.tasks import TASKS
-
         self.root = Path(self.root)
         if self.seed_start < EVAL_SEED_LIMIT:
             raise ValueError(
@@ -113,8 +120,6 @@ class GeneratorConfig:
                 "(cloth); drop them or --environment-state."
             )
         if self.takeover_policy is not None:
-            from lerobot_saivla.eval.runner import check_policy_path
-
             self.takeover_policy = check_policy_path(self.takeover_policy)
             self.takeover_steps = tuple(int(n) for n in self.takeover_steps)
             lo, hi = self.takeover_steps
@@ -130,8 +135,6 @@ def parse_task_list(specs: list[str]) -> tuple[dict[str, list[int]], dict[str, i
     """``["put_in_pot:0,1,2@50", "move_by_distance"]`` → ({suite: task ids}, {suite: episodes per task}).
 
     A bare suite means all its tasks; ``@N`` sets that suite's episodes per task (else the run's default)."""
-    from lerobot_saivla.envs.tasks import TASKS
-
     tasks: dict[str, list[int]] = {}
     counts: dict[str, int] = {}
     for spec in specs:
@@ -160,9 +163,6 @@ def dataset_features(
     `ENVIRONMENT_STATE_NAMES`)."""
     from lerobot.utils.constants import OBS_ENV_STATE
     from lerobot.utils.feature_utils import hw_to_dataset_features
-
-    from lerobot_saivla.envs.model import ENVIRONMENT_STATE_NAMES
-    from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
 
     observation = dict.fromkeys(MOTOR_NAMES, float)
     observation["main"] = (*image_size, 3)
@@ -209,65 +209,81 @@ def takeover_step(seed: int, lo: int, hi: int) -> int:
     return int(np.random.default_rng([seed, 0x7A4E]).integers(lo, hi + 1))
 
 
-def drive_policy(env, observation: dict, seed: int, suite: str, image_size, takeover: tuple) -> tuple:
-    """Let the takeover checkpoint drive ``env`` for `takeover_step` steps, as `saivla eval` drives it (torch seeded
-    by the episode). Returns (observation, steps driven, whether the episode ended: success or diverged physics)."""
+def _policy_driver(path: str, suite: str, image_size):
+    """The takeover checkpoint's `PolicyDriver`, loaded once per worker process."""
     import torch
 
-    from lerobot_saivla.eval.runner import PolicyDriver
-
-    path, lo, hi = takeover
     key = (path, suite, tuple(image_size))
     if key not in _DRIVERS:
         if multiprocessing.parent_process() is not None:  # a generator worker: one core each
             torch.set_num_threads(1)
         _DRIVERS[key] = PolicyDriver(path, suite, image_size)
-    driver = _DRIVERS[key]
-    torch.manual_seed(seed)
-    driver.reset()
-    steps = takeover_step(seed, lo, hi)
-    for step in range(steps):
-        observation, _, terminated, _, _ = env.step(driver.act(env, observation))
-        if terminated:
-            return observation, step + 1, True
-    return observation, steps, False
+    return _DRIVERS[key]
+
+
+class DemonstrationController:
+    """One demonstration as a `rollout.Controller` of one env: the takeover checkpoint drives the first
+    ``policy_steps`` steps (as `saivla eval` drives it, torch seeded by the episode), then the scripted expert plans
+    from the state reached and commands the rest, the env executing its targets plus the push offsets. Records the
+    expert's part: states (and environment states), the expert's actions, the executed targets and the frames."""
+
+    def __init__(self, seed: int, policy_steps: int, driver=None, offsets: np.ndarray | None = None,
+                 environment_state: bool = False) -> None:  # fmt: skip
+        self.seed, self.policy_steps, self.driver, self.offsets = seed, policy_steps, driver, offsets
+        self.environment_state = environment_state
+        self.expert = None
+        self.states, self.actions, self.executed, self.pixels, self.env_states = [], [], [], [], []
+
+    def reset(self, envs, observations, infos) -> None:
+        if self.driver is not None:
+            import torch
+
+            torch.manual_seed(self.seed)
+            self.driver.reset()
+
+    def act(self, step, envs, observations, infos, running) -> np.ndarray:
+        env, observation = envs[0], observations[0]
+        if step < self.policy_steps:
+            return self.driver.act(env, observation)[None]
+        if self.expert is None:  # the expert takes over from the state the policy reached
+            self.expert = ScriptedExpert(env)
+            self.expert.reset()
+        action = self.expert.act().astype(np.float32)
+        executed = action if self.offsets is None else (action + self.offsets[step - self.policy_steps])
+        self.states.append(observation["agent_pos"].copy())
+        if self.environment_state:
+            self.env_states.append(observation["environment_state"].copy())
+        self.actions.append(action)
+        self.executed.append(executed.astype(np.float32))
+        self.pixels.append(observation["pixels"])
+        return self.executed[-1][None]
 
 
 def run_demonstration(job: tuple) -> dict:
     """One expert episode in a fresh env (worker process): frames, success, seed. With a perturbation the env
     executes the expert's targets plus `push_schedule`'s offsets; the recorded action stays the expert's. With a
-    takeover (policy path, lo, hi) the policy drives first (`drive_policy`, unrecorded) and the expert's recovery
-    from there is the episode (none when the policy's part ended it)."""
+    takeover (policy path, lo, hi) the policy drives first (`takeover_step` steps, unrecorded) and the expert's
+    recovery from there is the episode (none when the policy's part ended it: success or diverged physics)."""
     suite, task_id, seed, image_size, wrist_cameras, wrist_size, *rest = job
     perturbation = rest[0] if rest else None
     takeover = rest[1] if len(rest) > 1 else None
     environment_state = bool(rest[2]) if len(rest) > 2 else False
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
-    from lerobot_saivla.envs.expert import ScriptedExpert
 
     env = SaiVLABimanualEnv(suite, task_id, *image_size, wrist_cameras=wrist_cameras, wrist_size=(wrist_size,) * 2,
                             environment_state=environment_state)  # fmt: skip
-    observation, _ = env.reset(seed=seed)
-    policy_steps, policy_ended = 0, False
+    horizon = env.spec_task.max_steps
+    policy_steps, driver = 0, None
     if takeover is not None:
-        observation, policy_steps, policy_ended = drive_policy(env, observation, seed, suite, image_size, takeover)
-    expert = ScriptedExpert(env)
-    expert.reset()
+        path, lo, hi = takeover
+        policy_steps, driver = takeover_step(seed, lo, hi), _policy_driver(path, suite, image_size)
     joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
-    offsets = push_schedule(seed, env.spec_task.max_steps, perturbation, joints)
-    states, actions, executed, pixels, env_states, info = [], [], [], [], [], {}
-    for step in range(0 if policy_ended else env.spec_task.max_steps):
-        action = expert.act().astype(np.float32)
-        states.append(observation["agent_pos"].copy())
-        if environment_state:
-            env_states.append(observation["environment_state"].copy())
-        actions.append(action)
-        executed.append((action + offsets[step]).astype(np.float32))
-        pixels.append(observation["pixels"])
-        observation, _, terminated, _, info = env.step(executed[-1])
-        if terminated:
-            break
+    offsets = push_schedule(seed, horizon, perturbation, joints)
+    controller = DemonstrationController(seed, policy_steps, driver, offsets, environment_state)
+    (episode,) = run_episodes([env], controller, [seed], max_steps=policy_steps + horizon)
+    expert_steps = len(controller.actions)
+    policy_ended = takeover is not None and controller.expert is None  # ended during the policy's part
+    info = episode.info if expert_steps else {}
     empty = np.zeros((0, ACTION_DIM), dtype=np.float32)
     result = {
         "suite": suite,
@@ -275,23 +291,22 @@ def run_demonstration(job: tuple) -> dict:
         "seed": seed,
         "success": bool(info.get("is_success", False)),
         "task": env.task_description,
-        "states": np.stack(states) if states else empty,
-        "actions": np.stack(actions) if actions else empty,
-        "executed": np.stack(executed) if executed else empty,  # what the env was sent (= actions without pushes)
-        "pixels": pixels,
+        "states": np.stack(controller.states) if expert_steps else empty,
+        "actions": np.stack(controller.actions) if expert_steps else empty,
+        "executed": np.stack(controller.executed) if expert_steps else empty,  # = actions without pushes
+        "pixels": controller.pixels,
         "meta": _sim_meta(env),
     }
     if environment_state:
-        result["environment_state"] = env_states
+        result["environment_state"] = controller.env_states
     if takeover is not None:
-        result["takeover"] = {"policy_path": takeover[0], "policy_steps": policy_steps, "policy_ended": policy_ended}
+        steps = episode.steps - expert_steps
+        result["takeover"] = {"policy_path": takeover[0], "policy_steps": steps, "policy_ended": policy_ended}
     env.close()
     return result
 
 
 def _sim_meta(env) -> dict:
-    from lerobot_saivla.recording.meta import base_meta
-    from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
 
     return base_meta(env, MOTOR_NAMES)
 
@@ -313,8 +328,6 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
     """Write the dataset; returns the meta it wrote (with ``generator`` statistics)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
-
-    from lerobot_saivla.recording.meta import load_saivla_meta, write_saivla_meta
 
     features = dataset_features(
         config.image_size, config.wrist_cameras, config.wrist_size, config.video, config.environment_state
@@ -413,8 +426,6 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
                         sim_meta = result["meta"] if sim_meta is None else sim_meta
                         meta["tasks"].update(result["meta"]["tasks"])
                         if config.rerun_path is not None and len(episodes) == 1:
-                            from lerobot_saivla.recording.rerun_view import save_episode_recording
-
                             save_episode_recording(config.rerun_path, result, result["meta"]["camera_calibration"])
                         written += 1
                         progress.update(1)

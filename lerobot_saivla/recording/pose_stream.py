@@ -19,7 +19,9 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-from lerobot_saivla.envs.model import (
+from lerobot_saivla.envs.bimanual_env import WORKSPACE_HIGH, WORKSPACE_LOW
+from lerobot_saivla.robot.ik import ArmIK, rotation_error
+from lerobot_saivla.robot.model import (
     ARM_JOINT_SLICES,
     ARMS,
     GRIPPER_CLOSED,
@@ -28,6 +30,7 @@ from lerobot_saivla.envs.model import (
     HOME_STATE,
     JOINT_LOWER,
     JOINT_UPPER,
+    compile_bimanual_model,
 )
 
 logger = logging.getLogger(__name__)
@@ -128,8 +131,6 @@ def _limited_rotation(goal: np.ndarray, current: np.ndarray, max_angle: float) -
     """``goal`` rotation, or ``current`` turned towards it by at most ``max_angle`` (rad)."""
     import mujoco
 
-    from lerobot_saivla.envs.ik import rotation_error
-
     error = rotation_error(goal, current)  # world-frame axis-angle
     angle = float(np.linalg.norm(error))
     if angle <= max_angle:
@@ -150,10 +151,6 @@ class PoseToJointMapper:
 
     def __init__(self, config, start: np.ndarray | None = None) -> None:
         import mujoco
-
-        from lerobot_saivla.envs.bimanual_env import WORKSPACE_HIGH, WORKSPACE_LOW
-        from lerobot_saivla.envs.ik import ArmIK
-        from lerobot_saivla.envs.model import compile_bimanual_model
 
         self.config = config
         self.workspace = (WORKSPACE_LOW, WORKSPACE_HIGH)

@@ -4,9 +4,11 @@ for a new scene (next seed) and plans again."""
 
 from __future__ import annotations
 
+from lerobot_saivla.envs.expert import CARTESIAN_STEP, GRIPPER_STEP, JOINT_STEP, ScriptedExpert
 from lerobot_saivla.recording.config_saivla_expert import SaiVLAExpertConfig
 from lerobot_saivla.recording.saivla_sim import connected_sim
 from lerobot_saivla.recording.sim_teleoperator import SimTeleoperator
+from lerobot_saivla.robot.model import CONTROL_FPS
 
 
 class SaiVLAExpert(SimTeleoperator):
@@ -32,7 +34,6 @@ class SaiVLAExpert(SimTeleoperator):
     def get_action(self) -> dict:
         if not self._connected:
             raise RuntimeError(f"{self} is not connected; call connect() first.")
-        from lerobot_saivla.envs.expert import ScriptedExpert
 
         robot = connected_sim(self.config.robot_id)
         robot.teleoperator = self
@@ -49,8 +50,6 @@ class SaiVLAExpert(SimTeleoperator):
         return self.to_action(command)
 
     def metadata(self) -> dict:
-        from lerobot_saivla.envs.expert import CARTESIAN_STEP, GRIPPER_STEP, JOINT_STEP
-        from lerobot_saivla.envs.model import CONTROL_FPS
 
         return {
             "source": "scripted_expert",

@@ -6,8 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_saivla.recording.config_saivla_pose_stream import SaiVLAPoseStreamConfig
+from lerobot_saivla.recording.pose_stream import PoseToJointMapper, open_pose_source
 from lerobot_saivla.recording.saivla_sim import _CONNECTED, connected_sim
 from lerobot_saivla.recording.sim_teleoperator import SimTeleoperator
+from lerobot_saivla.robot.model import CONTROL_FPS
 
 
 class SaiVLAPoseStream(SimTeleoperator):
@@ -25,16 +27,12 @@ class SaiVLAPoseStream(SimTeleoperator):
         return self.source is not None
 
     def connect(self, calibrate: bool = True) -> None:
-        from lerobot_saivla.recording.pose_stream import open_pose_source
-
         self.source = open_pose_source(self.config.source)
 
     def get_action(self) -> dict:
         if not self.is_connected:
             raise RuntimeError(f"{self} is not connected; call connect() first.")
         if self.mapper is None:  # start from the robot's targets (it connects after the teleoperator)
-            from lerobot_saivla.recording.pose_stream import PoseToJointMapper
-
             start = None
             if _CONNECTED:
                 robot = connected_sim(self.config.robot_id)
@@ -45,8 +43,6 @@ class SaiVLAPoseStream(SimTeleoperator):
         return self.to_action(target)
 
     def metadata(self) -> dict:
-        from lerobot_saivla.envs.model import CONTROL_FPS
-
         config = self.config
         return {
             "source": f"pose_stream:{config.source}",

@@ -19,8 +19,11 @@ from functools import cached_property
 import numpy as np
 from lerobot.robots.robot import Robot
 
-from lerobot_saivla.envs.model import STATE_NAMES
+from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.recording.config_saivla_sim import SaiVLASimConfig
+from lerobot_saivla.recording.meta import base_meta
+from lerobot_saivla.robot.model import STATE_NAMES
+from lerobot_saivla.utils.dataset import load_saivla_meta, write_saivla_meta
 
 logger = logging.getLogger(__name__)
 
@@ -84,7 +87,6 @@ class SaiVLASim(Robot):
         if self.is_connected:
             raise RuntimeError(f"{self} is already connected.")
         os.environ.setdefault("MUJOCO_GL", "egl")
-        from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 
         config = self.config
         self.env = SaiVLABimanualEnv(
@@ -150,8 +152,6 @@ class SaiVLASim(Robot):
 
     def metadata(self) -> dict:
         """What goes to meta/saivla.json: sim calibration and tasks, scene seeds, the teleoperator's metadata."""
-        from lerobot_saivla.recording.meta import base_meta
-
         meta = base_meta(self.env, MOTOR_NAMES)
         meta["recorder"] = {"tool": "lerobot-record", "robot": self.name, "scene_seeds": list(self.scene_seeds)}
         meta["teleoperation"] = self.teleoperator.metadata() if self.teleoperator is not None else None
@@ -161,8 +161,6 @@ class SaiVLASim(Robot):
         if not self.is_connected:
             return
         if self.config.dataset_root is not None and (self.config.dataset_root / "meta").is_dir():
-            from lerobot_saivla.recording.meta import load_saivla_meta, write_saivla_meta
-
             meta = self.metadata()
             previous = load_saivla_meta(self.config.dataset_root)  # a resumed recording keeps earlier seeds
             if previous is not None and previous.get("recorder"):

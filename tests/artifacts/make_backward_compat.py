@@ -55,7 +55,7 @@ def compute_outputs() -> dict[str, torch.Tensor]:
     outputs["actions"] = torch.stack([policy.select_action(observation) for _ in range(6)], dim=1)  # (B, 6, D)
     outputs["chunk"] = policy.predict_action_chunk(observation)  # (B, K, D)
     with torch.no_grad():  # the untrained policy mostly holds (high entropy), so also pin the raw logits
-        outputs["logits"] = policy._chunk_logits(observation, policy._context_tokens(observation))  # (B, K, D, 3)
+        outputs["logits"] = policy.chunk_logits(observation, policy.context_tokens(observation))  # (B, K, D, 3)
     return {k: v.detach().float().contiguous() for k, v in outputs.items()}
 
 

@@ -1,0 +1,121 @@
+"""What the `saivla` policy learns from its dataset, computed in one named step: `calibrate_config`.
+
+A new policy needs, besides LeRobot's features and normalization statistics:
+
+- the ternary tokenizer's calibration (per-dimension steps δ, deadbands, class weights, speed limits; paper §Action
+  Labeling), from the dataset's episodes (actions and measured states, parquet only);
+- the per-task JSON prompt fields (paper §Structured Prompts), from the dataset's ``meta/saivla.json``;
+- the main camera's calibration for the geometry-tied wrist ROIs (paper §ROI), from the same meta file, when the
+  state is the one the robot description's kinematics fit;
+- the Cerebrum's hidden width, from the VLM's config file (not its weights), to size the Pons.
+
+`calibrate_config` fills whichever of these config fields are still unset and leaves set ones alone, so a
+checkpoint (whose config holds them all) is never recalibrated; they are saved in `config.json` with the weights.
+`SaiVLAPolicy.__init__` runs it for LeRobot's factory (`make_policy` builds the policy right after reading the
+dataset's metadata); call it yourself to calibrate once and build many policies. `state_denormalization` gives
+the affine map that undoes LeRobot's state normalization, from the statistics LeRobot passes the policy.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from lerobot.configs.types import NormalizationMode
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor
+
+from lerobot_saivla.cerebrum.model import read_cerebrum_text_config
+from lerobot_saivla.cerebrum.prompts import load_prompt_table
+from lerobot_saivla.configuration_saivla import SaiVLAConfig
+from lerobot_saivla.roi import roi_calibration_from_meta
+from lerobot_saivla.tokenizer import TernaryCalibration, calibrate_ternary_tokenizer, infer_dim_kinds
+from lerobot_saivla.utils.dataset import load_episode_columns, load_saivla_meta
+
+logger = logging.getLogger(__name__)
+
+NORMALIZER_EPS = 1e-8  # LeRobot's normalizer epsilon, to undo its normalization exactly
+
+
+def _dataset_root(dataset_meta):
+    return getattr(dataset_meta, "root", None)
+
+
+def calibrate_config(config: SaiVLAConfig, dataset_meta=None) -> SaiVLAConfig:
+    """Fill the dataset-dependent fields of ``config`` that are unset (``tokenizer_calibration``,
+    ``prompt_fields``, ``roi_calibration``, ``cerebrum_hidden_size``) from ``dataset_meta`` (a
+    `LeRobotDatasetMetadata`; its ``root`` is read) and the Cerebrum's config file. Returns ``config``, modified.
+
+    Needs the config's features (LeRobot's `make_policy` sets them from the dataset)."""
+    root = _dataset_root(dataset_meta)
+    if config.tokenizer_calibration is None:
+        config.tokenizer_calibration = calibrate_tokenizer(config, root).to_dict()
+    if root is not None:
+        calibrate_from_meta(config, root, next(iter(config.image_features), None))
+    if config.cerebrum_hidden_size is None:
+        text_config = read_cerebrum_text_config(
+            config.cerebrum_model_id, config.cerebrum_revision, config.cerebrum_trust_remote_code
+        )
+        config.cerebrum_hidden_size = int(text_config.hidden_size)
+    return config
+
+
+def calibrate_from_meta(config: SaiVLAConfig, dataset_root, main_camera_key: str | None) -> SaiVLAConfig:
+    """Fill ``prompt_fields`` and (wrist ROIs on) ``roi_calibration`` from the dataset's ``meta/saivla.json`` where
+    unset; datasets recorded elsewhere have no meta file, and the fields stay None (default prompts, ROIs off).
+    ``main_camera_key``: the camera the ROIs are cropped from (``observation.images.<name>``). Stage-A caching
+    calls this too, so the cache and the policy see the same prompts and ROIs."""
+    if config.prompt_fields is None:
+        config.prompt_fields = load_prompt_table(dataset_root)
+    if config.use_roi and config.roi_calibration is None and main_camera_key is not None:
+        camera = main_camera_key.removeprefix("observation.images.")
+        config.roi_calibration = roi_calibration_from_meta(load_saivla_meta(dataset_root), camera)
+    return config
+
+
+def calibrate_tokenizer(config: SaiVLAConfig, dataset_root) -> TernaryCalibration:
+    """The ternary tokenizer's calibration from every episode of the dataset at ``dataset_root``."""
+    if dataset_root is None:
+        raise ValueError(
+            "The ternary tokenizer is calibrated from the dataset's episodes, but no dataset metadata was "
+            "given. Build the policy with `make_policy(cfg, ds_meta=...)` (lerobot-train does), load a "
+            "checkpoint, or set `tokenizer_calibration` in the config."
+        )
+    action_dim = int(config.action_feature.shape[0])
+    kinds = infer_dim_kinds(config.action_feature_names, action_dim, config.action_dim_kinds)
+    keys = [ACTION] if config.delta_actions else [ACTION, OBS_STATE]
+    episodes = load_episode_columns(dataset_root, keys)
+    calibration = calibrate_ternary_tokenizer(
+        [a.float() for a in episodes[ACTION]],
+        None if config.delta_actions else [s.float() for s in episodes[OBS_STATE]],
+        kinds,
+        joint_step_deg=config.joint_step_deg,
+        cartesian_step_mm=config.cartesian_step_mm,
+        gripper_step=config.gripper_step,
+        delta_actions=config.delta_actions,
+        class_weight_min=config.class_weight_min,
+        class_weight_max=config.class_weight_max,
+        chunk_size=config.chunk_size,
+        smoothing_window=config.tokenizer_smoothing_window,
+    )
+    logger.info("Calibrated the ternary tokenizer on %d episodes from %s", len(episodes[ACTION]), dataset_root)
+    return calibration
+
+
+def state_denormalization(config: SaiVLAConfig, dataset_stats: dict | None, state_dim: int) -> tuple[Tensor, Tensor]:
+    """(shift, scale), each (max(state_dim, 1),), such that ``physical = normalized * scale + shift`` undoes the
+    preprocessor's normalization of ``observation.state`` (MEAN_STD, MIN_MAX or IDENTITY): the tokenizer and the
+    executor anchor on the measured state in physical units."""
+    width = max(state_dim, 1)
+    shift, scale = torch.zeros(width), torch.ones(width)
+    mode = config.normalization_mapping.get("STATE", NormalizationMode.IDENTITY)
+    stats = (dataset_stats or {}).get(OBS_STATE)
+    if not state_dim or stats is None or mode is NormalizationMode.IDENTITY:
+        return shift, scale
+    as_tensor = {k: torch.as_tensor(v, dtype=torch.float32).flatten() for k, v in stats.items()}
+    if mode is NormalizationMode.MEAN_STD:
+        return as_tensor["mean"], as_tensor["std"] + NORMALIZER_EPS
+    if mode is NormalizationMode.MIN_MAX:  # x_norm = 2 (x - min) / (max - min) - 1
+        span = (as_tensor["max"] - as_tensor["min"]).clamp_min(NORMALIZER_EPS)
+        return as_tensor["min"] + span / 2, span / 2
+    raise ValueError(f"SaiVLA undoes MEAN_STD, MIN_MAX or IDENTITY state normalization, not {mode}.")

@@ -1,0 +1,98 @@
+"""The `saivla` model card, rendered offline from the template in `hub_cards/` (package data
+`lerobot_saivla.hub_cards`).
+
+`SaiVLAPolicy.generate_model_card` renders it when LeRobot pushes a policy (`lerobot-train
+--policy.push_to_hub=true`); `saivla publish` (`lerobot_saivla.hub`) renders it with an evaluation table. Unlike
+LeRobot's default card path it does not call `card.validate()` (a Hub request): the metadata is built from
+`huggingface_hub.ModelCardData`, so it is valid by construction.
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from pathlib import Path
+
+from lerobot_saivla.cache.store import MANIFEST, CacheError, read_manifest
+from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID
+
+TEMPLATE = "saivla_model_card.md"
+CARD_TAGS = ("lerobot", "saivla", "robotics", "vision-language-action")
+
+
+def render_model_card(
+    config,
+    dataset_repo_id: str | None,
+    *,
+    license: str | None = None,
+    tags: list[str] | None = None,
+    training_command: str | None = None,
+    evaluation: list[dict[str, str]] | None = None,
+    cache_hash: str | None = None,
+):
+    """A `huggingface_hub.ModelCard` for a `SaiVLAConfig`. ``evaluation`` is a `saivla eval` results dict
+    (`results.json`) or table rows ({task, success, jitter, jerk, latency, sr_cn}); the table is left out without
+    it. ``cache_hash`` defaults to the version hash of the config's Stage-A cache when its manifest is readable."""
+    from huggingface_hub import ModelCard, ModelCardData
+
+    card_data = ModelCardData(
+        license=license or "apache-2.0",
+        library_name="lerobot",
+        pipeline_tag="robotics",
+        tags=sorted(set(tags or []).union(CARD_TAGS)),
+        model_name="saivla",
+        datasets=dataset_repo_id,
+    )
+    layers = config.cerebrum_layer_indices or [f"{f:g} of depth" for f in config.cerebrum_layer_fractions]
+    action = config.action_feature
+    cache = cache_summary(config)
+    context = {
+        "cerebrum_id": config.cerebrum_model_id,
+        "cerebrum_revision": config.cerebrum_revision or "default",
+        "cerebrum_layers": layers,
+        "cerebrum_hidden_size": config.cerebrum_hidden_size,
+        "nc": config.pons_num_context_tokens,
+        "d": config.dim_model,
+        "n_layers": config.n_layers,
+        "n_heads": config.n_heads,
+        "patch_size": config.patch_size,
+        "image_size": "x".join(map(str, config.image_size)),
+        "cameras": ", ".join(key.split(".")[-1] for key in config.image_features) or "none",
+        "rois": "on (two wrist ROIs, cross-attention fusion)" if config.roi_calibration else "off",
+        "K": config.chunk_size,
+        "D": action.shape[0] if action is not None else "?",
+        "N": config.cerebrum_interval,
+        "ema_alpha": config.ema_alpha,
+        "temperature": config.temperature_end,
+        "entropy_cap": config.entropy_cap,
+        "text_encoder_id": config.text_encoder_id,
+        "text_frozen": config.freeze_text_encoder,
+        "cache_hash": cache_hash or cache.get("version_hash"),
+        "cache_dataset": cache.get("dataset_id"),
+        "dataset_repo_id": dataset_repo_id or "unknown",
+        "training_command": training_command,
+        "evaluation": evaluation,
+        "repo_id": config.repo_id,
+        "license": license or "apache-2.0",
+        "embedded_cerebrum": config.cerebrum_model_id == EMBEDDED_CEREBRUM_ID,
+    }
+    template = files("lerobot_saivla.hub_cards").joinpath(TEMPLATE).read_text(encoding="utf-8")
+    return ModelCard.from_template(card_data, template_str=template, **context)
+
+
+def cache_summary(config) -> dict:
+    """Version hash and dataset of the Stage-A cache the policy was trained on ({} when none or unreadable)."""
+    if not config.cerebrum_cache:
+        return {}
+    try:
+        manifest = read_manifest(Path(config.cerebrum_cache) / MANIFEST)
+    except CacheError:
+        return {}
+    return {key: manifest.get(key) for key in ("version_hash", "dataset_id")}
+
+
+def train_command_from_config(train: dict) -> str:
+    """A `lerobot-train` command line that reproduces the main settings of a saved `train_config.json`."""
+    dataset = train.get("dataset") or {}
+    parts = ["lerobot-train", "--policy.type=saivla", f"--dataset.repo_id={dataset.get('repo_id')}"]
+    parts += [f"--{key}={train[key]}" for key in ("steps", "batch_size", "seed") if train.get(key) is not None]
+    return " ".join(parts)
