@@ -25,19 +25,20 @@ import torch.nn.functional as F
 from benchmarks.report import BENCHMARK_RESULTS, CPU_PRESET, command_line, write_report
 from lerobot_saivla.cerebellum import Cerebellum
 from lerobot_saivla.eval.flops import count_flops
-from lerobot_saivla.eval.heads import IterativeActionHead, PerStepParaCAT
+from lerobot_saivla.eval.heads import IterativeActionHead
 
 ACTION_DIM, TEXT_TOKENS, TEXT_DIM = 16, 32, 384  # sim D; MiniLM tokens (encoded once per task, outside the head)
 
 
-def make_trunk(policy: dict) -> Cerebellum:
+def make_trunk(policy: dict, query_layout: str = "per_dimension") -> Cerebellum:
+    """The CPU preset's Cerebellum (untrained, seeded), with the paper's K·D queries or the per-step layout."""
     torch.manual_seed(0)
     return Cerebellum(
         action_dim=ACTION_DIM, chunk_size=policy["chunk_size"], state_dim=ACTION_DIM, num_views=1,
         dim_model=policy["dim_model"], n_heads=policy["n_heads"], n_layers=policy["n_layers"],
         dim_feedforward=policy["dim_feedforward"], dropout=0.0, image_size=tuple(policy["image_size"]),
         patch_size=policy["patch_size"], vision_dim=policy["vision_dim"], vision_layers=policy["vision_layers"],
-        vision_heads=policy["vision_heads"], text_dim=TEXT_DIM,
+        vision_heads=policy["vision_heads"], text_dim=TEXT_DIM, query_layout=query_layout,
     ).eval()  # fmt: skip
 
 
@@ -142,7 +143,7 @@ def main(argv: list[str] | None = None) -> None:
     chunk = policy["chunk_size"]
     flow = IterativeActionHead(trunk, "flow", args.steps).eval()
     ddim = IterativeActionHead(trunk, "ddim", args.steps).eval()
-    per_step = PerStepParaCAT(trunk).eval()
+    per_step = make_trunk(policy, "per_step")  # `--policy.action_query_layout=per_step`
     variants = [
         ("ParaCAT (ours): K·D queries, one forward", 1, chunk * ACTION_DIM, lambda: trunk(context, views, text, state)),
         ("ParaCAT per-step queries (K tokens, D×3 logits each)", 1, chunk,

@@ -7,7 +7,9 @@ Variants: ``saivla`` (the CPU preset as shipped), ``saivla_attention_dropout`` (
 ``--policy.attention_dropout=0.1``: attention dropout forces PyTorch's math attention path on CPU; it was the
 default before the fused-kernel change), ``saivla_roi_off``, ``saivla_bf16`` / ``act_bf16`` (``--policy.use_amp=true``:
 the forward under bf16 autocast, as `lerobot-train` runs it through Accelerate), ``saivla_small`` (the preset at half
-width and depth: d 128, 2 + 2 layers, no dropout) and ``act`` (LeRobot ACT as `experiments/train_budget.py` trains it).
+width and depth: d 128, 2 + 2 layers, no dropout), ``saivla_per_step`` / ``saivla_per_step_bf16`` (K per-step action
+queries instead of K·D, ``--policy.action_query_layout=per_step``) and ``act`` (LeRobot ACT as
+`experiments/train_budget.py` trains it).
 Reported: CPU seconds per step of this process (`time.process_time`, so other jobs on the machine do not inflate it),
 wall seconds, and each variant's ratio to ACT.
 
@@ -64,6 +66,8 @@ EXTRA = {
     "saivla_attention_dropout": ("saivla", ["--policy.attention_dropout=0.1"]),
     "saivla_bf16": ("saivla", ["--policy.use_amp=true"]),
     "saivla_small": ("saivla", SMALL),
+    "saivla_per_step": ("saivla", ["--policy.action_query_layout=per_step"]),
+    "saivla_per_step_bf16": ("saivla", ["--policy.action_query_layout=per_step", "--policy.use_amp=true"]),
     "act_bf16": ("act", ["--policy.use_amp=true"]),
 }
 
@@ -75,6 +79,8 @@ DESCRIPTIONS = {
     "saivla_soft_labels": "labels smoothed over 5 steps (`--policy.label_window=5`)",
     "saivla_bf16": "bf16 autocast (`--policy.use_amp=true`)",
     "saivla_small": "d 128, 2 Cerebellum + 2 ViT layers, ViT width 128, no dropout",
+    "saivla_per_step": "K per-step action queries with a D×3 head (`--policy.action_query_layout=per_step`)",
+    "saivla_per_step_bf16": "per-step queries under bf16 autocast",
     "act": "LeRobot ACT (no pretrained backbone)",
     "act_bf16": "ACT under bf16 autocast",
 }

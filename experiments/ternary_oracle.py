@@ -3,7 +3,10 @@ executor) succeed in closed loop in the sim — and with a head that knows a mot
 
 Result: 97 % with the current executor (the expert's own targets: 100 %; the executor before re-anchoring on the
 measured state: 38 %, experiments/results/ternary_oracle.md); a phase-blind head succeeds in 7 % with the paper's
-hysteresis decoding and 87 % with sigma-delta decoding (experiments/results/ternary_oracle_decoding.md).
+hysteresis decoding and 87 % with sigma-delta decoding (experiments/results/ternary_oracle_decoding.md). In the
+sim's end-effector mode 77 % (expert 100 %; every failure a missed grasp;
+experiments/results/ternary_oracle_end_effector.md), 100 % with the EMA off (its 2 cm lag on the 5 mm grid closes the
+hand beside the object; experiments/results/ternary_oracle_end_effector_ema.md).
 
     python -m experiments.ternary_oracle --policy-path <saivla checkpoint>/pretrained_model --seeds 10
     python -m experiments.ternary_oracle --policy-path <saivla checkpoint>/pretrained_model --seeds 5 \
@@ -18,6 +21,10 @@ as training labels them (`TernaryActionTokenizer.encode`, anchored on the measur
 logits, which the `TernaryExecutor` with the checkpoint's inference settings executes. The success rate of that
 loop bounds what any trained policy with these settings can reach: a trained head can only match its labels. Rows
 vary one setting at a time against the raw expert (paper §Action Labeling, §ParaCAT stability: EMA, re-anchoring).
+
+With a checkpoint calibrated on an end-effector dataset (14-D actions, `saivla generate --action-mode end_effector`)
+the sim runs in its end-effector mode: the expert plans poses, the tokenizer labels them on the 5 mm / 1° grids, and
+jitter and jerk are measured on the joint targets the env accepted.
 
 Resumable: every finished episode is appended to ``--episodes-file`` (JSON lines, keyed by row, task and seed) and
 skipped when the command runs again; the tables are rebuilt from that file (delete it after changing a row).
@@ -143,6 +150,13 @@ def phase_blind_logits(
     return (temperature * probs.log()).float()
 
 
+def checkpoint_action_mode(tokenizer) -> str:
+    """The sim action mode of the checkpoint's tokenizer: 14 dims are the end-effector layout."""
+    from lerobot_saivla.robot.model import EE_ACTION_DIM
+
+    return "end_effector" if len(tokenizer.step) == EE_ACTION_DIM else "joint"
+
+
 def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, policy_config) -> dict:
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
@@ -152,7 +166,8 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
     from lerobot_saivla.rollout import run_episode as run
     from lerobot_saivla.tokenizer import labels_to_classes
 
-    env, shadow = SaiVLABimanualEnv(suite, task_id, 32, 32), SaiVLABimanualEnv(suite, task_id, 32, 32)
+    mode = checkpoint_action_mode(tokenizer)
+    env, shadow = (SaiVLABimanualEnv(suite, task_id, 32, 32, action_mode=mode) for _ in range(2))
     horizon = int(policy_config.chunk_size)
     if variant == "ternary_half_step":
         tokenizer = _scaled_tokenizer(tokenizer, 0.5)
@@ -172,9 +187,9 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
         if variant == "expert":
             return expert.act()
         if executor.needs_chunk:
-            targets = torch.as_tensor(lookahead(env, shadow, expert, horizon))[None]  # (1, K, 16)
-            measured = torch.as_tensor(observation["agent_pos"], dtype=torch.float64)[None]  # (1, 16)
-            anchor = torch.as_tensor(env.commanded_target, dtype=torch.float64)[None]
+            targets = torch.as_tensor(lookahead(env, shadow, expert, horizon))[None]  # (1, K, D)
+            measured = torch.as_tensor(observation["agent_pos"], dtype=torch.float64)[None]  # (1, D)
+            anchor = torch.as_tensor(env.commanded_action, dtype=torch.float64)[None]
             labels = tokenizer.encode(targets, anchor if variant == "ternary_command_anchor" else measured).labels
             if variant.startswith("ternary_phase_blind"):
                 logits = phase_blind_logits(labels, executor_settings.temperature, tokenizer.class_weights)
@@ -183,8 +198,9 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
             executor.start_chunk(logits, measured.float())
         return executor.step()[0].numpy()
 
-    def record(transition) -> None:
-        path.append(np.asarray(transition.actions[0], dtype=np.float64))
+    def record(transition) -> None:  # the joint targets: sent (joint mode), or accepted (end-effector mode)
+        joints = transition.infos[0]["joint_target"] if mode == "end_effector" else transition.actions[0]
+        path.append(np.asarray(joints, dtype=np.float64))
 
     info = run(env, act, seed, max_steps=env.spec_task.max_steps, reset=reset, observers=[record]).info
     env.close()
@@ -270,6 +286,7 @@ def main() -> None:
                          "jitter": statistics.mean(r["jitter"] for r in episodes),
                          "jerk": statistics.mean(r["jerk"] for r in episodes), "episodes": len(episodes)})  # fmt: skip
     report = {"command": command_line(), "policy_path": str(args.policy_path), "seeds": args.seeds,
+              "action_mode": checkpoint_action_mode(tokenizer),
               "executor": {k: getattr(policy_config, k) for k in ("temperature_end", "hysteresis_up", "hysteresis_down",
                            "return_to_zero_margin", "ema_alpha", "entropy_cap", "chunk_size", "decoding")},
               "anchoring": {name: getattr(ExecutorConfig(), name) for name in ANCHORING},
@@ -284,7 +301,8 @@ def to_markdown(report: dict) -> str:
         "# Ternary oracle: the expert's own next K targets through saivla's tokenizer and executor",
         "",
         f"Command: `{report['command']}`  ",
-        f"{report['seeds']} episodes per task and row, closed loop in the sim; executor settings of the checkpoint: "
+        f"{report['seeds']} episodes per task and row, closed loop in the sim "
+        f"({report.get('action_mode', 'joint')} action mode); executor settings of the checkpoint: "
         + ", ".join(f"{k} {v}" for k, v in report["executor"].items())
         + "; anchoring (this version's defaults): "
         + ", ".join(f"{k} {v}" for k, v in report["anchoring"].items())

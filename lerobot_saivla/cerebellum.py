@@ -223,8 +223,22 @@ class ParaCATHead(nn.Module):
         return self.proj(z).float()
 
 
+class ParaCATStepHead(nn.Module):
+    """Head of the per-step query layout: o_k = W_out z_k + b_out ∈ R^{D×3}, one query per step k decoding every
+    action dimension (a departure from the paper's K×D queries; `SaiVLAConfig.action_query_layout`)."""
+
+    def __init__(self, dim: int, action_dim: int) -> None:
+        super().__init__()
+        self.action_dim = action_dim
+        self.proj = nn.Linear(dim, action_dim * 3)
+
+    def forward(self, z: Tensor) -> Tensor:
+        """z: (B, K, d) → logits (B, K, D, 3), float32 (as `ParaCATHead`)."""
+        return self.proj(z).unflatten(-1, (self.action_dim, 3)).float()
+
+
 class Cerebellum(nn.Module):
-    """Fuses Pons context, views, instruction, state and the K×D action queries; returns ParaCAT logits.
+    """Fuses Pons context, views, instruction, state and the action queries; returns ParaCAT logits.
 
     Args:
         action_dim: D. chunk_size: K. state_dim: width of `observation.state` (0: no state token).
@@ -233,6 +247,8 @@ class Cerebellum(nn.Module):
         vision_layers / vision_heads: the ViT.
         text_dim: width of the text encoder's tokens (0: no text tokens).
         env_state_dim: width of `observation.environment_state` (privileged object state; 0: no such token).
+        query_layout: "per_dimension" (paper): K·D queries q_kj read out by the shared 3-way `ParaCATHead`;
+            "per_step": K queries q_k read out by a D×3 `ParaCATStepHead`.
     """
 
     def __init__(
@@ -256,9 +272,13 @@ class Cerebellum(nn.Module):
         num_rois: int = 0,
         attention_dropout: float = 0.0,
         env_state_dim: int = 0,
+        query_layout: str = "per_dimension",
     ) -> None:
         super().__init__()
+        if query_layout not in ("per_dimension", "per_step"):
+            raise ValueError(f"query_layout must be 'per_dimension' or 'per_step', got {query_layout!r}.")
         self.action_dim, self.chunk_size, self.num_views = action_dim, chunk_size, num_views
+        self.per_step = query_layout == "per_step"
         self.n_heads = n_heads
         self.vit = CerebellumViT(
             image_size, patch_size, vision_dim, vision_layers, vision_heads, dropout, attention_dropout
@@ -269,12 +289,13 @@ class Cerebellum(nn.Module):
         self.state_projection = nn.Linear(state_dim, dim_model) if state_dim else None
         self.env_state_projection = nn.Linear(env_state_dim, dim_model) if env_state_dim else None
         self.modality_embeddings = nn.Parameter(torch.randn(len(MODALITIES), dim_model) * 0.02)
-        self.action_queries = nn.Parameter(torch.randn(chunk_size, action_dim, dim_model) * 0.02)  # q_kj
+        query_shape = (chunk_size, dim_model) if self.per_step else (chunk_size, action_dim, dim_model)
+        self.action_queries = nn.Parameter(torch.randn(query_shape) * 0.02)  # q_k (per step) or q_kj
         self.blocks = nn.ModuleList(
             CerebellumBlock(dim_model, n_heads, dim_feedforward, dropout, attention_dropout) for _ in range(n_layers)
         )
         self.norm = nn.LayerNorm(dim_model)
-        self.head = ParaCATHead(dim_model)
+        self.head = ParaCATStepHead(dim_model, action_dim) if self.per_step else ParaCATHead(dim_model)
         self.roi_fusion = None
         if num_rois:  # wrist ROIs (paper §ROI): shared ViT, own modality, main-view tokens cross-attend to them
             self.roi_fusion = ROIFusion(dim_model, n_heads, num_rois, attention_dropout)
@@ -306,8 +327,13 @@ class Cerebellum(nn.Module):
         """
         batch = context.shape[0]
         prefix = self.observation_prefix(context, views, text, state, rois, roi_confidence, env_state)
+        steps = torch.arange(self.chunk_size, device=context.device)
+        if self.per_step:  # one query per step: its rotary position is the step k
+            queries = self.action_queries + self._modality("action")  # (K, d)
+            z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), steps)  # (B, K, d)
+            return self.head(z)  # (B, K, D, 3)
         queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
-        query_steps = torch.arange(self.chunk_size, device=context.device).repeat_interleave(self.action_dim)
+        query_steps = steps.repeat_interleave(self.action_dim)  # q_kj at the rotary position of its step k
         z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), query_steps)  # (B, K * D, d)
         return self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
 

@@ -126,6 +126,10 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--environment-state", action="store_true",
                         help="Also record the privileged object pose + goal (10,) as observation.environment_state "
                         "(object tasks; for upper-bound experiments, e.g. ACT consumes it natively).")  # fmt: skip
+    parser.add_argument("--action-mode", choices=["joint", "end_effector"], default="joint",
+                        help="joint: 16 joint / hand targets (the paper's robot); end_effector: per arm the "
+                        "grasp centre's position, rotation vector from home and hand opening (14), mapped by "
+                        "IK.")  # fmt: skip
     parser.add_argument("--push-every", type=int, default=60, help="Mean pause (control steps) before each push.")
     parser.add_argument("--push-steps", type=int, default=10, help="Control steps each push is spread over.")
     parser.add_argument("--takeover-policy", default=None, metavar="PRETRAINED_MODEL",
@@ -170,6 +174,7 @@ def _run_generate(args: argparse.Namespace) -> int:
         takeover_policy=args.takeover_policy,
         takeover_steps=tuple(args.takeover_steps),
         environment_state=args.environment_state,
+        action_mode=args.action_mode,
     )
     meta = generate_dataset(config, command=" ".join(["saivla", *sys.argv[1:]]))
     generator = meta["generator"]

@@ -24,6 +24,10 @@ DEFAULT_CEREBRUM_ID = "Qwen/Qwen3-VL-2B-Instruct"
 _DTYPE_NAMES = ("float32", "float16", "bfloat16")
 
 
+ACTION_QUERY_LAYOUTS = ("per_dimension", "per_step")
+"""ParaCAT's action-query layouts (`SaiVLAConfig.action_query_layout`)."""
+
+
 @PreTrainedConfig.register_subclass("saivla")
 @dataclass
 class SaiVLAConfig(PreTrainedConfig):
@@ -64,6 +68,11 @@ class SaiVLAConfig(PreTrainedConfig):
         dim_model: d, the shared model width of Pons and Cerebellum (paper: 1024).
         n_heads: attention heads of the Cerebellum transformer (paper: 8).
         n_layers: L, depth of the encoder-only Cerebellum transformer (paper: 6).
+        action_query_layout: how ParaCAT's action queries tile the chunk. "per_dimension" (paper default): K·D
+            learnable queries q_kj, one per step and action dimension, each read out by the shared 3-way head.
+            "per_step" (departure, for cheaper CPU training): K queries q_k, one per step, each read out by a D×3
+            head, so the sequence carries K instead of K·D action tokens (`benchmarks/train_step.py`: 0.54x the CPU
+            time of a CPU-preset training step); the logits, loss and executor are the same.
         dim_feedforward: feed-forward width of the Cerebellum transformer blocks.
         dropout: dropout in the Cerebellum transformer (residual and feed-forward paths) and the Pons GLU.
         attention_dropout: dropout on the attention weights of the Cerebellum, its ViT and ROI fusion, and the Pons
@@ -184,6 +193,7 @@ class SaiVLAConfig(PreTrainedConfig):
     dim_model: int = 1024  # d: width of Pons and Cerebellum (paper: 1024)
     n_heads: int = 8  # Cerebellum attention heads (paper: 8)
     n_layers: int = 6  # L: Cerebellum encoder depth (paper: 6)
+    action_query_layout: str = "per_dimension"  # "per_dimension": K·D queries (paper); "per_step": K, D×3 head
     dim_feedforward: int = 4096  # feed-forward width of the Cerebellum blocks
     dropout: float = 0.1  # dropout in the Cerebellum transformer (residual / feed-forward)
     attention_dropout: float = 0.0  # dropout on attention weights (0 keeps the fused attention kernels)
@@ -275,6 +285,11 @@ class SaiVLAConfig(PreTrainedConfig):
             raise ValueError(
                 "`n_action_steps` cannot exceed `chunk_size` (one forward decodes `chunk_size` steps). "
                 f"Got {self.n_action_steps=} and {self.chunk_size=}"
+            )
+        if self.action_query_layout not in ACTION_QUERY_LAYOUTS:
+            raise ValueError(
+                f"`action_query_layout` must be one of {ACTION_QUERY_LAYOUTS} (K·D queries as in the paper, or K "
+                f"queries with a D×3 head). Got {self.action_query_layout=}"
             )
         if self.dim_model % self.n_heads != 0:
             raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")

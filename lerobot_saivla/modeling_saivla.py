@@ -38,6 +38,7 @@ from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.model_card import render_model_card, train_command_from_config
 from lerobot_saivla.pons import PonsAdapter
+from lerobot_saivla.robot.model import ACTION_DIM, EE_ACTION_DIM
 from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
 from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
 from lerobot_saivla.utils.validation import check_finite
@@ -154,6 +155,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             attention_dropout=config.attention_dropout,
             num_rois=2 if self.use_roi else 0,
             env_state_dim=self.env_state_dim,
+            query_layout=config.action_query_layout,
         )
         # Frozen helpers live outside the module tree (not in state_dict); see `_apply` and `train`.
         self._frozen: dict[str, nn.Module] = {}
@@ -175,14 +177,15 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     def _roi_usable(self) -> bool:
         """Wrist ROIs are on when asked for, the main camera is calibrated (`calibrate_config`) and the state is the
-        bimanual sim's 16-D one (its forward kinematics); otherwise off, logged."""
+        bimanual sim's, 16-D joints (forward kinematics) or 14-D end-effector poses (their positions); otherwise off,
+        logged."""
         config = self.config
         if not config.use_roi:
             return False
-        if config.roi_calibration is None or self.state_dim != 16:
+        if config.roi_calibration is None or self.state_dim not in (ACTION_DIM, EE_ACTION_DIM):
             logger.info(
                 "SaiVLA: wrist ROIs are off (no main-camera calibration in the dataset meta, or a state other than "
-                "the bimanual sim's 16-D one); the policy uses the main view only."
+                "the bimanual sim's 16-D joint or 14-D end-effector one); the policy uses the main view only."
             )
             return False
         return True

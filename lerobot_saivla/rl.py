@@ -33,7 +33,13 @@ from lerobot_saivla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, required_files
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
 from lerobot_saivla.eval.metrics import JITTER_DEADBAND, jerk, jitter_rate
-from lerobot_saivla.eval.runner import EvalConfig, load_policy, needs_environment_state, policy_inputs
+from lerobot_saivla.eval.runner import (
+    EvalConfig,
+    checkpoint_action_mode,
+    load_policy,
+    needs_environment_state,
+    policy_inputs,
+)
 from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
 from lerobot_saivla.rollout import run_episodes
 from lerobot_saivla.utils.io import atomic_write_json
@@ -195,6 +201,11 @@ class CerebellumRL:
         self.config = config
         eval_config = EvalConfig(policy_path=config.policy_path, output_dir=config.output_dir, device=config.device)
         env_config = SaiVLABimanualEnvConfig(task=config.suite)
+        if checkpoint_action_mode(eval_config) != "joint":
+            raise ValueError(
+                f"{config.policy_path} acts in the sim's end-effector mode; Cerebellum-only RL fine-tunes joint-mode "
+                "checkpoints for now (its rollouts integrate and penalise joint targets)."
+            )
         self.policy, self.preprocessor, _, self.env_pre, _ = load_policy(eval_config, env_config)
         if getattr(self.policy.config, "type", None) != "saivla":
             raise ValueError(f"Cerebellum-only RL fine-tunes saivla checkpoints; {config.policy_path} is "

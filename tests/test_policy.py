@@ -206,3 +206,29 @@ def test_text_encoder_can_be_fine_tuned(dataset):
     loss, _ = policy.forward(batch)
     loss.backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.text_encoder.encoder.parameters())
+
+
+def test_the_per_step_query_layout_trains_acts_and_round_trips(dataset, tmp_path):
+    policy = _policy(dataset, action_query_layout="per_step")
+    assert policy.cerebellum.action_queries.shape == (4, 32)  # K queries instead of K·D
+    batch = _batch(dataset, policy)
+    policy.train()
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and policy.cerebellum.head.proj.weight.grad.abs().sum() > 0
+    policy.eval()
+    policy.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    assert config.action_query_layout == "per_step"
+    config.pretrained_path = tmp_path
+    loaded = make_policy(config, ds_meta=dataset.meta)
+    observation = {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
+    policy.reset()
+    loaded.reset()
+    for _ in range(5):
+        assert torch.equal(policy.select_action(observation), loaded.select_action(observation))
+
+
+def test_an_unknown_query_layout_names_the_choices():
+    with pytest.raises(ValueError, match=r"`action_query_layout` must be one of \('per_dimension', 'per_step'\)"):
+        SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, "action_query_layout": "per_token"})

@@ -12,6 +12,15 @@ Observation (LeRobot's env conventions, so `preprocess_observation` maps it to `
         bottleneck?); a real robot would need an object tracker for it.
 Action: (16,) absolute joint-position targets in the same layout (rad, and m for the hands).
 
+End-effector mode (``action_mode="end_effector"``, LIBERO-style Cartesian control): action and ``agent_pos`` are (14,)
+— per arm, left first, the grasp centre's position (m, world frame), its orientation as a rotation vector relative
+to the arm's home orientation (rad, zero at home: R = exp([r]×) · R_home, continuous through the home pose, where the
+hands' roll sits at 180°) and the hand opening (m) (`EE_STATE_NAMES`). Each command's position is clipped to the
+workspace box (a ``workspace_violation``), mapped to joint targets by damped-least-squares IK (`robot.ik.ArmIK`,
+from the commanded joints) and then passes the joint mode's safety layer unchanged. ``info["joint_target"]``
+(16,) is the accepted joint target in both modes (at reset too); `saivla eval` measures an end-effector policy's
+jitter and jerk on it, so they stay joint-space quantities comparable with the joint mode's.
+
 Control runs at 20 Hz (`CONTROL_FPS`) over a 2 ms physics step (25 substeps). Safety: each action is clipped to
 the joint limits and to a maximum change per step (Franka's joint velocity limits × 50 ms; 1 cm for the hands);
 an arm whose target would put its grasp centre below the table top or outside the workspace box moves only as far
@@ -51,14 +60,23 @@ from lerobot_saivla.envs.tasks import (
     get_task,
 )
 from lerobot_saivla.robot.camera import camera_calibration_from_model, occlusion_free, roi_geometry
+from lerobot_saivla.robot.ik import ArmIK
+from lerobot_saivla.robot.kinematics import end_effector_rotation, end_effector_state, home_rotations, rotation_vector
 from lerobot_saivla.robot.model import (
     ACTION_DIM,
     ACTION_HIGH,
     ACTION_LOW,
+    ACTION_MODES,
     ARM_JOINT_SLICES,
     ARMS,
     CONTROL_FPS,
+    EE_ACTION_DIM,
+    EE_HAND_INDEX,
+    EE_POSITION_SLICES,
+    EE_ROTATION_SLICES,
     ENVIRONMENT_STATE_NAMES,
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
     HAND_INDEX,
     HOME_STATE,
     JOINT_VELOCITY_LIMIT,
@@ -73,6 +91,10 @@ HAND_DIMS = np.array([i in HAND_INDEX.values() for i in range(ACTION_DIM)])
 """(16,) bool: the hand (finger opening) dimensions of the action."""
 WORKSPACE_LOW = np.array([-0.7, -0.65, 0.02])  # m: box for the grasp centre; z floor keeps the pads above the table
 WORKSPACE_HIGH = np.array([0.6, 0.65, 1.0])
+EE_ACTION_LOW = np.concatenate([[*WORKSPACE_LOW, -np.pi, -np.pi, -np.pi, GRIPPER_CLOSED]] * 2).astype(np.float32)
+EE_ACTION_HIGH = np.concatenate([[*WORKSPACE_HIGH, np.pi, np.pi, np.pi, GRIPPER_OPEN]] * 2).astype(np.float32)
+"""(14,) bounds of the end-effector action: the workspace box, rotation vectors within ±π, the hand's range."""
+IK_ITERATIONS = 20  # damped-least-squares iterations per command (as the pose-stream teleoperator)
 GUARD_BISECTIONS = 8  # the workspace guard keeps 1 - 2⁻⁸ of an arm's step at most short of the boundary
 DEFAULT_IMAGE_SIZE = (800, 1028)  # (H, W): the paper's main view, captured at 1028x800
 
@@ -109,10 +131,17 @@ class SaiVLABimanualEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         roi_visibility: bool = False,
         environment_state: bool = False,
+        action_mode: str = "joint",
     ) -> None:
         super().__init__()
         if invalid_action not in ("raise", "reject"):
             raise ValueError(f"invalid_action must be 'raise' or 'reject', got {invalid_action!r}.")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(
+                f"action_mode must be one of {ACTION_MODES} (joint targets, or grasp-centre poses mapped by IK); got "
+                f"{action_mode!r}."
+            )
+        self.action_mode = action_mode
         if not (16 <= observation_height <= 1028 and 16 <= observation_width <= 1028):
             raise ValueError(
                 f"Main view size must be within 16..1028 pixels per side, got {observation_height}x{observation_width}."
@@ -144,6 +173,8 @@ class SaiVLABimanualEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         self.index = BimanualIndex(self.model)
         self._scratch = mujoco.MjData(self.model)  # for forward kinematics of candidate targets
+        self._ik_data = mujoco.MjData(self.model)  # IK scratch of the end-effector mode
+        self._ik = {arm: ArmIK(self.model, self._ik_data, arm) for arm in ARMS}
         if task.obj is not None:
             self._object_body = self.model.body(task.obj.name).id
             self._object_qpos = self.model.joint(f"{task.obj.name}_free").qposadr[0]
@@ -166,11 +197,13 @@ class SaiVLABimanualEnv(gym.Env):
         cameras = {"main": spaces.Box(0, 255, (*self.image_size, 3), np.uint8)}
         if wrist_cameras:
             cameras.update({f"{arm}_wrist": spaces.Box(0, 255, (*self.wrist_size, 3), np.uint8) for arm in ARMS})
+        # Measured joints / hands stay within their limits up to contact penetration (0.05 margin); a measured grasp
+        # centre may leave the commanded workspace box by as much.
+        low, high = (EE_ACTION_LOW, EE_ACTION_HIGH) if self.end_effector else (ACTION_LOW, ACTION_HIGH)
         self.observation_space = spaces.Dict(
             {
                 "pixels": spaces.Dict(cameras),
-                # Joint / hand positions stay within their limits up to contact penetration (0.05 margin).
-                "agent_pos": spaces.Box(ACTION_LOW - 0.05, ACTION_HIGH + 0.05, (ACTION_DIM,), np.float32),
+                "agent_pos": spaces.Box(low - 0.05, high + 0.05, low.shape, np.float32),
                 **(
                     {"environment_state": spaces.Box(-np.inf, np.inf, (len(ENVIRONMENT_STATE_NAMES),), np.float32)}
                     if environment_state
@@ -178,16 +211,29 @@ class SaiVLABimanualEnv(gym.Env):
                 ),
             }
         )
-        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (ACTION_DIM,), np.float32)
+        self.action_space = spaces.Box(low, high, low.shape, np.float32)
         self._target = HOME_STATE.copy()
         self._start_xy = np.zeros(2)
         self._start_yaw = 0.0
+
+    @property
+    def end_effector(self) -> bool:
+        """Whether actions and states are grasp-centre poses (``action_mode="end_effector"``)."""
+        return self.action_mode == "end_effector"
 
     @property
     def commanded_target(self) -> np.ndarray:
         """(16,) the joint / hand targets the position actuators track now (the last action after the safety
         clipping; the home pose after reset)."""
         return self._target.copy()
+
+    @property
+    def commanded_action(self) -> np.ndarray:
+        """The accepted command in the action's own layout: `commanded_target` (16,) in joint mode, in end-effector
+        mode the pose (14,) those joint targets put the grasp centres at (forward kinematics)."""
+        if self.end_effector:
+            return end_effector_state(self._target).astype(np.float32)
+        return self.commanded_target
 
     def copy_state_from(self, other: SaiVLABimanualEnv) -> None:
         """Make this env's sim state (MuJoCo data) and commanded target those of ``other``, an env of the same task
@@ -251,6 +297,7 @@ class SaiVLABimanualEnv(gym.Env):
             self._start_yaw = self._object_yaw()
         info = self._info()
         info["camera_calibration"] = {name: self.camera_calibration(name) for name in self.camera_names()}
+        info["joint_target"] = self._target.copy()
         if self.roi_visibility:
             info["roi_visibility"] = self.hand_visibility()
         return self._observation(), info
@@ -261,6 +308,8 @@ class SaiVLABimanualEnv(gym.Env):
                  "joint_limit_clamped": np.zeros(ACTION_DIM, dtype=bool),
                  "speed_limit_clamped": np.zeros(ACTION_DIM, dtype=bool)}  # fmt: skip
         action = self._validated_action(action, flags)
+        if action is not None and self.end_effector:
+            action = self._joint_target(action, flags)  # (14,) poses → (16,) joint targets, then the same safety
         if action is not None:
             in_range = np.clip(action, ACTION_LOW, ACTION_HIGH)
             limited = np.clip(in_range, self._target - MAX_TARGET_STEP, self._target + MAX_TARGET_STEP)
@@ -272,7 +321,7 @@ class SaiVLABimanualEnv(gym.Env):
             flags["joint_limit_clamped"] = range_clipped & ~HAND_DIMS  # (16,) which arm joints hit a limit
             flags["speed_limit_clamped"] = speed_clipped  # (16,) which dimensions hit their speed bound
             guarded = self._workspace_guard(limited)
-            flags["workspace_violation"] = bool(np.any(guarded != limited))
+            flags["workspace_violation"] |= bool(np.any(guarded != limited))
             self._target = guarded.astype(np.float32)
         self.data.ctrl[self.index.actuators] = self._target
         warnings_before = self._warning_count()
@@ -284,6 +333,7 @@ class SaiVLABimanualEnv(gym.Env):
         diverged = self._warning_count() > warnings_before or not np.all(np.isfinite(self.data.qpos))
         info = self._info()
         info.update(flags)
+        info["joint_target"] = self._target.copy()  # (16,) accepted: what jitter / jerk are measured on
         if self.roi_visibility:
             info["roi_visibility"] = self.hand_visibility()
         info["physics_diverged"] = diverged
@@ -328,10 +378,13 @@ class SaiVLABimanualEnv(gym.Env):
     def _validated_action(self, action, flags: dict) -> np.ndarray | None:
         array = np.asarray(action, dtype=np.float64)
         problem = None
-        if array.shape != (ACTION_DIM,):
+        width = EE_ACTION_DIM if self.end_effector else ACTION_DIM
+        if array.shape != (width,):
+            layout = ("grasp-centre position (m), rotation vector from home (rad) and hand opening (m)"
+                      if self.end_effector else "7 joint targets (rad) and 1 hand opening (m)")  # fmt: skip
             problem = (
-                f"Expected an action of shape ({ACTION_DIM},): per arm 7 joint targets (rad) and 1 hand opening "
-                f"(m), left arm first; got shape {array.shape}."
+                f"Expected an action of shape ({width},) in action_mode={self.action_mode!r}: per arm {layout}, "
+                f"left arm first; got shape {array.shape}."
             )
         elif not np.all(np.isfinite(array)):
             problem = f"The action contains NaN/inf at indices {np.flatnonzero(~np.isfinite(array)).tolist()}."
@@ -341,6 +394,21 @@ class SaiVLABimanualEnv(gym.Env):
             raise ValueError(problem + " Pass invalid_action='reject' to hold the previous target instead.")
         flags["action_rejected"] = True
         return None
+
+    def _joint_target(self, pose: np.ndarray, flags: dict) -> np.ndarray:
+        """(14,) end-effector command → (16,) joint targets: per arm the position clipped to the workspace box, then
+        IK from the commanded joints (the other joints as measured); the hands pass through."""
+        target = self._target.astype(np.float64)
+        self._ik_data.qpos[:] = self.data.qpos
+        for arm in ARMS:
+            position = pose[EE_POSITION_SLICES[arm]]
+            inside = np.clip(position, WORKSPACE_LOW, WORKSPACE_HIGH)
+            flags["workspace_violation"] |= bool(np.any(inside != position))
+            rotation = end_effector_rotation(arm, pose[EE_ROTATION_SLICES[arm]])
+            joints = ARM_JOINT_SLICES[arm]
+            target[joints] = self._ik[arm].solve(target[joints], inside, rotation, iterations=IK_ITERATIONS)
+            target[HAND_INDEX[arm]] = pose[EE_HAND_INDEX[arm]]
+        return target
 
     def _workspace_guard(self, target: np.ndarray) -> np.ndarray:
         """(16,) ``target`` with each arm whose grasp centre it would put outside the workspace box moved only as far
@@ -467,11 +535,24 @@ class SaiVLABimanualEnv(gym.Env):
         if self.wrist_cameras:
             for arm in ARMS:
                 pixels[f"{arm}_wrist"] = self._render(f"{arm}/wrist", self.wrist_size)
-        state = self.data.qpos[self.index.arm_qpos].astype(np.float32)
+        joints = self.data.qpos[self.index.arm_qpos]
+        state = (self._end_effector_state() if self.end_effector else joints).astype(np.float32)
         observation = {"pixels": pixels, "agent_pos": state}
         if self.environment_state:
             observation["environment_state"] = self._environment_state()
         return observation
+
+    def _end_effector_state(self) -> np.ndarray:
+        """(14,) the measured grasp-centre poses and hand openings (`EE_STATE_NAMES`), from the sim's own sites."""
+        state = np.zeros(EE_ACTION_DIM)
+        home = home_rotations()
+        for arm in ARMS:
+            site = self.index.tcp_sites[arm]
+            state[EE_POSITION_SLICES[arm]] = self.data.site_xpos[site]
+            relative = self.data.site_xmat[site].reshape(3, 3) @ home[arm].T
+            state[EE_ROTATION_SLICES[arm]] = rotation_vector(relative)
+            state[EE_HAND_INDEX[arm]] = self.data.qpos[self.index.arm_qpos[HAND_INDEX[arm]]]
+        return state
 
     def _environment_state(self) -> np.ndarray:
         """(10,) object position, object quaternion (w, x, y, z), goal position (`ENVIRONMENT_STATE_NAMES`)."""

@@ -14,7 +14,14 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_saivla.envs import GYM_IDS
 from lerobot_saivla.envs.tasks import TASKS
-from lerobot_saivla.robot.model import ACTION_DIM, ARMS, CONTROL_FPS, ENVIRONMENT_STATE_NAMES
+from lerobot_saivla.robot.model import (
+    ACTION_DIM,
+    ACTION_MODES,
+    ARMS,
+    CONTROL_FPS,
+    EE_ACTION_DIM,
+    ENVIRONMENT_STATE_NAMES,
+)
 
 EVAL_SEED_LIMIT = 1_000_000
 """Evaluation seeds (lerobot-eval's --seed and the per-episode offsets) stay below this; the dataset generators
@@ -33,6 +40,8 @@ class SaiVLABimanualEnvConfig(EnvConfig):
     invalid_action: "raise" or "reject" a NaN / wrong-shape action.
     environment_state: add the privileged object pose + goal (10,) as `observation.environment_state` (object
         tasks; upper-bound experiments, see `SaiVLABimanualEnv`).
+    action_mode: "joint" (16-D joint targets, the paper's robot) or "end_effector" (14-D grasp-centre poses and
+        hand openings, mapped by IK; the state carries the same quantities).
     """
 
     task: str = "put_in_pot"
@@ -47,6 +56,7 @@ class SaiVLABimanualEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     roi_visibility: bool = False
     environment_state: bool = False
+    action_mode: str = "joint"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
@@ -64,9 +74,12 @@ class SaiVLABimanualEnvConfig(EnvConfig):
                 raise ValueError(f"Unknown saivla_bimanual suite {suite!r}; expected one of {list(TASKS)}.")
         if self.fps != CONTROL_FPS:
             raise ValueError(f"The sim's control rate is fixed at {CONTROL_FPS} Hz; got --env.fps={self.fps}.")
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"--env.action_mode must be one of {ACTION_MODES}; got {self.action_mode!r}.")
+        width = EE_ACTION_DIM if self.action_mode == "end_effector" else ACTION_DIM
         self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(ACTION_DIM,)),
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(width,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(width,)),
             "pixels/main": PolicyFeature(
                 type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
             ),
@@ -104,6 +117,7 @@ class SaiVLABimanualEnvConfig(EnvConfig):
             "render_mode": self.render_mode,
             "roi_visibility": self.roi_visibility,
             "environment_state": self.environment_state,
+            "action_mode": self.action_mode,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):

@@ -8,6 +8,10 @@ of its 4 cm range), so a SaiVLA policy can track the demonstrations on its terna
 Pick-and-place phases: above the object → down to the grasp → close → lift → over the goal → down → open → up.
 The other arm holds its home pose. Cloth folds: each arm pinches a corner, carries it in an arc over the cloth
 and drops it onto the opposite corner; both arms move at once.
+
+In the env's end-effector mode the expert commands the same plan as grasp-centre poses: the carrot moves at most
+`EE_POSITION_STEP` per axis and the orientation at most `EE_ANGLE_STEP` per control step (inside the grids δp = 5 mm
+and 1°), and the env's IK maps them to joints.
 """
 
 from __future__ import annotations
@@ -18,8 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_saivla.robot.ik import ArmIK
+from lerobot_saivla.robot.kinematics import (
+    end_effector_rotation,
+    end_effector_state,
+    home_rotations,
+    rotate_towards,
+    rotation_vector,
+)
 from lerobot_saivla.robot.model import (
     ARM_JOINT_SLICES,
+    EE_HAND_INDEX,
+    EE_POSITION_SLICES,
+    EE_ROTATION_SLICES,
     GRIPPER_CLOSED,
     GRIPPER_OPEN,
     HAND_INDEX,
@@ -31,6 +45,8 @@ from lerobot_saivla.robot.model import (
 JOINT_STEP = math.radians(0.9)  # rad per control step
 GRIPPER_STEP = 0.0018  # m per control step
 CARTESIAN_STEP = 0.006  # m per control step for the IK carrot (0.12 m/s at 20 Hz)
+EE_POSITION_STEP = 0.0045  # m per axis and control step of the commanded pose (end-effector mode)
+EE_ANGLE_STEP = math.radians(0.9)  # rad per control step of the commanded orientation (end-effector mode)
 GRASP_HEIGHT = 0.025  # m: lowest grasp-centre height above the table
 APPROACH_HEIGHT = 0.12  # m above the grasp height
 CARRY_HEIGHT = 0.17  # m: grasp-centre height while carrying
@@ -68,10 +84,36 @@ class _ArmController:
         self.joints, self.hand = ARM_JOINT_SLICES[arm], HAND_INDEX[arm]  # this arm's part of the 16-D action
         self.ik = ArmIK(model, expert.scratch, arm)
         self.phase_index, self.settle_left = 0, None
+        self.pose_rotation = None  # end-effector mode: the commanded orientation, slewed towards `rotation`
 
     @property
     def done(self) -> bool:
         return self.phase_index >= len(self.phases)
+
+    def _advance(self, phase: Phase, distance: float, gripper: float) -> None:
+        """Count the settle steps of a reached phase, then move to the next one."""
+        if distance < phase.tolerance and abs(gripper - phase.gripper) < 1e-6:
+            self.settle_left = phase.settle if self.settle_left is None else self.settle_left - 1
+            if self.settle_left <= 0:
+                self.phase_index += 1
+                self.settle_left = None
+
+    def step_pose(self, command: np.ndarray) -> None:
+        """End-effector mode: write this arm's next 7 targets into the pose command (14,) (`EE_STATE_NAMES`)."""
+        if self.done:
+            return
+        phase = self.phases[self.phase_index]
+        positions, rotations = EE_POSITION_SLICES[self.arm], EE_ROTATION_SLICES[self.arm]
+        if self.pose_rotation is None:
+            self.pose_rotation = end_effector_rotation(self.arm, command[rotations])
+        position = command[positions].astype(np.float64)
+        position = position + np.clip(phase.position - position, -EE_POSITION_STEP, EE_POSITION_STEP)
+        self.pose_rotation = rotate_towards(self.pose_rotation, self.rotation, EE_ANGLE_STEP)
+        command[positions] = position
+        command[rotations] = rotation_vector(self.pose_rotation @ home_rotations()[self.arm].T)
+        hand = EE_HAND_INDEX[self.arm]
+        command[hand] = command[hand] + np.clip(phase.gripper - command[hand], -GRIPPER_STEP, GRIPPER_STEP)
+        self._advance(phase, float(np.linalg.norm(phase.position - position)), command[hand])
 
     def step(self, command: np.ndarray) -> None:
         """Write this arm's next 8 targets into ``command`` (16,)."""
@@ -88,12 +130,7 @@ class _ArmController:
         command[sl] = np.clip(q + np.clip(q_goal - q, -JOINT_STEP, JOINT_STEP), JOINT_LOWER, JOINT_UPPER)
         gripper = command[self.hand]
         command[self.hand] = gripper + np.clip(phase.gripper - gripper, -GRIPPER_STEP, GRIPPER_STEP)
-        reached = distance < phase.tolerance and abs(command[self.hand] - phase.gripper) < 1e-6
-        if reached:
-            self.settle_left = phase.settle if self.settle_left is None else self.settle_left - 1
-            if self.settle_left <= 0:
-                self.phase_index += 1
-                self.settle_left = None
+        self._advance(phase, distance, command[self.hand])
 
 
 class ScriptedExpert:
@@ -112,12 +149,15 @@ class ScriptedExpert:
         self.env = env
         self.scratch = mujoco.MjData(env.model)
         self.controllers: list[_ArmController] = []
+        self.pose_command: np.ndarray | None = None  # end-effector mode: the last (14,) pose command
 
     # Planning.
 
     def reset(self) -> None:
         env = self.env
         task = env.spec_task
+        # End-effector mode: start from the pose of the joints the env accepted last (the policy's, on a takeover).
+        self.pose_command = end_effector_state(env.commanded_target) if env.end_effector else None
         if task.suite == "fold_cloth":
             self.controllers = [self._plan_fold(arm, start, goal) for arm, start, goal in env.fold_plan()]
             return
@@ -186,8 +226,15 @@ class ScriptedExpert:
         return all(controller.done for controller in self.controllers)
 
     def act(self) -> np.ndarray:
-        """The next 16-D absolute target (planned arms move, the others hold)."""
-        command = self.env._target.copy()  # continue from what the env accepted (safety may hold a target)
+        """The next absolute target (planned arms move, the others hold): 16 joint targets, or in the env's
+        end-effector mode the 14-D pose command."""
+        if self.pose_command is not None:
+            command = self.pose_command.copy()
+            for controller in self.controllers:
+                controller.step_pose(command)
+            self.pose_command = command
+            return command.astype(np.float32)
+        command = self.env.commanded_target  # continue from what the env accepted (safety may hold a target)
         for controller in self.controllers:
             controller.step(command)
         return command

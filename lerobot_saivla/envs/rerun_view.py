@@ -9,18 +9,17 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_saivla.robot.camera import project_points, roi_confidence, roi_geometry
-from lerobot_saivla.robot.kinematics import forward_kinematics
-from lerobot_saivla.robot.model import ARMS, STATE_NAMES
+from lerobot_saivla.robot.camera import hand_positions, project_points, roi_confidence, roi_geometry
+from lerobot_saivla.robot.model import ARMS, EE_ACTION_DIM, EE_STATE_NAMES, STATE_NAMES
 
 EE_COLORS = {"left": (255, 64, 64), "right": (64, 160, 255)}
 
 
 def end_effector_pixels(states: np.ndarray, calibration: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{arm: (pixels (T, 2), depth (T,))} of each hand's grasp centre in the camera of ``calibration``."""
-
-    poses = forward_kinematics(np.atleast_2d(states))
-    return {arm: project_points(poses[arm]["position"], calibration) for arm in ARMS}
+    """{arm: (pixels (T, 2), depth (T,))} of each hand's grasp centre in the camera of ``calibration``; ``states``
+    (T, 16) joint or (T, 14) end-effector states."""
+    positions = hand_positions(states)
+    return {arm: project_points(positions[arm], calibration) for arm in ARMS}
 
 
 def save_episode_recording(path: str | Path, episode: dict, calibrations: dict, application: str = "saivla") -> Path:
@@ -53,7 +52,7 @@ def save_episode_recording(path: str | Path, episode: dict, calibrations: dict, 
             rr.Boxes2D(centers=boxes[:, :2], half_sizes=boxes[:, 2:], colors=[EE_COLORS[arm] for arm in ARMS],
                        labels=[f"{arm} ROI {c:.2f}" for arm, c in zip(ARMS, confidence[t], strict=True)]),
         )  # fmt: skip
-        for index, name in enumerate(STATE_NAMES):
+        for index, name in enumerate(EE_STATE_NAMES if states.shape[-1] == EE_ACTION_DIM else STATE_NAMES):
             recording.log(f"state/{name}", rr.Scalars(float(states[t, index])))
             recording.log(f"action/{name}", rr.Scalars(float(actions[t, index])))
     recording.flush()

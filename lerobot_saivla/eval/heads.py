@@ -3,7 +3,8 @@
 tokens and decoders.
 
 - ParaCAT (ours): K·D query tokens, one forward, ternary logits (`Cerebellum.forward`).
-- ParaCAT per-step: K query tokens each emitting D×3 logits (ablation of the paper's K×D choice).
+- ParaCAT per-step: K query tokens each emitting D×3 logits (`Cerebellum(query_layout="per_step")`, the
+  policy's ``action_query_layout`` option).
 - Flow matching (pi0-style): K noisy-action tokens, 10 Euler steps of the velocity field.
 - Diffusion (DDIM, epsilon prediction): K noisy-action tokens, 10 deterministic DDIM steps.
 
@@ -145,21 +146,3 @@ class IterativeActionHead(nn.Module):
         alpha = self.alphas_cumprod[step][:, None, None]
         noisy = alpha.sqrt() * actions + (1 - alpha).sqrt() * noise
         return F.mse_loss(self.predict(parts, noisy, step / 1000.0), noise)
-
-
-class PerStepParaCAT(nn.Module):
-    """ParaCAT with one query per time step k emitting D×3 logits (K tokens instead of K·D), same trunk."""
-
-    def __init__(self, trunk: Cerebellum) -> None:
-        super().__init__()
-        dim = trunk.action_queries.shape[-1]
-        self.trunk = trunk
-        self.queries = nn.Parameter(torch.randn(trunk.chunk_size, dim) * 0.02)
-        self.head = nn.Linear(dim, trunk.action_dim * 3)
-
-    def forward(self, context, views, text=None, state=None) -> Tensor:
-        trunk, batch = self.trunk, context.shape[0]
-        queries = (self.queries + trunk._modality("action"))[None].expand(batch, -1, -1)  # (B, K, d)
-        steps = torch.arange(trunk.chunk_size, device=context.device)
-        z = trunk.decode_queries(trunk.observation_prefix(context, views, text, state), queries, steps)
-        return self.head(z).view(batch, trunk.chunk_size, trunk.action_dim, 3)  # (B, K, D, 3)

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
+from lerobot_saivla.robot.model import ACTION_DIM, CONTROL_FPS, STATE_NAMES
 
 
 def success_rate(successes: Sequence[bool]) -> float:
@@ -128,7 +128,9 @@ class EpisodeMetrics:
     final errors and its progress short of success (closest approach, object moved / lifted).
 
     Pass it as an observer to `run_episodes`, then call `records` with the episodes it returned. The target path
-    starts at the measured state of the first observation (``agent_pos``) and follows the actions sent.
+    starts at the measured state of the first observation (``agent_pos``) and follows the joint targets sent; in the
+    sim's end-effector mode (actions that are not the 16 joint targets) it follows the joint targets the env accepted
+    (``info["joint_target"]``, from the reset's), so jitter and jerk stay joint-space quantities in both modes.
 
     Args:
         num_envs: B, the batch's size.
@@ -146,6 +148,7 @@ class EpisodeMetrics:
         self.clamp_steps: dict[str, list] = {key: [None] * num_envs for key in CLAMP_KEYS}
         self.progress: list[dict] = [{} for _ in range(num_envs)]  # best progress short of success so far
         self.final: list[dict | None] = [None] * num_envs
+        self.accepted_path = [False] * num_envs  # per env: the path follows the env's accepted joint targets
 
     def _fold_progress(self, b: int, info: dict) -> None:
         for key, (name, keep) in PROGRESS_KEYS.items():
@@ -156,10 +159,15 @@ class EpisodeMetrics:
     def __call__(self, transition) -> None:
         for b in np.flatnonzero(transition.running):
             info = transition.infos[b]
-            if not self.targets[b]:
-                self.targets[b].append(np.asarray(transition.observations[b]["agent_pos"], dtype=np.float64))
+            action = np.asarray(transition.actions[b], dtype=np.float64)
             self._fold_progress(b, info)
-            self.targets[b].append(np.asarray(transition.actions[b], dtype=np.float64))
+            if action.shape != (ACTION_DIM,) and "joint_target" in info:  # end-effector commands
+                self.accepted_path[b] = True
+                self.targets[b].append(np.asarray(info["joint_target"], dtype=np.float64))
+            else:
+                if not self.targets[b]:
+                    self.targets[b].append(np.asarray(transition.observations[b]["agent_pos"], dtype=np.float64))
+                self.targets[b].append(action)
             self.flags[b].append(bool(info["safety_clamped"] or info["workspace_violation"] or info["action_rejected"]))
             self.saturated[b].append(bool(info["hand_saturated"]))
             for key in CLAMP_KEYS:
@@ -181,7 +189,8 @@ class EpisodeMetrics:
             info = episode.info if steps else {}
             last = {k: _item(info[k]) for k in ("is_success", *FINAL_KEYS) if k in info}
             end = self.final[b] or {"is_success": False, **last, "steps": steps}
-            path = np.array(self.targets[b])
+            start = episode.reset_info.get("joint_target") if self.accepted_path[b] else None
+            path = np.array(self.targets[b] if start is None else [np.asarray(start, np.float64), *self.targets[b]])
             record = {
                 "seed": episode.seed,
                 "success": bool(end.get("is_success", False)),

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lerobot.utils.constants import ACTION
 
 from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT, SaiVLABimanualEnvConfig
 from lerobot_saivla.eval.metrics import (
@@ -32,7 +33,7 @@ from lerobot_saivla.eval.metrics import (
 )
 from lerobot_saivla.eval.probe import PolicyProbe
 from lerobot_saivla.eval.rerun_log import RolloutLogger
-from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
+from lerobot_saivla.robot.model import CONTROL_FPS, EE_ACTION_DIM, STATE_NAMES
 from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
 from lerobot_saivla.rollout import run_episodes, stack_observations
 from lerobot_saivla.utils.io import atomic_write, atomic_write_json
@@ -94,6 +95,18 @@ def needs_environment_state(policy_config) -> bool:
     from lerobot.utils.constants import OBS_ENV_STATE
 
     return OBS_ENV_STATE in (policy_config.input_features or {})
+
+
+def checkpoint_action_mode(config: EvalConfig) -> str:
+    """The sim action mode a checkpoint acts in, from its action width: 14 → "end_effector", else "joint"."""
+    import lerobot.policies  # noqa: F401  (registers LeRobot's own policy configs: an ACT checkpoint's type)
+    from lerobot.configs.policies import PreTrainedConfig
+
+    check_policy_path(config.policy_path)
+    action = (PreTrainedConfig.from_pretrained(config.policy_path, revision=config.revision).output_features or {}).get(
+        ACTION
+    )
+    return "end_effector" if action is not None and tuple(action.shape) == (EE_ACTION_DIM,) else "joint"
 
 
 def load_policy(config: EvalConfig, env_config):
@@ -231,7 +244,8 @@ class PolicyDriver:
         config = EvalConfig(policy_path=str(policy_path), output_dir=Path("unused"), suites={suite: [0]},
                             device=device, policy_overrides=dict(policy_overrides or {}))  # fmt: skip
         env_config = SaiVLABimanualEnvConfig(task=suite, observation_height=image_size[0],
-                                             observation_width=image_size[1])  # fmt: skip
+                                             observation_width=image_size[1],
+                                             action_mode=checkpoint_action_mode(config))  # fmt: skip
         self.policy, *self.processors = load_policy(config, env_config)
         self.roi_visibility = config.roi_occlusion and bool(getattr(self.policy, "use_roi", False))
 
@@ -324,9 +338,10 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     _check_settings(config)
     done = {(r["suite"], r["task_id"], r["run"], r["episode"]) for r in _repair(episodes_path)}
     joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
+    action_mode = checkpoint_action_mode(config)  # the envs act in the checkpoint's action layout
     env_config = SaiVLABimanualEnvConfig(
         task=",".join(config.suites), observation_height=config.image_size[0],
-        observation_width=config.image_size[1], episode_length=config.episode_length,
+        observation_width=config.image_size[1], episode_length=config.episode_length, action_mode=action_mode,
     )  # fmt: skip
     policy, *processors = load_policy(config, env_config)
     environment_state = needs_environment_state(policy.config)  # the envs below then provide it
@@ -353,7 +368,7 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         if key not in envs_cache:
             one = SaiVLABimanualEnvConfig(task=suite, task_ids=[task_id], observation_height=config.image_size[0],
                          observation_width=config.image_size[1], episode_length=config.episode_length,
-                         environment_state=environment_state)  # fmt: skip
+                         environment_state=environment_state, action_mode=action_mode)  # fmt: skip
             envs_cache[key] = one.create_envs(len(episodes))[suite][task_id]
         env = envs_cache[key]
         seeds = [config.episode_seed(run, e) for e in episodes]

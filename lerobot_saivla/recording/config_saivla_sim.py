@@ -8,6 +8,7 @@ from pathlib import Path
 from lerobot.robots.config import RobotConfig
 
 from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
+from lerobot_saivla.robot.model import ACTION_MODES
 
 
 @RobotConfig.register_subclass("saivla_sim")
@@ -19,6 +20,8 @@ class SaiVLASimConfig(RobotConfig):
     wrist_cameras: also record both hands' wrist cameras (`wrist_size` pixels, square).
     seed: seed of the first scene; the next scenes use seed + 1, + 2, ... Must be ≥ 1 000 000 (evaluation seeds
         stay below it, so recorded scenes never appear in an evaluation).
+    action_mode: "joint" (16 joint / hand targets) or "end_effector" (14: per arm grasp-centre position, rotation
+        vector from home and hand opening; the state carries the same), see `SaiVLABimanualEnv`.
     dataset_root: the dataset folder being recorded (pass the same value as --dataset.root): the calibration,
         robot model id, task prompt fields and teleoperation metadata are written to <root>/meta/saivla.json when
         the robot disconnects. Null: nothing is written (a warning says so).
@@ -31,10 +34,13 @@ class SaiVLASimConfig(RobotConfig):
     wrist_cameras: bool = False
     wrist_size: int = 128
     seed: int = EVAL_SEED_LIMIT
+    action_mode: str = "joint"
     dataset_root: Path | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"--robot.action_mode must be one of {ACTION_MODES}; got {self.action_mode!r}.")
         if self.seed < EVAL_SEED_LIMIT:
             raise ValueError(
                 f"--robot.seed must be ≥ {EVAL_SEED_LIMIT} (seeds below are reserved for evaluation), got {self.seed}."

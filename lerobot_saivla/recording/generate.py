@@ -41,8 +41,8 @@ from lerobot_saivla.envs.rerun_view import save_episode_recording
 from lerobot_saivla.envs.tasks import TASKS
 from lerobot_saivla.eval.runner import PolicyDriver, check_policy_path
 from lerobot_saivla.recording.meta import base_meta
-from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
-from lerobot_saivla.robot.model import ACTION_DIM, ENVIRONMENT_STATE_NAMES, STATE_NAMES
+from lerobot_saivla.recording.saivla_sim import motor_names
+from lerobot_saivla.robot.model import ACTION_DIM, ACTION_MODES, ENVIRONMENT_STATE_NAMES, STATE_NAMES
 from lerobot_saivla.rollout import run_episodes
 from lerobot_saivla.utils.dataset import load_saivla_meta, write_saivla_meta
 
@@ -80,6 +80,7 @@ class GeneratorConfig:
     environment_state: bool = False  # also record the privileged object pose + goal as observation.environment_state
     takeover_policy: str | None = None  # a checkpoint that drives each episode first; the expert's recovery is kept
     takeover_steps: tuple[int, int] = (20, 160)  # the policy's share of an episode: uniform in [lo, hi] steps
+    action_mode: str = "joint"  # "end_effector": record grasp-centre poses (`SaiVLABimanualEnv` action_mode)
 
     @property
     def takeover(self) -> tuple[str, int, int] | None:
@@ -119,6 +120,13 @@ class GeneratorConfig:
                 f"--environment-state records an object's pose, but suites {objectless} have tasks without one "
                 "(cloth); drop them or --environment-state."
             )
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}; got {self.action_mode!r}.")
+        if self.action_mode == "end_effector" and (self.push_deg > 0 or self.takeover_policy is not None):
+            raise ValueError(
+                "Pushes (--push-deg) and takeovers (--takeover-policy) are joint-mode remedies for now; drop them "
+                "or record in --action-mode joint."
+            )
         if self.takeover_policy is not None:
             self.takeover_policy = check_policy_path(self.takeover_policy)
             self.takeover_steps = tuple(int(n) for n in self.takeover_steps)
@@ -156,20 +164,26 @@ def parse_task_list(specs: list[str]) -> tuple[dict[str, list[int]], dict[str, i
 
 
 def dataset_features(
-    image_size, wrist_cameras: bool, wrist_size: int, video: bool, environment_state: bool = False
+    image_size,
+    wrist_cameras: bool,
+    wrist_size: int,
+    video: bool,
+    environment_state: bool = False,
+    action_mode: str = "joint",
 ) -> dict:
-    """The LeRobot features `lerobot-record` builds from `SaiVLASim` (same function, same order); with
-    ``environment_state`` also LeRobot's ``observation.environment_state`` (the env's privileged object pose + goal,
-    `ENVIRONMENT_STATE_NAMES`)."""
+    """The LeRobot features `lerobot-record` builds from `SaiVLASim` (same function, same order, the names of the
+    action mode); with ``environment_state`` also LeRobot's ``observation.environment_state`` (the env's privileged
+    object pose + goal, `ENVIRONMENT_STATE_NAMES`)."""
     from lerobot.utils.constants import OBS_ENV_STATE
     from lerobot.utils.feature_utils import hw_to_dataset_features
 
-    observation = dict.fromkeys(MOTOR_NAMES, float)
+    names = motor_names(action_mode)
+    observation = dict.fromkeys(names, float)
     observation["main"] = (*image_size, 3)
     if wrist_cameras:
         observation.update({f"{arm}_wrist": (wrist_size, wrist_size, 3) for arm in ("left", "right")})
     features = {
-        **hw_to_dataset_features(dict.fromkeys(MOTOR_NAMES, float), "action", video),
+        **hw_to_dataset_features(dict.fromkeys(names, float), "action", video),
         **hw_to_dataset_features(observation, "observation", video),
     }
     if environment_state:
@@ -268,23 +282,24 @@ def run_demonstration(job: tuple) -> dict:
     perturbation = rest[0] if rest else None
     takeover = rest[1] if len(rest) > 1 else None
     environment_state = bool(rest[2]) if len(rest) > 2 else False
+    action_mode = rest[3] if len(rest) > 3 else "joint"
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     env = SaiVLABimanualEnv(suite, task_id, *image_size, wrist_cameras=wrist_cameras, wrist_size=(wrist_size,) * 2,
-                            environment_state=environment_state)  # fmt: skip
+                            environment_state=environment_state, action_mode=action_mode)  # fmt: skip
     horizon = env.spec_task.max_steps
     policy_steps, driver = 0, None
     if takeover is not None:
         path, lo, hi = takeover
         policy_steps, driver = takeover_step(seed, lo, hi), _policy_driver(path, suite, image_size)
     joints = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
-    offsets = push_schedule(seed, horizon, perturbation, joints)
+    offsets = push_schedule(seed, horizon, perturbation, joints) if perturbation is not None else None
     controller = DemonstrationController(seed, policy_steps, driver, offsets, environment_state)
     (episode,) = run_episodes([env], controller, [seed], max_steps=policy_steps + horizon)
     expert_steps = len(controller.actions)
     policy_ended = takeover is not None and controller.expert is None  # ended during the policy's part
     info = episode.info if expert_steps else {}
-    empty = np.zeros((0, ACTION_DIM), dtype=np.float32)
+    empty = np.zeros((0, env.action_space.shape[0]), dtype=np.float32)
     result = {
         "suite": suite,
         "task_id": task_id,
@@ -308,7 +323,7 @@ def run_demonstration(job: tuple) -> dict:
 
 def _sim_meta(env) -> dict:
 
-    return base_meta(env, MOTOR_NAMES)
+    return {**base_meta(env, motor_names(env.action_mode)), "action_mode": env.action_mode}
 
 
 def _stratified_splits(episodes: list[dict], val_fraction: float) -> dict[str, list[int]]:
@@ -330,17 +345,23 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
     from tqdm import tqdm
 
     features = dataset_features(
-        config.image_size, config.wrist_cameras, config.wrist_size, config.video, config.environment_state
+        config.image_size,
+        config.wrist_cameras,
+        config.wrist_size,
+        config.video,
+        config.environment_state,
+        config.action_mode,
     )
     meta = load_saivla_meta(config.root) if config.resume and config.root.exists() else None
     if config.resume and config.root.exists():
         dataset = LeRobotDataset.resume(config.repo_id, root=config.root)
+        recorded_width = tuple(dataset.meta.features.get("action", {}).get("shape", ()))  # 16 joint / 14 EE
         if dataset.meta.features.keys() - {"timestamp", "frame_index", "episode_index", "index", "task_index"} != (
             features.keys()
-        ):
+        ) or recorded_width != tuple(features["action"]["shape"]):
             raise ValueError(
                 f"{config.root} has features {sorted(dataset.meta.features)}, this run would write "
-                f"{sorted(features)}; resume with the same --image-size / --wrist-cameras / --video / "
+                f"{sorted(features)}; resume with the same --image-size / --wrist-cameras / --video / --action-mode / "
                 "--environment-state."
             )
     else:
@@ -408,7 +429,7 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
                     cursor += len(batch)
                     jobs = [
                         (suite, task_id, s, config.image_size, config.wrist_cameras, config.wrist_size,
-                         config.perturbation, config.takeover, config.environment_state)
+                         config.perturbation, config.takeover, config.environment_state, config.action_mode)
                         for s in batch
                     ]  # fmt: skip
                     for result in mapper(run_demonstration, jobs):

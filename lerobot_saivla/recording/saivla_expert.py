@@ -4,7 +4,14 @@ for a new scene (next seed) and plans again."""
 
 from __future__ import annotations
 
-from lerobot_saivla.envs.expert import CARTESIAN_STEP, GRIPPER_STEP, JOINT_STEP, ScriptedExpert
+from lerobot_saivla.envs.expert import (
+    CARTESIAN_STEP,
+    EE_ANGLE_STEP,
+    EE_POSITION_STEP,
+    GRIPPER_STEP,
+    JOINT_STEP,
+    ScriptedExpert,
+)
 from lerobot_saivla.recording.config_saivla_expert import SaiVLAExpertConfig
 from lerobot_saivla.recording.saivla_sim import connected_sim
 from lerobot_saivla.recording.sim_teleoperator import SimTeleoperator
@@ -36,6 +43,11 @@ class SaiVLAExpert(SimTeleoperator):
             raise RuntimeError(f"{self} is not connected; call connect() first.")
 
         robot = connected_sim(self.config.robot_id)
+        if robot.config.action_mode != self.config.action_mode:
+            raise ValueError(
+                f"saivla_expert commands action_mode={self.config.action_mode!r} but the saivla_sim robot runs "
+                f"{robot.config.action_mode!r}: pass the same --teleop.action_mode as --robot.action_mode."
+            )
         robot.teleoperator = self
         if self._planned_scene != robot.scene_version:
             self._expert = ScriptedExpert(robot.env)
@@ -53,11 +65,14 @@ class SaiVLAExpert(SimTeleoperator):
 
         return {
             "source": "scripted_expert",
+            "action_mode": self.config.action_mode,
             "rate_hz": CONTROL_FPS,
             "limits": {
                 "joint_step_rad": JOINT_STEP,
                 "gripper_step_m": GRIPPER_STEP,
                 "cartesian_step_m": CARTESIAN_STEP,
+                "ee_position_step_m": EE_POSITION_STEP,
+                "ee_angle_step_rad": EE_ANGLE_STEP,
             },
             "hold_steps": self.config.hold_steps,
             "demonstrations": self.demonstrations,

@@ -3,7 +3,9 @@
 Observations: one float per joint and hand (``left_joint_1.pos`` ... ``right_gripper.pos``, which lerobot-record folds
 into a 16-D ``observation.state``) and one (H, W, 3) image per camera (``main``, optionally ``left_wrist`` and
 ``right_wrist``). Action: the same 16 names as absolute joint / hand targets, passed through the env's safety
-layer (joint limits, per-step change, workspace guard); `send_action` returns what the sim accepted.
+layer (joint limits, per-step change, workspace guard); `send_action` returns what the sim accepted. With
+``--robot.action_mode=end_effector`` state and action are the 14 end-effector quantities (``left_x.pos`` ...
+``right_gripper.pos``, `motor_names`), and the accepted action is the pose of the joints the sim accepted.
 
 A teleoperator drives scene changes: `request_new_scene()` makes the robot reset the sim to the next seed right
 after the current step, so the next observation already shows the new scene. Seeds, calibration and teleoperation
@@ -22,12 +24,18 @@ from lerobot.robots.robot import Robot
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.recording.config_saivla_sim import SaiVLASimConfig
 from lerobot_saivla.recording.meta import base_meta
-from lerobot_saivla.robot.model import STATE_NAMES
+from lerobot_saivla.robot.model import EE_STATE_NAMES, STATE_NAMES
 from lerobot_saivla.utils.dataset import load_saivla_meta, write_saivla_meta
 
 logger = logging.getLogger(__name__)
 
 MOTOR_NAMES = [f"{name}.pos" for name in STATE_NAMES]  # LeRobot's convention for position-controlled joints
+
+
+def motor_names(action_mode: str = "joint") -> list[str]:
+    """The robot's state / action names in an action mode (`MOTOR_NAMES` in joint mode)."""
+    return MOTOR_NAMES if action_mode == "joint" else [f"{name}.pos" for name in EE_STATE_NAMES]
+
 
 _CONNECTED: dict[str, SaiVLASim] = {}  # connected sim robots by id, so teleoperators in this process find them
 
@@ -52,6 +60,7 @@ class SaiVLASim(Robot):
     def __init__(self, config: SaiVLASimConfig) -> None:
         super().__init__(config)
         self.config = config
+        self.motor_names = motor_names(config.action_mode)
         self.env = None
         self.cameras = {name: (config.image_height, config.image_width) for name in self._camera_names()}
         self.scene_seeds: list[int] = []  # seed of every scene shown, in order
@@ -65,7 +74,7 @@ class SaiVLASim(Robot):
 
     @cached_property
     def observation_features(self) -> dict:
-        features: dict = dict.fromkeys(MOTOR_NAMES, float)
+        features: dict = dict.fromkeys(self.motor_names, float)
         for camera in self._camera_names():
             size = self.cameras[camera] if camera == "main" else (self.config.wrist_size, self.config.wrist_size)
             features[camera] = (*size, 3)
@@ -73,7 +82,7 @@ class SaiVLASim(Robot):
 
     @cached_property
     def action_features(self) -> dict:
-        return dict.fromkeys(MOTOR_NAMES, float)
+        return dict.fromkeys(self.motor_names, float)
 
     @property
     def is_connected(self) -> bool:
@@ -96,6 +105,7 @@ class SaiVLASim(Robot):
             config.image_width,
             wrist_cameras=config.wrist_cameras,
             wrist_size=(config.wrist_size, config.wrist_size),
+            action_mode=config.action_mode,
         )
         self._reset_scene()
         _CONNECTED[self.id or "saivla_sim"] = self
@@ -127,32 +137,34 @@ class SaiVLASim(Robot):
         if not self.is_connected:
             raise RuntimeError(f"{self} is not connected; call connect() first.")
         state = self._observation["agent_pos"]
-        observation = {name: float(value) for name, value in zip(MOTOR_NAMES, state, strict=True)}
+        observation = {name: float(value) for name, value in zip(self.motor_names, state, strict=True)}
         observation.update(self._observation["pixels"])
         return observation
 
     def send_action(self, action: dict) -> dict:
         if not self.is_connected:
             raise RuntimeError(f"{self} is not connected; call connect() first.")
-        missing = [name for name in MOTOR_NAMES if name not in action]
+        names = self.motor_names
+        missing = [name for name in names if name not in action]
         if missing:
             raise ValueError(
-                f"saivla_sim expects an action with the 16 keys {MOTOR_NAMES[0]} ... {MOTOR_NAMES[-1]}; missing "
-                f"{missing}. Use a teleoperator whose action features match (saivla_expert, saivla_pose_stream)."
+                f"saivla_sim (action_mode={self.config.action_mode!r}) expects an action with the {len(names)} keys "
+                f"{names[0]} ... {names[-1]}; missing {missing}. Use a teleoperator whose action features match "
+                "(saivla_expert with the same --teleop.action_mode, saivla_pose_stream in joint mode)."
             )
-        target = np.array([action[name] for name in MOTOR_NAMES], dtype=np.float32)
+        target = np.array([action[name] for name in names], dtype=np.float32)
         self._observation, _, _, _, info = self.env.step(target)
         if info["physics_diverged"]:
             logger.warning("saivla_sim: the physics diverged on seed %d; starting a new scene.", self.scene_seeds[-1])
             self._new_scene_requested = True
-        sent = {name: float(value) for name, value in zip(MOTOR_NAMES, self.env._target, strict=True)}
+        sent = {name: float(value) for name, value in zip(names, self.env.commanded_action, strict=True)}
         if self._new_scene_requested:
             self._reset_scene()
         return sent
 
     def metadata(self) -> dict:
         """What goes to meta/saivla.json: sim calibration and tasks, scene seeds, the teleoperator's metadata."""
-        meta = base_meta(self.env, MOTOR_NAMES)
+        meta = base_meta(self.env, self.motor_names)
         meta["recorder"] = {"tool": "lerobot-record", "robot": self.name, "scene_seeds": list(self.scene_seeds)}
         meta["teleoperation"] = self.teleoperator.metadata() if self.teleoperator is not None else None
         return meta

@@ -1,4 +1,5 @@
-"""What our teleoperators share: they emit the sim robot's 16 joint / hand targets and need no calibration."""
+"""What our teleoperators share: they emit the sim robot's targets (16 joint / hand targets, or its 14 end-effector
+quantities in end-effector mode) and need no calibration."""
 
 from __future__ import annotations
 
@@ -7,15 +8,16 @@ from functools import cached_property
 import numpy as np
 from lerobot.teleoperators.teleoperator import Teleoperator
 
-from lerobot_saivla.recording.saivla_sim import MOTOR_NAMES
+from lerobot_saivla.recording.saivla_sim import motor_names
 
 
 class SimTeleoperator(Teleoperator):
-    """Base of ``saivla_expert`` and ``saivla_pose_stream``: action features = `MOTOR_NAMES`, no feedback."""
+    """Base of ``saivla_expert`` and ``saivla_pose_stream``: action features = the robot's `motor_names` in the
+    config's ``action_mode`` (joint mode when it has none), no feedback."""
 
     @cached_property
     def action_features(self) -> dict:
-        return dict.fromkeys(MOTOR_NAMES, float)
+        return dict.fromkeys(motor_names(getattr(self.config, "action_mode", "joint")), float)
 
     @cached_property
     def feedback_features(self) -> dict:
@@ -34,7 +36,6 @@ class SimTeleoperator(Teleoperator):
     def send_feedback(self, feedback: dict) -> None:
         pass
 
-    @staticmethod
-    def to_action(command: np.ndarray) -> dict[str, float]:
-        """(16,) targets → LeRobot's action dict."""
-        return {name: float(value) for name, value in zip(MOTOR_NAMES, command, strict=True)}
+    def to_action(self, command: np.ndarray) -> dict[str, float]:
+        """Targets (16,) or (14,) in end-effector mode → LeRobot's action dict."""
+        return {name: float(value) for name, value in zip(self.action_features, command, strict=True)}

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_saivla.robot.kinematics import forward_kinematics
-from lerobot_saivla.robot.model import ARMS
+from lerobot_saivla.robot.model import ACTION_DIM, ARMS, EE_ACTION_DIM, EE_POSITION_SLICES
 
 
 def camera_calibration_from_model(model, data, camera: str, height: int, width: int) -> dict[str, object]:
@@ -58,22 +58,38 @@ class ROIGeometry:
     depth_valid: np.ndarray  # (B, 2) bool
 
 
+def hand_positions(states: np.ndarray) -> dict[str, np.ndarray]:
+    """{arm: (B, 3) grasp-centre positions} of states (B, 16) joint states (forward kinematics) or (B, 14)
+    end-effector states (their positions, `EE_STATE_NAMES`)."""
+    states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+    if states.shape[-1] == EE_ACTION_DIM:
+        return {arm: states[:, EE_POSITION_SLICES[arm]] for arm in ARMS}
+    if states.shape[-1] != ACTION_DIM:
+        raise ValueError(
+            f"Hand positions come from the bimanual robot's joint state ({ACTION_DIM}) or end-effector state "
+            f"({EE_ACTION_DIM}); got states of shape {states.shape}."
+        )
+    poses = forward_kinematics(states)
+    return {arm: poses[arm]["position"].reshape(len(states), 3) for arm in ARMS}
+
+
 def roi_geometry(
     states: np.ndarray, calibration: dict, hand_radius: float = HAND_RADIUS_M, min_half_size: float = 4.0
 ) -> ROIGeometry:
-    """Project both grasp centres of ``states`` into the camera of ``calibration`` (K, R, t, width, height).
+    """Project both grasp centres of ``states`` (`hand_positions`: joint or end-effector states) into the camera of
+    ``calibration`` (K, R, t, width, height).
 
     The half size of each square box is the projected hand radius f · r / depth (so it shrinks as the hand
     moves away), at least ``min_half_size`` pixels."""
     states = np.atleast_2d(np.asarray(states, dtype=np.float64))
-    poses = forward_kinematics(states)
+    positions = hand_positions(states)
     focal = float(np.asarray(calibration["K"])[0, 0])
     width, height = int(calibration["width"]), int(calibration["height"])
     batch = states.shape[0]
     boxes = np.zeros((batch, len(ARMS), 4))
     depth = np.zeros((batch, len(ARMS)))
     for index, arm in enumerate(ARMS):
-        uv, z = project_points(poses[arm]["position"].reshape(batch, 3), calibration)
+        uv, z = project_points(positions[arm], calibration)
         depth[:, index] = z
         valid = z > MIN_DEPTH_M
         half = np.where(valid, focal * hand_radius / np.maximum(z, MIN_DEPTH_M), 0.0)

@@ -213,3 +213,21 @@ class BimanualIndex:
         self.actuators = np.array(self.actuators)
         self.tcp_sites = {arm: model.site(f"{arm}/tcp").id for arm in ARMS}
         self.home_key = model.key("home").id
+
+
+ACTION_MODES = ("joint", "end_effector")
+"""The action layouts: 16-D joint targets, or 14-D grasp-centre poses (`EE_STATE_NAMES`) mapped by IK."""
+
+# End-effector layout (the ``end_effector`` action mode): per arm the grasp centre's position (m), its orientation as
+# a rotation vector relative to the arm's home orientation (rad; zero at home), and the hand opening (m).
+EE_STATE_NAMES = tuple(
+    name
+    for arm in ARMS
+    for name in (*(f"{arm}_{axis}" for axis in ("x", "y", "z", "rx", "ry", "rz")), f"{arm}_gripper")
+)
+"""Names of the 14 end-effector state / action dims, left arm first."""
+EE_ACTION_DIM = len(EE_STATE_NAMES)
+EE_POSITION_SLICES = {arm: slice(EE_STATE_NAMES.index(f"{arm}_x"), EE_STATE_NAMES.index(f"{arm}_rx")) for arm in ARMS}
+EE_ROTATION_SLICES = {arm: slice(EE_STATE_NAMES.index(f"{arm}_rx"), EE_STATE_NAMES.index(f"{arm}_gripper"))
+                      for arm in ARMS}  # fmt: skip
+EE_HAND_INDEX = {arm: EE_STATE_NAMES.index(f"{arm}_gripper") for arm in ARMS}
