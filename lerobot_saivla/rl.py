@@ -40,7 +40,7 @@ from lerobot_saivla.eval.runner import (
     needs_environment_state,
     policy_inputs,
 )
-from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
+from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS
 from lerobot_saivla.rollout import run_episodes
 from lerobot_saivla.utils.io import atomic_write_json
 
@@ -121,7 +121,6 @@ class ChunkSampler:
     def __init__(self, run: CerebellumRL) -> None:
         self.run, self.config, self.policy = run, run.config, run.policy
         self.chunk_steps = int(self.policy.config.chunk_size)
-        self.joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
         self.chunks: list[dict] = []
         self.context = None
         self.current: dict | None = None  # the chunk being executed
@@ -183,7 +182,7 @@ class ChunkSampler:
         chunk, self.current = self.current, None
         for b in np.flatnonzero(chunk["mask"].numpy()):
             executed = chunk["targets"][b].numpy()
-            chunk_jerk, chunk_jitter = chunk_penalties(executed, self.history[b], 1.0 / CONTROL_FPS, self.joint_dims)
+            chunk_jerk, chunk_jitter = chunk_penalties(executed, self.history[b], 1.0 / CONTROL_FPS, ARM_JOINT_DIMS)
             self.history[b] = np.concatenate([self.history[b], executed])[-3:]
             chunk["rewards"][b] -= self.config.reward_jerk * chunk_jerk + self.config.reward_jitter * chunk_jitter
             self.stats["jerk"][b].append(chunk_jerk)

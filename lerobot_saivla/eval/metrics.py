@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from lerobot_saivla.robot.model import ACTION_DIM, CONTROL_FPS, STATE_NAMES
+from lerobot_saivla.robot.model import ACTION_DIM, ARM_JOINT_DIMS, CONTROL_FPS
 
 
 def success_rate(successes: Sequence[bool]) -> float:
@@ -113,7 +113,6 @@ PROGRESS_KEYS = {  # env info key (m, every step) → (episode record, how the e
     "object_displacement": ("object_moved", max),
     "object_lift": ("object_lifted", max),
 }
-SIM_JOINT_DIMS = tuple(i for i, name in enumerate(STATE_NAMES) if "gripper" not in name)
 FINAL_KEYS = ("position_error", "orientation_error", "fold_error", "physics_diverged")
 """Task errors read from the info of an episode's last step."""
 
@@ -139,7 +138,7 @@ class EpisodeMetrics:
     """
 
     def __init__(
-        self, num_envs: int, joint_dims: Sequence[int] | None = SIM_JOINT_DIMS, fps: float = CONTROL_FPS
+        self, num_envs: int, joint_dims: Sequence[int] | None = ARM_JOINT_DIMS, fps: float = CONTROL_FPS
     ) -> None:
         self.num_envs, self.joint_dims, self.fps = num_envs, joint_dims, fps
         self.targets: list[list[np.ndarray]] = [[] for _ in range(num_envs)]

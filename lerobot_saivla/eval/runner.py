@@ -33,7 +33,7 @@ from lerobot_saivla.eval.metrics import (
 )
 from lerobot_saivla.eval.probe import PolicyProbe
 from lerobot_saivla.eval.rerun_log import RolloutLogger
-from lerobot_saivla.robot.model import CONTROL_FPS, EE_ACTION_DIM, STATE_NAMES
+from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS, EE_ACTION_DIM, STATE_NAMES
 from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
 from lerobot_saivla.rollout import run_episodes, stack_observations
 from lerobot_saivla.utils.io import atomic_write, atomic_write_json
@@ -337,7 +337,6 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     episodes_path = config.output_dir / EPISODES_FILE
     _check_settings(config)
     done = {(r["suite"], r["task_id"], r["run"], r["episode"]) for r in _repair(episodes_path)}
-    joint_dims = [i for i, name in enumerate(STATE_NAMES) if "gripper" not in name]
     action_mode = checkpoint_action_mode(config)  # the envs act in the checkpoint's action layout
     env_config = SaiVLABimanualEnvConfig(
         task=",".join(config.suites), observation_height=config.image_size[0],
@@ -375,7 +374,9 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
         start = time.perf_counter()
         if rerun is not None:
             rerun.start_episode(f"{suite}_{task_id}_run{run}_seed{seeds[0]}")
-        records = rollout_batch(env, policy, processors, seeds, probe, joint_dims, CONTROL_FPS, rerun, roi_visibility)
+        records = rollout_batch(
+            env, policy, processors, seeds, probe, ARM_JOINT_DIMS, CONTROL_FPS, rerun, roi_visibility
+        )
         timing["wall_s"] += time.perf_counter() - start
         timing["env_steps"] += sum(r["steps"] for r in records)
         for record, episode in zip(records, episodes, strict=True):

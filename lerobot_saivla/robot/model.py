@@ -30,6 +30,8 @@ HAND_INDEX = {arm: STATE_NAMES.index(f"{arm}_gripper") for arm in ARMS}
 """Per arm: the index of its hand opening in the 16-D state / action vector."""
 ARM_JOINT_SLICES = {arm: slice(STATE_NAMES.index(f"{arm}_joint_1"), HAND_INDEX[arm]) for arm in ARMS}
 """Per arm: the slice of its 7 joint angles in the 16-D state / action vector."""
+ARM_JOINT_DIMS = tuple(i for i, name in enumerate(STATE_NAMES) if "gripper" not in name)
+"""The 14 arm-joint dimensions of the 16-D state / action (the hands left out): where jitter and jerk are measured."""
 
 ARM_BASE_POS = {"left": (-0.55, 0.30, 0.0), "right": (-0.55, -0.30, 0.0)}
 """Base positions on the table (m); both arms face +x (towards the main camera)."""
