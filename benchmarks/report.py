@@ -17,6 +17,8 @@ BIN = Path(sys.executable).parent
 """The running interpreter's folder: its environment's console scripts (``saivla``, ``lerobot-train``)."""
 CPU_PRESET = REPO / "configs" / "policy" / "saivla_cpu.json"
 """The CPU training preset of saivla (`lerobot-train --config_path`)."""
+FAST_CPU_PRESET = REPO / "configs" / "policy" / "saivla_cpu_fast.json"
+"""The CPU preset chosen at <= 25 CPU-ms per training sample (benchmarks/results/train_step_fast.md)."""
 BENCHMARK_RESULTS = REPO / "benchmarks" / "results"
 EXPERIMENT_RESULTS = REPO / "experiments" / "results"
 

@@ -32,17 +32,19 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.report import BENCHMARK_RESULTS, BIN, CPU_PRESET, command_line, write_report
+from benchmarks.report import BENCHMARK_RESULTS, BIN, CPU_PRESET, FAST_CPU_PRESET, command_line, write_report
 
 
-def _saivla(args, extra=()) -> list[str]:
-    return [f"--config_path={CPU_PRESET}", f"--policy.cerebrum_cache={args.work_dir / 'cache'}", *extra]
+def _saivla(args, extra=(), preset=CPU_PRESET) -> list[str]:
+    return [f"--config_path={preset}", f"--policy.cerebrum_cache={args.work_dir / 'cache'}", *extra]
 
 
 VARIANTS = {
     "saivla": lambda args: _saivla(args),
     "saivla_roi_off": lambda args: _saivla(args, ["--policy.use_roi=false"]),
     "saivla_soft_labels": lambda args: _saivla(args, ["--policy.label_window=5"]),
+    "saivla_fast": lambda args: _saivla(args, preset=FAST_CPU_PRESET),
+    "saivla_fast_pixels": lambda args: _saivla(args, ["--policy.use_environment_state=false"], preset=FAST_CPU_PRESET),
     "act": lambda args: [
         "--policy.type=act",
         "--policy.device=cpu",
@@ -51,7 +53,7 @@ VARIANTS = {
     ],
 }
 """Training variant → its policy flags of `lerobot-train` (``args.work_dir``: where the Stage-A cache is)."""
-NEEDS_CACHE = {"saivla", "saivla_roi_off", "saivla_soft_labels"}
+NEEDS_CACHE = {"saivla", "saivla_roi_off", "saivla_soft_labels", "saivla_fast", "saivla_fast_pixels"}
 """The variants that train on a Stage-A cache (``<work-dir>/cache``)."""
 SMALL = [
     "--policy.dim_model=128",
@@ -62,6 +64,8 @@ SMALL = [
     "--policy.vision_layers=2",
     "--policy.vision_heads=2",
 ]
+PER_STEP = ["--policy.action_query_layout=per_step"]
+LOW_RES = ["--policy.image_size=[64,64]", "--policy.roi_size=[32,32]"]
 EXTRA = {
     "saivla_attention_dropout": ("saivla", ["--policy.attention_dropout=0.1"]),
     "saivla_bf16": ("saivla", ["--policy.use_amp=true"]),
@@ -69,11 +73,21 @@ EXTRA = {
     "saivla_per_step": ("saivla", ["--policy.action_query_layout=per_step"]),
     "saivla_per_step_bf16": ("saivla", ["--policy.action_query_layout=per_step", "--policy.use_amp=true"]),
     "act_bf16": ("act", ["--policy.use_amp=true"]),
+    "saivla_per_step_small": ("saivla", [*PER_STEP, *SMALL]),
+    "saivla_per_step_small_64": ("saivla", [*PER_STEP, *SMALL, *LOW_RES]),
+    "saivla_per_step_small_64_d96": (
+        "saivla",
+        [*PER_STEP, *SMALL, *LOW_RES, "--policy.dim_model=96", "--policy.dim_feedforward=384"],
+    ),
 }
 
 
 DESCRIPTIONS = {
     "saivla": "the CPU preset (`configs/policy/saivla_cpu.json`)",
+    "saivla_fast": "the fast CPU preset (`configs/policy/saivla_cpu_fast.json`): per-step queries, d 96, 2 + 2 "
+    "layers, 64² main view, 32² ROIs, no dropout",
+    "saivla_fast_pixels": "the fast CPU preset without the privileged object pose (`--policy.use_environment_state="
+    "false`): pixels, state and instruction only",
     "saivla_attention_dropout": "attention dropout 0.1 (Cerebellum, its ViT, ROI fusion, Pons): CPU math attention",
     "saivla_roi_off": "without the wrist ROIs",
     "saivla_soft_labels": "labels smoothed over 5 steps (`--policy.label_window=5`)",
@@ -83,6 +97,9 @@ DESCRIPTIONS = {
     "saivla_per_step_bf16": "per-step queries under bf16 autocast",
     "act": "LeRobot ACT (no pretrained backbone)",
     "act_bf16": "ACT under bf16 autocast",
+    "saivla_per_step_small": "per-step queries, d 128, 2 Cerebellum + 2 ViT layers, ViT width 128, no dropout",
+    "saivla_per_step_small_64": "as saivla_per_step_small with a 64² main view and 32² wrist ROIs",
+    "saivla_per_step_small_64_d96": "as saivla_per_step_small_64 at width d 96 (feed-forward 384)",
 }
 
 

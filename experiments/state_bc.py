@@ -42,8 +42,9 @@ METRICS = ("position_error", "closest_approach", "object_moved", "object_lifted"
 
 
 def load_frames(dataset_root: Path, chunk: int) -> dict:
-    """Per frame: state (N, 16), environment state (N, 10), task index (N,) and the next ``chunk`` actions minus the
-    state (N, chunk, 16; an episode's last action repeated past its end), with the task list."""
+    """Per frame: state (N, D), environment state (N, 10), task index (N,) and the next ``chunk`` actions minus the
+    state (N, chunk, D; an episode's last action repeated past its end), with the task list. D = 16 joint targets,
+    or 14 in the end-effector action mode (the state then carries the same end-effector quantities)."""
     from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
     from lerobot_saivla.utils.dataset import load_episode_columns, load_saivla_meta
@@ -65,7 +66,7 @@ def load_frames(dataset_root: Path, chunk: int) -> dict:
     ):
         length = len(action)
         index = np.minimum(np.arange(length)[:, None] + np.arange(chunk)[None], length - 1)  # (T, K)
-        targets.append(action.numpy()[index] - state.numpy()[:, None])  # (T, K, 16)
+        targets.append(action.numpy()[index] - state.numpy()[:, None])  # (T, K, D)
         states.append(state.numpy())
         env_states.append(env_state.numpy())
         task_ids.append(np.full(length, tasks.index(task_of[episode_index])))
@@ -93,7 +94,7 @@ class StateMLP(nn.Module):
         self.net = nn.Sequential(*blocks, nn.Linear(width, chunk * self.action_dim))
 
     def forward(self, state: torch.Tensor, env_state: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        """(B, 16), (B, 10), (B,) task indices → standardised offsets (B, K, D)."""
+        """(B, D), (B, 10), (B,) task indices → standardised offsets (B, K, D)."""
         features = (torch.cat([state, env_state], dim=1) - self.in_mean) / self.in_std
         one_hot = nn.functional.one_hot(task, self.num_tasks).float()
         return self.net(torch.cat([features, one_hot], dim=1)).view(-1, self.chunk, self.action_dim)
@@ -185,6 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.tasks import get_task
     from lerobot_saivla.recording.generate import parse_task_list
+    from lerobot_saivla.robot.model import EE_ACTION_DIM
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -196,7 +198,10 @@ def main(argv: list[str] | None = None) -> dict:
     model = StateMLP(frames, args.chunk_size, args.hidden, args.layers)
     generator = torch.Generator().manual_seed(args.seed)
     seeds = [1000 * run + episode for run in range(args.runs) for episode in range(args.episodes)]
-    envs = {task: SaiVLABimanualEnv(*task, 16, 16, environment_state=True) for task in tasks}  # no image is read
+    action_dim = frames["target"].shape[-1]
+    action_mode = "end_effector" if action_dim == EE_ACTION_DIM else "joint"  # as `saivla eval` infers it
+    envs = {task: SaiVLABimanualEnv(*task, 16, 16, environment_state=True, action_mode=action_mode)
+            for task in tasks}  # no image is read  # fmt: skip
     horizon = {task: args.episode_length or get_task(*task).max_steps for task in tasks}
 
     demos = task_actions(args.dataset_root)
@@ -241,7 +246,8 @@ def main(argv: list[str] | None = None) -> dict:
         "",
         f"Command: `{command_line()}`  ",
         f"Dataset `{args.dataset_root}` ({len(frames['state'])} frames); MLP {args.layers} × {args.hidden} (GELU) on "
-        f"state (16) + environment state (10) + task one-hot → the next K = {args.chunk_size} actions as offsets "
+        f"state ({action_dim}) + environment state (10) + task one-hot → the next K = {args.chunk_size} actions "
+        f"({action_mode} action mode) as offsets "
         f"from the state, L1 loss, AdamW lr {args.lr}, batch {args.batch_size}, one CPU thread; closed loop "
         f"re-planning every {args.n_action_steps} steps. {args.runs} run(s) × {args.episodes} episodes per task "
         "(seeds 1000·run + episode, as `saivla eval`); medians over the episodes. Peer on the same seeds: the "
@@ -266,7 +272,8 @@ def main(argv: list[str] | None = None) -> dict:
             f"{cm(row['object_moved'])} | {cm(row['object_lifted'])} |"
         )
     report = {"command": command_line(), "config": {k: str(v) if isinstance(v, Path) else v for k, v in
-              vars(args).items()}, "curve": curve, "summary": summary, "rows": rows}  # fmt: skip
+              vars(args).items()}, "action_mode": action_mode, "curve": curve, "summary": summary,
+              "rows": rows}  # fmt: skip
     write_report(args.output_dir, args.name, report, "\n".join(lines) + "\n")
     return report
 

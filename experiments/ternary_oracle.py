@@ -78,6 +78,10 @@ VARIANTS = {
     f"{PHASE_BLIND_WINDOW} steps (their duty cycle), weighted by the checkpoint's loss class weights as the weighted "
     "cross-entropy's optimum is; hysteresis decoding",
     "ternary_phase_blind_sigma_delta": "as `ternary_phase_blind`, decoded by the sigma-delta executor",
+    **{
+        f"ternary_ema_{alpha}": f"as `ternary`, EMA α {alpha} (lags a constant speed by {alpha / (1 - alpha):.2g}δ)"
+        for alpha in (0.5, 0.6, 0.7, 0.8)
+    },
 }
 AT_ONCE = {"reanchor_steps": 0}
 CHANGED = {  # row -> executor settings changed from `ternary`'s
@@ -91,6 +95,7 @@ CHANGED = {  # row -> executor settings changed from `ternary`'s
     "ternary_half_step": AT_ONCE,
     "ternary_sigma_delta": {"decoding": "sigma_delta"},
     "ternary_phase_blind_sigma_delta": {"decoding": "sigma_delta"},
+    **{f"ternary_ema_{alpha}": {"ema_alpha": alpha} for alpha in (0.5, 0.6, 0.7, 0.8)},
 }
 ANCHORING = ("reanchor_tolerance", "gripper_reanchor_tolerance", "restart_ema", "reanchor_steps")  # ExecutorConfig
 

@@ -298,7 +298,7 @@ def train(args, state: dict) -> None:
 def _eval_command(args, state: dict, name: str, checkpoint: Path, output: Path, runs: int, episodes: int) -> list:
     command = [str(BIN / "saivla"), "eval", "--policy-path", str(checkpoint), "--output-dir", str(output),
                "--tasks", *args.tasks, "--runs", str(runs), "--episodes", str(episodes),
-               "--batch-size", str(args.eval_batch_size)]  # fmt: skip
+               "--batch-size", str(args.eval_batch_size), "--image-size", *map(str, args.eval_image_size)]  # fmt: skip
     if args.episode_length:
         command += ["--episode-length", str(args.episode_length)]
     if args.saivla_eval_override and state["runs"][name]["variant"] in NEEDS_CACHE:
@@ -332,6 +332,11 @@ def run_all(args, jobs: list[tuple[str, list[str]]]) -> None:
                 running.remove((log_name, process))
                 if process.returncode != 0:
                     raise RuntimeError(f"{log_name} failed; see {args.work_dir}/{log_name}.log")
+
+
+def _view(args) -> str:
+    height, width = args.eval_image_size
+    return f"{height}²" if height == width else f"{height}×{width}"
 
 
 def evaluate(args, state: dict) -> None:
@@ -404,9 +409,9 @@ def curve(args, state: dict) -> None:
         "",
         f"Command: `{command_line()}`  ",
         f"Checkpoints: the first one after every {every_s / 60:g} CPU-minutes and the last one; each evaluated with "
-        f"{args.curve_runs} run(s) × {args.curve_episodes} episodes per task of {' '.join(args.tasks)} (256² main "
-        "view); mean ± std over the suite's (task, run) pairs. CPU-minutes marked * are estimated from the step (saved "
-        "before the driver recorded them)."
+        f"{args.curve_runs} run(s) × {args.curve_episodes} episodes per task of {' '.join(args.tasks)} "
+        f"({_view(args)} main view); mean ± std over the suite's (task, run) pairs. CPU-minutes marked * are "
+        "estimated from the step (saved before the driver recorded them)."
         + (f" saivla inference overrides: {' '.join(args.saivla_eval_override)}." * bool(args.saivla_eval_override))
         + (
             f" Rows of earlier curves (their own commands, in their reports): "
@@ -503,7 +508,8 @@ def report(args, state: dict) -> None:
         f"Dataset `{args.dataset_root}`; training budget {args.budget_cpu_min:g} CPU-minutes per run (one thread, "
         f"batch {args.batch_size}{', bf16 autocast' * args.amp}; {budget_line}). "
         + (f"Stage-A cache built once in {state['cache']['wall_s'] / 60:.1f} min. " if state["cache"] else "")
-        + f"Evaluation: {args.runs} runs × {args.episodes} episodes per task and seed, 256² main view; mean ± std "
+        + f"Evaluation: {args.runs} runs × {args.episodes} episodes per task and seed, {_view(args)} main view; "
+        "mean ± std "
         "over (seed, run) pairs."
         + (f" saivla inference overrides: {' '.join(args.saivla_eval_override)}." * bool(args.saivla_eval_override))
         + (f" saivla training overrides: {' '.join(args.saivla_train_override)}." * bool(args.saivla_train_override)),
@@ -569,6 +575,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--eval-batch-size", type=int, default=5)
     parser.add_argument("--episode-length", type=int, default=None, help="Evaluation horizon override (smoke runs).")
+    parser.add_argument(
+        "--eval-image-size",
+        type=int,
+        nargs=2,
+        default=(256, 256),
+        metavar=("H", "W"),
+        help="The main view the evaluation renders (`saivla eval --image-size`): the dataset's size.",
+    )
     parser.add_argument("--saivla-eval-override", nargs="+", default=[], metavar="NAME=VALUE",
                         help="Inference settings of the saivla variants' evaluation (saivla eval --policy-override), "
                         "e.g. reanchor_tolerance=0 for a checkpoint trained before it was the default.")  # fmt: skip

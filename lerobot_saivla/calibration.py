@@ -7,7 +7,8 @@ A new policy needs, besides LeRobot's features and normalization statistics:
 - the per-task JSON prompt fields (paper §Structured Prompts), from the dataset's ``meta/saivla.json``;
 - the main camera's calibration for the geometry-tied wrist ROIs (paper §ROI), from the same meta file, when the
   state is the one the robot description's kinematics fit;
-- the Cerebrum's hidden width, from the VLM's config file (not its weights), to size the Pons.
+- the Cerebrum's hidden width, from the VLM's config file (not its weights), to size the Pons;
+- the executor's EMA α where unset, from the action's kinds (`default_ema_alpha`).
 
 `calibrate_config` fills whichever of these config fields are still unset and leaves set ones alone, so a
 checkpoint (whose config holds them all) is never recalibrated; they are saved in `config.json` with the weights.
@@ -35,6 +36,18 @@ from lerobot_saivla.utils.dataset import load_episode_columns, load_saivla_meta
 logger = logging.getLogger(__name__)
 
 NORMALIZER_EPS = 1e-8  # LeRobot's normalizer epsilon, to undo its normalization exactly
+PAPER_EMA_ALPHA = 0.8
+"""The paper's EMA α, for joint-target actions."""
+CARTESIAN_EMA_ALPHA = 0.7
+"""EMA α for actions with Cartesian positions: on the 5 mm grid the paper's 0.8 lags a motion by 2 cm and the ternary
+oracle loses 23 % of the episodes to missed grasps; 0.7 (and 0.6, 0.5) lose none, at a lower jerk than joint mode at
+0.8 (experiments/results/ternary_oracle_end_effector_ema.md)."""
+
+
+def default_ema_alpha(dim_kinds) -> float:
+    """The executor's EMA α for an action of these kinds (`tokenizer.infer_dim_kinds`): `CARTESIAN_EMA_ALPHA` when
+    any dimension is a Cartesian position (end-effector poses), else the paper's `PAPER_EMA_ALPHA`."""
+    return CARTESIAN_EMA_ALPHA if "cartesian" in dim_kinds else PAPER_EMA_ALPHA
 
 
 def _dataset_root(dataset_meta):
@@ -42,7 +55,7 @@ def _dataset_root(dataset_meta):
 
 
 def calibrate_config(config: SaiVLAConfig, dataset_meta=None) -> SaiVLAConfig:
-    """Fill the dataset-dependent fields of ``config`` that are unset (``tokenizer_calibration``,
+    """Fill the dataset-dependent fields of ``config`` that are unset (``tokenizer_calibration``, ``ema_alpha``,
     ``prompt_fields``, ``roi_calibration``, ``cerebrum_hidden_size``) from ``dataset_meta`` (a
     `LeRobotDatasetMetadata`; its ``root`` is read) and the Cerebrum's config file. Returns ``config``, modified.
 
@@ -50,6 +63,8 @@ def calibrate_config(config: SaiVLAConfig, dataset_meta=None) -> SaiVLAConfig:
     root = _dataset_root(dataset_meta)
     if config.tokenizer_calibration is None:
         config.tokenizer_calibration = calibrate_tokenizer(config, root).to_dict()
+    if config.ema_alpha is None:
+        config.ema_alpha = default_ema_alpha(config.tokenizer_calibration["dim_kinds"])
     if root is not None:
         calibrate_from_meta(config, root, next(iter(config.image_features), None))
     if config.cerebrum_hidden_size is None:

@@ -107,7 +107,10 @@ class SaiVLAConfig(PreTrainedConfig):
         temperature_start / temperature_end: τ annealed over training (paper: 1.5 → 0.7).
         temperature_anneal_steps: optimizer steps over which τ is annealed.
         hysteresis_up / hysteresis_down: θ↑ / θ↓ of the hysteresis rule (paper: 0.2 / 0.2).
-        ema_alpha: α of the EMA on the executed step Δ̂⊙δ (paper: 0.8).
+        ema_alpha: α of the EMA on the executed step Δ̂⊙δ. None (default): set at calibration from the action's kinds,
+            the paper's 0.8 on joint targets and 0.7 when the action has Cartesian positions (end-effector poses:
+            the EMA lags a motion by α/(1-α)·δ, 2 cm at 0.8 on the 5 mm grid, and the ternary oracle loses a
+            quarter of the grasps to it; experiments/results/ternary_oracle_end_effector_ema.md).
         entropy_cap: Hmax in nats; steps with a higher entropy are uncertain (paper: 0.9; ln 3 ≈ 1.10 is the max).
 
         cerebrum_image_keys: cameras shown to the Cerebrum (null: the first camera of the dataset).
@@ -241,7 +244,7 @@ class SaiVLAConfig(PreTrainedConfig):
     temperature_anneal_steps: int = 20_000  # optimizer steps over which τ anneals
     hysteresis_up: float = 0.2  # θ↑ of the hysteresis rule (paper: 0.2)
     hysteresis_down: float = 0.2  # θ↓ of the hysteresis rule (paper: 0.2)
-    ema_alpha: float = 0.8  # α of the EMA on executed steps (paper: 0.8)
+    ema_alpha: float | None = None  # α of the EMA on executed steps; None: by the action's kinds (0.8 / 0.7)
     return_to_zero_margin: float = 0.2  # our departure: 0 when p(0) - max(p(±1)) exceeds it
     reanchor_tolerance: float = 0.0  # arm targets restart on the measured state at every chunk (labels' anchor)
     gripper_reanchor_tolerance: float = 5.0  # gripper targets stay within 5δ of the measured opening
@@ -324,6 +327,8 @@ class SaiVLAConfig(PreTrainedConfig):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"`{name}` must be a probability in [0, 1]. Got {name}={getattr(self, name)}")
         for name in ("ema_alpha", "dropout", "attention_dropout", "label_smoothing"):
+            if name == "ema_alpha" and self.ema_alpha is None:  # set at calibration (`default_ema_alpha`)
+                continue
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"`{name}` must be in [0, 1). Got {name}={getattr(self, name)}")
         if not 0.0 < self.class_weight_min <= self.class_weight_max:

@@ -57,6 +57,11 @@ def _stored_trust_remote_code(folder: Path) -> bool:
 def executor_config(config: SaiVLAConfig, conservative: bool = False) -> ExecutorConfig:
     """A policy config's inference settings for the `TernaryExecutor`; ``conservative``: the low-ROI-confidence
     fallback (higher τ, stronger hysteresis and EMA; paper §ROI)."""
+    if config.ema_alpha is None:
+        raise ValueError(
+            "`ema_alpha` is unset (None: chosen from the action's kinds at calibration). Calibrate the config first "
+            "(`lerobot_saivla.calibration.calibrate_config`; building the policy does it), or set ema_alpha."
+        )
     return ExecutorConfig(
         temperature=config.conservative_temperature if conservative else config.temperature_end,
         hysteresis_up=config.conservative_hysteresis if conservative else config.hysteresis_up,

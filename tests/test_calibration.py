@@ -45,6 +45,18 @@ def test_calibrate_config_fills_every_dataset_dependent_field(dataset):
     assert set(config.prompt_fields) == set(dataset.meta.tasks.index)  # the meta file's task table
     assert {"K", "R", "t", "width", "height"} <= set(config.roi_calibration)  # the main camera, for the ROIs
     assert config.cerebrum_hidden_size == EMBEDDED_HIDDEN_SIZE  # from the VLM's config file
+    assert config.ema_alpha == 0.8  # joint targets: the paper's EMA
+
+
+def test_the_ema_follows_the_action_kinds_unless_it_is_set(dataset):
+    from lerobot_saivla.calibration import default_ema_alpha
+    from lerobot_saivla.modeling_saivla import executor_config
+
+    assert default_ema_alpha(["joint"] * 7 + ["gripper"]) == 0.8
+    assert default_ema_alpha(["cartesian"] * 3 + ["joint"] * 3 + ["gripper"]) == 0.7  # end-effector poses
+    assert calibrate_config(_config(dataset, ema_alpha=0.5), dataset.meta).ema_alpha == 0.5  # set: kept
+    with pytest.raises(ValueError, match=r"ema_alpha.*calibrate"):
+        executor_config(_config(dataset))  # not calibrated yet: no silent default
 
 
 def test_a_calibrated_config_is_never_recalibrated(dataset, tmp_path):

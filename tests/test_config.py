@@ -20,7 +20,8 @@ def test_defaults_are_the_papers():
     assert config.image_size == (256, 256) and config.roi_size == (256, 256) and config.use_roi
     assert (config.joint_step_deg, config.cartesian_step_mm) == (1.0, 5.0)
     assert (config.temperature_start, config.temperature_end) == (1.5, 0.7)
-    assert (config.hysteresis_up, config.hysteresis_down, config.ema_alpha, config.entropy_cap) == (0.2, 0.2, 0.8, 0.9)
+    assert (config.hysteresis_up, config.hysteresis_down, config.entropy_cap) == (0.2, 0.2, 0.9)
+    assert config.ema_alpha is None  # calibration sets the paper's 0.8 on joint actions (tests/test_calibration.py)
     assert config.label_window == 1  # one-hot labels; > 1 is the temporal label smoothing departure
     assert config.label_smoothing == 0.05 and (config.class_weight_min, config.class_weight_max) == (0.5, 2.0)
     assert 1e-3 <= config.entropy_weight <= 5e-3 and 1e-3 <= config.temporal_kl_weight <= 5e-3

@@ -251,7 +251,8 @@ def test_every_inference_ablation_point_is_a_valid_executor_setting():
 
     for stage, points in FACTORS.values():
         for overrides in points.values() if stage == "inference" else ():
-            settings = executor_config(SaiVLAConfig(**overrides))  # unknown fields or invalid values raise
+            config = SaiVLAConfig(**{"ema_alpha": 0.8, **overrides})  # as calibrated; unknown or invalid values raise
+            settings = executor_config(config)
             for field, value in overrides.items():
                 if hasattr(settings, field):  # an executor setting reaches the executor unchanged
                     assert getattr(settings, field) == value, (field, value)

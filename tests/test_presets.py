@@ -58,13 +58,14 @@ def test_paper_preset_keeps_the_paper_defaults():
 
 
 @pytest.mark.integration
-def test_cpu_preset_trains_through_lerobot_train(tmp_path):
+@pytest.mark.parametrize("preset", ["saivla_cpu", "saivla_cpu_fast"])
+def test_cpu_preset_trains_through_lerobot_train(tmp_path, preset):
     make_tiny_dataset(tmp_path / "dataset", num_episodes=1, episode_length=24)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     result = subprocess.run(
         [
             str(Path(sys.executable).parent / "lerobot-train"),
-            f"--config_path={REPO / 'configs/policy/saivla_cpu.json'}",
+            f"--config_path={REPO / 'configs/policy' / f'{preset}.json'}",
             "--dataset.repo_id=local/saivla_tiny",
             f"--dataset.root={tmp_path / 'dataset'}",
             f"--output_dir={tmp_path / 'outputs'}",

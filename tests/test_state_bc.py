@@ -76,3 +76,37 @@ def test_the_benchmark_reports_a_curve_next_to_the_blind_peer(dataset, tmp_path)
     assert "ratio to blind" in (tmp_path / "tiny.md").read_text()
     with pytest.raises(SystemExit):
         state_bc.main(["--dataset-root", str(root), "--eval-at-steps", "80", "20"])  # not increasing
+
+
+@pytest.fixture(scope="module")
+def end_effector_dataset(tmp_path_factory):
+    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("state_bc_ee") / "dataset"
+    config = GeneratorConfig(root=root, tasks={"move_by_distance": [1]}, episodes_per_task=1, image_size=(16, 16),
+                             video=False, workers=1, environment_state=True, action_mode="end_effector")  # fmt: skip
+    return root, generate_dataset(config)["episodes"][0]
+
+
+def test_in_the_end_effector_mode_the_mlp_plans_poses_and_the_report_says_so(end_effector_dataset, tmp_path):
+    """R0 in the end-effector action mode: 14-D poses as offsets from the measured end-effector state, executed by
+    an env in that mode; fit to one demonstration, the replay brings the hand to that episode's cube."""
+    from experiments import state_bc
+    from experiments.state_bc import StateMLP, load_frames, run_closed_loop, train
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+
+    root, episode = end_effector_dataset
+    frames = load_frames(root, chunk=20)
+    assert frames["state"].shape == (episode["length"], 14) and frames["target"].shape == (episode["length"], 20, 14)
+    torch.manual_seed(0)
+    model = StateMLP(frames, chunk=20, hidden=256, layers=2)
+    train(model, frames, 1500, 64, 1e-3, torch.Generator().manual_seed(0))
+    model.eval()
+    env = SaiVLABimanualEnv("move_by_distance", 1, 16, 16, environment_state=True, action_mode="end_effector")
+    result = run_closed_loop(model, env, 0, episode["seed"], n_action_steps=10, max_steps=env.spec_task.max_steps)
+    assert result["closest_approach"] < 0.03, result
+    report = state_bc.main(["--dataset-root", str(root), "--tasks", "move_by_distance:1", "--eval-at-steps", "20",
+                            "--episodes", "1", "--episode-length", "20", "--hidden", "32", "--batch-size", "16",
+                            "--output-dir", str(tmp_path), "--name", "tiny_ee"])  # fmt: skip
+    assert report["action_mode"] == "end_effector"
+    assert "state (14)" in (tmp_path / "tiny_ee.md").read_text()
