@@ -144,14 +144,17 @@ def measure(args, variant: str) -> dict:
     optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-4)
     generator = torch.Generator().manual_seed(0)
     loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=True, generator=generator)
-    batches = []
-    for raw in loader:  # the same batches for every variant, prepared outside the timed steps
+    batches, data_cpu = [], []
+    iterator, data_start = iter(loader), time.process_time()
+    for raw in iterator:  # the same batches for every variant, prepared outside the timed steps
         for key in dataset.meta.camera_keys:
             if key in raw and raw[key].dtype == torch.uint8:  # as lerobot-train does before the preprocessor
                 raw[key] = raw[key].float() / 255.0
         batches.append(preprocessor(raw))
+        data_cpu.append(time.process_time() - data_start)  # loading (no workers, as train_budget) + preprocessing
         if len(batches) == args.warmup + args.steps:
             break
+        data_start = time.process_time()
     modules = forward_timers(policy)
     cpu, wall, phases = [], [], {"forward": [], "backward": [], "optimizer": []}
     for index, batch in enumerate(batches):
@@ -175,10 +178,16 @@ def measure(args, variant: str) -> dict:
                 timer["steps"].append(timer["step"])
     parameters = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     return {"cpu_s_per_step": statistics.median(cpu), "wall_s_per_step": statistics.median(wall),
+            "data_cpu_s_per_step": statistics.median(data_cpu[args.warmup :] or data_cpu),
             "steps": len(cpu), "trainable_parameters": parameters,
             "phase_cpu_s": {phase: statistics.median(values) for phase, values in phases.items()},
             "forward_cpu_s_by_module": {name: statistics.median(t["steps"]) for name, t in modules.items()},
             }  # fmt: skip
+
+
+def _data_ms(row: dict, batch_size: int) -> str:
+    seconds = row.get("data_cpu_s_per_step")  # absent in reports written before it was measured
+    return "–" if seconds is None else f"{1000 * seconds / batch_size:.0f}"
 
 
 def forward_timers(policy) -> dict[str, dict]:
@@ -235,19 +244,23 @@ def main() -> None:
         "# One training step on CPU (forward + backward + AdamW), one thread",
         "",
         f"Command: `{command_line()}`  ",
-        f"Batch {args.batch_size}, 256² main view, dataset `{args.dataset_root}`; median over {args.steps} steps "
+        f"Batch {args.batch_size}, 256² frames (each variant resizes them to its own view), dataset "
+        f"`{args.dataset_root}`; median over {args.steps} steps "
         f"after {args.warmup} warm-up steps, same batches for every variant. torch {torch.__version__}, "
-        f"{os.cpu_count()} CPUs on the machine. CPU s = this process's CPU time (robust to other jobs).",
+        f"{os.cpu_count()} CPUs on the machine. CPU s = this process's CPU time (robust to other jobs). Data ms / "
+        "sample: loading a batch through LeRobot's dataset (no workers, as `experiments/train_budget.py` trains) and "
+        "the preprocessor, per sample, on top of the step (it depends on the dataset's storage: video or images).",
         "",
-        "| variant | what | trainable params | CPU s / step | ms / sample | wall s / step | CPU time vs ACT (fp32) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| variant | what | trainable params | CPU s / step | ms / sample | wall s / step | CPU time vs ACT (fp32) "
+        "| data ms / sample |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for variant, row in results.items():
         ratio = f"{row['cpu_s_per_step'] / reference['cpu_s_per_step']:.2f}×" if reference else "–"
         lines.append(f"| {variant} | {DESCRIPTIONS[variant]} | {row['trainable_parameters'] / 1e6:.1f} M | "
                      f"{row['cpu_s_per_step']:.2f} | "
                      f"{1000 * row['cpu_s_per_step'] / args.batch_size:.0f} | {row['wall_s_per_step']:.2f} | "
-                     f"{ratio} |")  # fmt: skip
+                     f"{ratio} | {_data_ms(row, args.batch_size)} |")  # fmt: skip
     lines += ["", "Where the CPU time of a step goes (medians; forward parts measured with forward hooks):", "",
               "| variant | forward s | backward s | optimizer s | forward: Pons | ViT | ROI fusion | Cerebellum "
               "blocks |",

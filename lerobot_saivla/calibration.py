@@ -41,7 +41,7 @@ PAPER_EMA_ALPHA = 0.8
 CARTESIAN_EMA_ALPHA = 0.7
 """EMA α for actions with Cartesian positions: on the 5 mm grid the paper's 0.8 lags a motion by 2 cm and the ternary
 oracle loses 23 % of the episodes to missed grasps; 0.7 (and 0.6, 0.5) lose none, at a lower jerk than joint mode at
-0.8 (experiments/results/ternary_oracle_end_effector_ema.md)."""
+0.8 (experiments/results/ternary_oracle_end_effector_ema_sweep.md)."""
 
 
 def default_ema_alpha(dim_kinds) -> float:

@@ -110,7 +110,7 @@ class SaiVLAConfig(PreTrainedConfig):
         ema_alpha: α of the EMA on the executed step Δ̂⊙δ. None (default): set at calibration from the action's kinds,
             the paper's 0.8 on joint targets and 0.7 when the action has Cartesian positions (end-effector poses:
             the EMA lags a motion by α/(1-α)·δ, 2 cm at 0.8 on the 5 mm grid, and the ternary oracle loses a
-            quarter of the grasps to it; experiments/results/ternary_oracle_end_effector_ema.md).
+            quarter of the grasps to it; experiments/results/ternary_oracle_end_effector_ema_sweep.md).
         entropy_cap: Hmax in nats; steps with a higher entropy are uncertain (paper: 0.9; ln 3 ≈ 1.10 is the max).
 
         cerebrum_image_keys: cameras shown to the Cerebrum (null: the first camera of the dataset).

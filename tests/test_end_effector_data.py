@@ -73,6 +73,8 @@ def test_lerobot_train_and_eval_use_end_effector_datasets(ee_dataset, tmp_path):
     # Positions on the 5 mm Cartesian grid, rotation vectors on the 1° angular grid, the hands on theirs.
     assert calibration["dim_kinds"] == (["cartesian"] * 3 + ["joint"] * 3 + ["gripper"]) * 2
     assert calibration["step"][0] == pytest.approx(0.005) and calibration["step"][3] == pytest.approx(np.radians(1))
+    # Calibrated with them: the EMA α of Cartesian actions (the ternary oracle's 100 %; 0.8 loses grasps).
+    assert json.loads((saivla / "config.json").read_text())["ema_alpha"] == 0.7
     act = _train(["--policy.type=act", "--policy.device=cpu", "--policy.pretrained_backbone_weights=null",
                   "--policy.dim_model=32", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
                   "--policy.dim_feedforward=64", "--policy.chunk_size=4", "--policy.n_action_steps=4",

@@ -104,3 +104,22 @@ def test_episode_metrics_of_an_episode_cut_by_max_steps_keep_its_last_errors():
     (record,) = metrics.records(episodes)
     assert record["steps"] == 4 and not record["success"]
     assert record["position_error"] == pytest.approx(episodes[0].info["position_error"])
+
+
+def test_jitter_and_jerk_follow_the_targets_the_env_accepted_not_the_ones_sent():
+    """A policy that alternates far beyond the speed bound: the env accepts one bounded step each way, and the
+    metrics measure that path (the joint mode too, as the end-effector mode), not the unreachable commands."""
+    from lerobot_saivla.eval.metrics import jerk, jitter_rate
+
+    far = HOME_STATE + np.where(np.arange(16) == 0, 1.0, 0.0)  # 1 rad on the first joint: over the speed bound
+
+    def alternate(env, observation, step):
+        return far if step % 2 == 0 else 2 * HOME_STATE - far
+
+    metrics, accepted = EpisodeMetrics(1), []
+    episodes = run_episodes([_env(6)], PerEnvController(alternate), [3], observers=[metrics, accepted.append])
+    path = np.array([episodes[0].reset_info["joint_target"], *(t.infos[0]["joint_target"] for t in accepted)])
+    assert np.all(np.abs(np.diff(path[:, 0])) < 0.5)  # bounded steps, far from the 2 rad the commands swing
+    (record,) = metrics.records(episodes)
+    assert record["jitter"] == pytest.approx(jitter_rate(path, dims=metrics.joint_dims))
+    assert record["jerk"] == pytest.approx(jerk(path, 1.0 / metrics.fps, metrics.joint_dims))

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from lerobot_saivla.robot.model import ACTION_DIM, ARM_JOINT_DIMS, CONTROL_FPS
+from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS
 
 
 def success_rate(successes: Sequence[bool]) -> float:
@@ -127,9 +127,10 @@ class EpisodeMetrics:
     final errors and its progress short of success (closest approach, object moved / lifted).
 
     Pass it as an observer to `run_episodes`, then call `records` with the episodes it returned. The target path
-    starts at the measured state of the first observation (``agent_pos``) and follows the joint targets sent; in the
-    sim's end-effector mode (actions that are not the 16 joint targets) it follows the joint targets the env accepted
-    (``info["joint_target"]``, from the reset's), so jitter and jerk stay joint-space quantities in both modes.
+    follows the joint targets the env accepted after its safety layer (``info["joint_target"]``, from the reset's),
+    in every action mode, so jitter and jerk are joint-space quantities of what the robot was told to do, comparable
+    between the joint and end-effector modes and with ACT. An env without that key: the path starts at the measured
+    state of the first observation (``agent_pos``) and follows the actions sent.
 
     Args:
         num_envs: B, the batch's size.
@@ -160,7 +161,7 @@ class EpisodeMetrics:
             info = transition.infos[b]
             action = np.asarray(transition.actions[b], dtype=np.float64)
             self._fold_progress(b, info)
-            if action.shape != (ACTION_DIM,) and "joint_target" in info:  # end-effector commands
+            if "joint_target" in info:  # accepted joint targets (the sim, any action mode)
                 self.accepted_path[b] = True
                 self.targets[b].append(np.asarray(info["joint_target"], dtype=np.float64))
             else:
