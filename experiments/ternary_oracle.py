@@ -6,7 +6,9 @@ measured state: 38 %, experiments/results/ternary_oracle.md); a phase-blind head
 hysteresis decoding and 87 % with sigma-delta decoding (experiments/results/ternary_oracle_decoding.md). In the
 sim's end-effector mode 77 % (expert 100 %; every failure a missed grasp;
 experiments/results/ternary_oracle_end_effector.md), 100 % with the EMA off (its 2 cm lag on the 5 mm grid closes the
-hand beside the object; experiments/results/ternary_oracle_end_effector_ema.md).
+hand beside the object; experiments/results/ternary_oracle_end_effector_ema.md) and 100 % at α 0.7, 0.6 or 0.5
+(ternary_oracle_end_effector_ema_sweep.md); with the fast CPU preset's calibrated defaults (α 0.7 on Cartesian
+actions) 100 % (ternary_oracle_end_effector_default.md).
 
     python -m experiments.ternary_oracle --policy-path <saivla checkpoint>/pretrained_model --seeds 10
     python -m experiments.ternary_oracle --policy-path <saivla checkpoint>/pretrained_model --seeds 5 \
@@ -179,7 +181,7 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
     executor_settings = _executor_config(policy_config, variant)
     executor = TernaryExecutor(tokenizer.step, executor_settings, dim_kinds=tokenizer.calibration.dim_kinds,
                                class_weights=tokenizer.class_weights)  # fmt: skip
-    expert, path = None, []  # path: commanded targets, for jitter and jerk as `saivla eval` measures them
+    expert, path = None, []  # path: accepted joint targets, for jitter and jerk as `saivla eval`
 
     def reset(env) -> None:
         nonlocal expert
@@ -203,9 +205,8 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
             executor.start_chunk(logits, measured.float())
         return executor.step()[0].numpy()
 
-    def record(transition) -> None:  # the joint targets: sent (joint mode), or accepted (end-effector mode)
-        joints = transition.infos[0]["joint_target"] if mode == "end_effector" else transition.actions[0]
-        path.append(np.asarray(joints, dtype=np.float64))
+    def record(transition) -> None:  # the joint targets the env accepted, in either mode (as `saivla eval`)
+        path.append(np.asarray(transition.infos[0]["joint_target"], dtype=np.float64))
 
     info = run(env, act, seed, max_steps=env.spec_task.max_steps, reset=reset, observers=[record]).info
     env.close()
@@ -329,7 +330,7 @@ def to_markdown(report: dict) -> str:
     lines += ["", "Rows: " + "; ".join(f"`{k}`: {v}" for k, v in report["variants"].items()
                                        if any(r["variant"] == k for r in report["rows"])) + ".",
               "Cells: success (median position error of move_by_distance tasks); jitter and jerk: means over "
-              "tasks, as `saivla eval` measures them on the commanded joint targets."]  # fmt: skip
+              "tasks, as `saivla eval` measures them on the joint targets the env accepted."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
