@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.tasks import get_task
     from lerobot_saivla.recording.generate import parse_task_list
-    from lerobot_saivla.robot.model import EE_ACTION_DIM
+    from lerobot_saivla.robot.model import action_mode_of
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> dict:
     generator = torch.Generator().manual_seed(args.seed)
     seeds = [1000 * run + episode for run in range(args.runs) for episode in range(args.episodes)]
     action_dim = frames["target"].shape[-1]
-    action_mode = "end_effector" if action_dim == EE_ACTION_DIM else "joint"  # as `saivla eval` infers it
+    action_mode = action_mode_of(action_dim)  # as `saivla eval` infers it
     envs = {task: SaiVLABimanualEnv(*task, 16, 16, environment_state=True, action_mode=action_mode)
             for task in tasks}  # no image is read  # fmt: skip
     horizon = {task: args.episode_length or get_task(*task).max_steps for task in tasks}

@@ -159,9 +159,9 @@ def phase_blind_logits(
 
 def checkpoint_action_mode(tokenizer) -> str:
     """The sim action mode of the checkpoint's tokenizer: 14 dims are the end-effector layout."""
-    from lerobot_saivla.robot.model import EE_ACTION_DIM
+    from lerobot_saivla.robot.model import action_mode_of
 
-    return "end_effector" if len(tokenizer.step) == EE_ACTION_DIM else "joint"
+    return action_mode_of(len(tokenizer.step))
 
 
 def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, policy_config) -> dict:

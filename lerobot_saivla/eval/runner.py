@@ -33,7 +33,7 @@ from lerobot_saivla.eval.metrics import (
 )
 from lerobot_saivla.eval.probe import PolicyProbe
 from lerobot_saivla.eval.rerun_log import RolloutLogger
-from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS, EE_ACTION_DIM, STATE_NAMES
+from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS, STATE_NAMES, action_mode_of
 from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
 from lerobot_saivla.rollout import run_episodes, stack_observations
 from lerobot_saivla.utils.io import atomic_write, atomic_write_json
@@ -106,7 +106,7 @@ def checkpoint_action_mode(config: EvalConfig) -> str:
     action = (PreTrainedConfig.from_pretrained(config.policy_path, revision=config.revision).output_features or {}).get(
         ACTION
     )
-    return "end_effector" if action is not None and tuple(action.shape) == (EE_ACTION_DIM,) else "joint"
+    return "joint" if action is None or len(action.shape) != 1 else action_mode_of(action.shape[0])
 
 
 def load_policy(config: EvalConfig, env_config):

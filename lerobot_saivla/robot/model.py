@@ -229,6 +229,13 @@ EE_STATE_NAMES = tuple(
 )
 """Names of the 14 end-effector state / action dims, left arm first."""
 EE_ACTION_DIM = len(EE_STATE_NAMES)
+
+
+def action_mode_of(action_dim: int) -> str:
+    """The sim action mode an action of this width acts in: 14 → "end_effector" (`EE_STATE_NAMES`), else "joint"."""
+    return "end_effector" if action_dim == EE_ACTION_DIM else "joint"
+
+
 EE_POSITION_SLICES = {arm: slice(EE_STATE_NAMES.index(f"{arm}_x"), EE_STATE_NAMES.index(f"{arm}_rx")) for arm in ARMS}
 EE_ROTATION_SLICES = {arm: slice(EE_STATE_NAMES.index(f"{arm}_rx"), EE_STATE_NAMES.index(f"{arm}_gripper"))
                       for arm in ARMS}  # fmt: skip
