@@ -34,10 +34,12 @@ CPU time stays fair when ``--parallel`` trainings or other jobs share the machin
 
 Resumable: ``<work-dir>/state.json`` holds each run's CPU seconds and status; a killed training continues from its last
 checkpoint with the rest of its budget (SIGTERM stops each training right after its next checkpoint, so no CPU is
-spent on unsaved steps), and the evaluation keeps finished episodes. ``--saivla-eval-override`` sets inference
-settings of the saivla variants' evaluation (e.g. ``reanchor_tolerance=0`` for a checkpoint saved before that default),
-``--saivla-train-override`` their first training launch's (e.g. ``scheduler_decay_steps`` sized to a larger budget).
-Raising ``--budget-cpu-min`` continues trained runs from their last checkpoint.
+spent on unsaved steps; a run that reaches its budget does the same, up to ``--budget-grace-cpu-min`` past it, and
+reports quote the evaluated checkpoint's own CPU time), and the evaluation keeps finished episodes.
+``--saivla-eval-override`` sets inference settings of the saivla variants' evaluation (e.g. ``reanchor_tolerance=0``
+for a checkpoint saved before that default), ``--saivla-train-override`` their first training launch's (e.g.
+``scheduler_decay_steps`` sized to a larger budget). Raising ``--budget-cpu-min`` continues trained runs from their
+last checkpoint.
 
 Learning curve (stage ``curve``): the driver records the CPU time of every checkpoint and keeps the first one after
 every ``--keep-every-cpu-min`` (deleting the others' files as it goes: ACT saves 0.6 GB per checkpoint); ``curve``
@@ -223,6 +225,12 @@ def needs_training(record: dict | None, budget_s: float, work_dir: Path) -> bool
     return True
 
 
+def _checkpoint_cpu_min(record: dict) -> str:
+    """The evaluated (last) checkpoint's training CPU-minutes, as recorded when it appeared ("?" if it was not)."""
+    cpu = record.get("checkpoint_cpu_s", {}).get(str(record.get("checkpoint_step")))
+    return "?" if cpu is None else f"{cpu / 60:.0f}"
+
+
 def _record_checkpoint(args, name: str, record: dict) -> None:
     """Note the CPU time at which each checkpoint appeared (the learning curve's x axis) and prune older ones."""
     step = _last_step(args.work_dir / "train" / name)
@@ -231,6 +239,14 @@ def _record_checkpoint(args, name: str, record: dict) -> None:
         return
     checkpoint_cpu_s[str(step)] = round(record["cpu_s"], 2)
     prune_checkpoints(args.work_dir / "train" / name, checkpoint_cpu_s, 60 * args.keep_every_cpu_min)
+
+
+def budget_stop_now(args, cpu_s: float, budget_s: float, step_at_budget: int | None, step: int | None) -> bool:
+    """Whether a run past its budget stops now. With ``--budget-grace-cpu-min`` G > 0 it runs on until its next
+    checkpoint (the steps since its last save are kept, not thrown away) but no longer than G CPU-minutes past the
+    budget; with G = 0 it stops at the budget. Reports quote the evaluated checkpoint's own CPU time either way."""
+    saved_since = step is not None and step != step_at_budget
+    return saved_since or cpu_s >= budget_s + 60 * args.budget_grace_cpu_min
 
 
 def train(args, state: dict) -> None:
@@ -243,6 +259,7 @@ def train(args, state: dict) -> None:
     queue = [run for run in _runs(args) if needs_training(state["runs"].get(run[0]), budget, args.work_dir)]
     running: dict[str, tuple[subprocess.Popen, float]] = {}
     stop_after: dict[str, int] = {}  # run -> its last checkpoint step when the stop was requested
+    at_budget: dict[str, int | None] = {}  # run -> its last checkpoint step when it reached its budget
     try:
         while queue or running:
             while queue and len(running) < args.parallel and not _STOP["requested"]:
@@ -276,7 +293,11 @@ def train(args, state: dict) -> None:
                 if finished and process.returncode != 0:
                     raise RuntimeError(f"{name}: lerobot-train exited with {process.returncode}; see "
                                        f"{args.work_dir}/train_{name}.log (rerun to resume)")  # fmt: skip
-                if finished or record["cpu_s"] >= budget:
+                step = _last_step(args.work_dir / "train" / name)
+                if not finished and record["cpu_s"] >= budget:
+                    at_budget.setdefault(name, step)
+                if finished or (name in at_budget and budget_stop_now(args, record["cpu_s"], budget,
+                                                                      at_budget[name], step)):  # fmt: skip
                     if not finished:
                         process.send_signal(signal.SIGINT)
                         process.wait(timeout=120)
@@ -499,8 +520,9 @@ def report(args, state: dict) -> None:
             row.update(f_fwd=compute["f_fwd"], f_eff=compute["f_eff"], latency_ms=latency)
             row["train_steps"] = [state["runs"][n].get("checkpoint_step") for n in names]
             rows.append(row)
-    budget_line = ", ".join(f"{name}: {r['cpu_s'] / 60:.0f} CPU-min → step {r.get('checkpoint_step')}"
-                            for name, r in state["runs"].items() if name in results)  # fmt: skip
+    budget_line = ", ".join(f"{name}: step {r.get('checkpoint_step')} at {_checkpoint_cpu_min(r)} CPU-min "
+                            f"(trained {r['cpu_s'] / 60:.0f})" for name, r in state["runs"].items()
+                            if name in results)  # fmt: skip
     lines = [
         f"# {args.name}: {' vs '.join(args.variants)} — same data, same CPU budget, same evaluation",
         "",
@@ -568,6 +590,9 @@ def main() -> None:
         "checkpoint's setting, as lerobot-eval does.",
     )
     parser.add_argument("--save-freq", type=int, default=250)
+    parser.add_argument("--budget-grace-cpu-min", type=float, default=15.0,
+                        help="A run past its budget trains on to its next checkpoint, at most this many CPU-minutes "
+                        "more (0: stop at the budget, losing the steps since the last save).")  # fmt: skip
     parser.add_argument("--tasks", nargs="+", default=["put_in_pot:0,1,2", "move_by_distance:0,1,2"])
     parser.add_argument("--train-on-eval-tasks", action="store_true",
                         help="Train only on the dataset's episodes of the --tasks being evaluated.")  # fmt: skip

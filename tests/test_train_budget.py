@@ -1,6 +1,7 @@
 """experiments/train_budget.py end to end on a tiny dataset: the Stage-A cache, saivla and ACT trained by the real
 `lerobot-train`, both evaluated by `saivla eval` (saivla with an inference override) and one report."""
 
+import argparse
 import json
 import os
 import subprocess
@@ -67,6 +68,27 @@ def test_a_raised_budget_continues_a_trained_run_and_keeps_its_earlier_evaluatio
     assert not raised["trained"]
     assert not (tmp_path / "eval" / "act_seed1000").exists() and (tmp_path / "eval" / "act_seed1000@300").is_dir()
     assert train_budget.needs_training(None, budget_s=1200.0, work_dir=tmp_path)
+
+
+def test_a_run_past_its_budget_trains_on_to_its_next_checkpoint_within_the_grace():
+    grace = argparse.Namespace(budget_grace_cpu_min=15.0)
+    # Budget 600 CPU-s reached with checkpoint 1500 saved: no new checkpoint yet, within the grace → keep training.
+    assert not train_budget.budget_stop_now(grace, cpu_s=700.0, budget_s=600.0, step_at_budget=1500, step=1500)
+    # Checkpoint 1750 appeared after the budget: stop now (its steps are saved, none is thrown away).
+    assert train_budget.budget_stop_now(grace, cpu_s=900.0, budget_s=600.0, step_at_budget=1500, step=1750)
+    # A first checkpoint after a budget reached before any save also stops it.
+    assert train_budget.budget_stop_now(grace, cpu_s=650.0, budget_s=600.0, step_at_budget=None, step=250)
+    # No checkpoint within 15 CPU-minutes past the budget: stop at the grace's end.
+    assert train_budget.budget_stop_now(grace, cpu_s=600.0 + 900.0, budget_s=600.0, step_at_budget=1500, step=1500)
+    # Grace 0: stop at the budget, as before.
+    exact = argparse.Namespace(budget_grace_cpu_min=0.0)
+    assert train_budget.budget_stop_now(exact, cpu_s=600.0, budget_s=600.0, step_at_budget=1500, step=1500)
+
+
+def test_the_report_quotes_the_evaluated_checkpoints_own_cpu():
+    record = {"cpu_s": 3001.0, "checkpoint_step": 1500, "checkpoint_cpu_s": {"1000": 1359.45, "1500": 2145.76}}
+    assert train_budget._checkpoint_cpu_min(record) == "36"
+    assert train_budget._checkpoint_cpu_min({"cpu_s": 10.0, "checkpoint_step": 5}) == "?"  # saved before recording
 
 
 def test_training_overrides_must_be_name_value_pairs():
