@@ -62,7 +62,7 @@ class SaiVLAConfig(PreTrainedConfig):
             reads the same prompts at inference as in training (tasks not in it use their task string as goal).
         cerebrum_cache: Stage-A cache folder (`saivla cache build`); training looks the Cerebrum features up by
             the batch's frame ``index`` and never loads the VLM; refused if built for another configuration.
-        cerebrum_cache_max_episodes: cached episodes held in memory (LRU).
+        cerebrum_cache_max_episodes: cached episodes held in memory (LRU, also capped at 2 GiB).
 
         pons_num_context_tokens: Nc, context tokens pooled by the Pons adapter (paper: 24).
         dim_model: d, the shared model width of Pons and Cerebellum (paper: 1024).
@@ -187,7 +187,7 @@ class SaiVLAConfig(PreTrainedConfig):
 
     # Stage-A feature cache (Stage B trains on it and never loads the VLM).
     cerebrum_cache: str | None = None  # folder written by `saivla cache build`; null: run the Cerebrum live
-    cerebrum_cache_max_episodes: int = 32  # cached episodes kept in memory (LRU)
+    cerebrum_cache_max_episodes: int = 1024  # cached episodes kept in memory (LRU, at most 2 GiB)
 
     # Pons adapter.
     pons_num_context_tokens: int = 24  # Nc: context tokens pooled by the Pons (paper: 24)

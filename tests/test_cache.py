@@ -105,6 +105,21 @@ def test_cached_features_equal_live_features_with_the_policys_staleness(cache_di
             torch.testing.assert_close(got, want, atol=FP16_ATOL, rtol=1e-2)
 
 
+def test_the_reader_lru_is_bounded_by_episodes_and_bytes_and_serves_the_same_features(cache_dir):
+    frames = torch.tensor([0, 21, 56, 8, 39])  # episodes 0, 1, 2, 0, 1
+    full = CacheReader(cache_dir)
+    features, mask = full.features(frames)
+    assert len(full._loaded) == 3  # the default holds the whole (3-episode) cache
+    one_episode = sum(a.nbytes for a in full._loaded[0].values())
+    for reader in (CacheReader(cache_dir, max_episodes=2), CacheReader(cache_dir, max_bytes=one_episode + 1)):
+        got, got_mask = reader.features(frames)
+        assert torch.equal(got_mask, mask) and all(torch.equal(a, b) for a, b in zip(got, features, strict=True))
+        assert len(reader._loaded) == (2 if reader.max_episodes == 2 else 1)
+        assert reader._loaded_bytes == sum(a.nbytes for arrays in reader._loaded.values() for a in arrays.values())
+    tiny = CacheReader(cache_dir, max_bytes=1)  # below one episode: the one in use stays
+    assert torch.equal(tiny.features(frames)[1], mask) and len(tiny._loaded) == 1
+
+
 def test_stage_b_trains_from_the_cache_without_the_vlm_and_matches_the_live_policy(cache_dir, sim_root):
     dataset = LeRobotDataset(REPO_ID, root=sim_root, delta_timestamps={"action": [i / 20 for i in range(4)]})
     torch.manual_seed(0)

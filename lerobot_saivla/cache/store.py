@@ -127,10 +127,12 @@ class CacheReader:
     """Look-ups of cached Cerebrum features by the batch's global frame ``index`` (Stage B).
 
     The features of a frame are those of the latest Cerebrum call at or before it within its episode: the staleness
-    the policy sees online. Episode files are loaded on demand and kept in an LRU of ``max_episodes``.
+    the policy sees online. Episode files are loaded on demand and kept in an LRU of at most ``max_episodes`` and
+    ``max_bytes``: random training batches touch a new episode per sample, so an LRU smaller than the dataset reloads
+    about one file per sample; the defaults hold a standard set's whole cache (300 episodes, ~0.2 GB).
     """
 
-    def __init__(self, cache_dir: str | Path, max_episodes: int = 32) -> None:
+    def __init__(self, cache_dir: str | Path, max_episodes: int = 1024, max_bytes: int = 2 * 1024**3) -> None:
         self.cache_dir = Path(cache_dir)
         if not (self.cache_dir / MANIFEST).exists() and list(self.cache_dir.glob("manifest.shard-*.json")):
             raise CacheError(
@@ -153,6 +155,8 @@ class CacheReader:
         self._entries = entries
         self._loaded: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self.max_episodes = max_episodes
+        self.max_bytes = max_bytes
+        self._loaded_bytes = 0
         self.num_layers = len(self.manifest["identity"]["layers"])
 
     @property
@@ -170,8 +174,10 @@ class CacheReader:
         with np.load(path) as data:
             arrays = {name: data[name] for name in data.files}
         self._loaded[key] = arrays
-        if len(self._loaded) > self.max_episodes:
-            self._loaded.popitem(last=False)
+        self._loaded_bytes += sum(array.nbytes for array in arrays.values())
+        while len(self._loaded) > 1 and (len(self._loaded) > self.max_episodes or self._loaded_bytes > self.max_bytes):
+            _, evicted = self._loaded.popitem(last=False)
+            self._loaded_bytes -= sum(array.nbytes for array in evicted.values())
         return arrays
 
     def locate(self, index: int, interval_frames: int | None = None) -> tuple[dict, int]:
