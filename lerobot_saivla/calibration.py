@@ -27,11 +27,12 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
 from lerobot_saivla.cerebrum.model import read_cerebrum_text_config
-from lerobot_saivla.cerebrum.prompts import load_prompt_table
+from lerobot_saivla.cerebrum.prompts import prompt_table_from_meta
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
+from lerobot_saivla.recording.meta import saivla_meta_or_rebuilt
 from lerobot_saivla.roi import roi_calibration_from_meta
 from lerobot_saivla.tokenizer import TernaryCalibration, calibrate_ternary_tokenizer, infer_dim_kinds
-from lerobot_saivla.utils.dataset import load_episode_columns, load_saivla_meta
+from lerobot_saivla.utils.dataset import load_episode_columns
 
 logger = logging.getLogger(__name__)
 
@@ -79,12 +80,16 @@ def calibrate_from_meta(config: SaiVLAConfig, dataset_root, main_camera_key: str
     """Fill ``prompt_fields`` and (wrist ROIs on) ``roi_calibration`` from the dataset's ``meta/saivla.json`` where
     unset; datasets recorded elsewhere have no meta file, and the fields stay None (default prompts, ROIs off).
     ``main_camera_key``: the camera the ROIs are cropped from (``observation.images.<name>``). Stage-A caching
-    calls this too, so the cache and the policy see the same prompts and ROIs."""
+    calls this too, so the cache and the policy see the same prompts and ROIs. A sim dataset that lost its meta file
+    (an edited copy) gets the sim's parts rebuilt, with a warning (`recording.meta.saivla_meta_or_rebuilt`)."""
+    needs_roi = config.use_roi and config.roi_calibration is None and main_camera_key is not None
+    if config.prompt_fields is not None and not needs_roi:
+        return config
+    meta = saivla_meta_or_rebuilt(dataset_root)
     if config.prompt_fields is None:
-        config.prompt_fields = load_prompt_table(dataset_root)
-    if config.use_roi and config.roi_calibration is None and main_camera_key is not None:
-        camera = main_camera_key.removeprefix("observation.images.")
-        config.roi_calibration = roi_calibration_from_meta(load_saivla_meta(dataset_root), camera)
+        config.prompt_fields = prompt_table_from_meta(meta)
+    if needs_roi:
+        config.roi_calibration = roi_calibration_from_meta(meta, main_camera_key.removeprefix("observation.images."))
     return config
 
 

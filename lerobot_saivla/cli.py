@@ -9,6 +9,7 @@ Subcommands:
     demo       the whole system end to end: sim data → Stage-A cache → lerobot-train → evaluation → report.
     rl         Cerebellum-only reinforcement learning in the sim from a behaviour-cloned checkpoint.
     publish    push a checkpoint folder (weights, config, processors, our model card, an evaluation) to the Hub.
+    meta       rebuild a sim dataset's meta/saivla.json after LeRobot's edit tools dropped it.
 
 Each subcommand imports its module when it runs (the only function-level imports of the package's own modules),
 so ``saivla --help`` and LeRobot's plugin discovery never load the sim, the VLM or the training stack.
@@ -434,6 +435,42 @@ def _run_eval(args: argparse.Namespace) -> int:
     return 0 if results["tasks"] else 1
 
 
+def _add_meta_parser(subparsers: argparse._SubParsersAction) -> None:
+    meta = subparsers.add_parser("meta", help="The dataset's meta/saivla.json: rebuild it after an edit dropped it.")
+    commands = meta.add_subparsers(dest="meta_command", required=True)
+    rebuild = commands.add_parser(
+        "rebuild",
+        help="Write meta/saivla.json of a sim dataset from its LeRobot files.",
+        description="LeRobot's lerobot-edit-dataset writes a new meta/ with LeRobot's files only. This rebuilds the "
+        "sim's part of meta/saivla.json (robot model, state names, camera calibrations, action mode, task prompts) "
+        "from the dataset itself; episode seeds and splits are not recoverable.",
+    )
+    rebuild.add_argument("root", type=Path, help="The dataset folder (LeRobotDataset v3, recorded by the sim).")
+    rebuild.add_argument("--force", action="store_true", help="Replace an existing meta/saivla.json.")
+    rebuild.set_defaults(handler=_run_meta_rebuild)
+
+
+def _run_meta_rebuild(args: argparse.Namespace) -> int:
+    from lerobot_saivla.recording.meta import SIM_ROBOT_TYPE, rebuild_sim_meta
+    from lerobot_saivla.utils.dataset import SAIVLA_META_FILE, load_saivla_meta, write_saivla_meta
+
+    if load_saivla_meta(args.root) is not None and not args.force:
+        print(f"{args.root / SAIVLA_META_FILE} exists; pass --force to replace it.", file=sys.stderr)
+        return 1
+    meta = rebuild_sim_meta(args.root)
+    if meta is None:
+        print(
+            f"{args.root} is not a dataset the sim recorded (meta/info.json robot_type {SIM_ROBOT_TYPE!r} and "
+            "tasks from the sim's task table): nothing to rebuild; such datasets need no meta/saivla.json.",
+            file=sys.stderr,
+        )
+        return 1
+    path = write_saivla_meta(args.root, meta)
+    print(f"Wrote {path}: {len(meta['tasks'])} tasks, cameras {sorted(meta['camera_calibration'])}, "
+          f"action mode {meta['action_mode']}")  # fmt: skip
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="saivla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -447,6 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo_parser(subparsers)
     _add_rl_parser(subparsers)
     _add_publish_parser(subparsers)
+    _add_meta_parser(subparsers)
     return parser
 
 

@@ -36,7 +36,8 @@ class SaiVLAConfig(PreTrainedConfig):
     Args:
         n_obs_steps: observation steps passed to the policy (only the current one is supported).
         chunk_size: K, the number of future steps decoded in parallel by one Cerebellum forward (paper: 20).
-        n_action_steps: steps executed from each chunk before the next forward (execute-and-reuse: all K).
+        n_action_steps: steps executed from each chunk before the next forward (LeRobot's meaning; the paper's
+            execute-and-reuse: all K). The Cerebrum then runs every N · n_action_steps control steps.
         normalization_mapping: LeRobot normalization per feature type. Actions stay IDENTITY because the ternary
             tokenizer and the executor work in physical units (radians, metres).
 

@@ -97,6 +97,8 @@ class ExecutorConfig:
         decoding: "hysteresis" (the paper's rule) or "sigma_delta" (re-modulate the expected decision
             p(+1) − p(−1) with error feedback, so speeds between 0 and δ per step are executed as predicted; see
             above).
+        steps_per_chunk: steps executed from each chunk before the next one is needed (LeRobot's
+            ``n_action_steps``); None executes all K (the paper's execute-and-reuse).
     """
 
     temperature: float = 0.7
@@ -111,9 +113,19 @@ class ExecutorConfig:
     reanchor_steps: int = 10
     delta_actions: bool = False
     decoding: str = "hysteresis"
+    steps_per_chunk: int | None = None
 
     def __post_init__(self) -> None:
         check_decoding(self.decoding)
+        if self.steps_per_chunk is not None and (
+            isinstance(self.steps_per_chunk, bool)
+            or not isinstance(self.steps_per_chunk, int)
+            or self.steps_per_chunk < 1
+        ):
+            raise ValueError(
+                "`steps_per_chunk` must be an int >= 1 (n_action_steps), or None for all K; got "
+                f"{self.steps_per_chunk!r}."
+            )
         if not (self.temperature > 0 and math.isfinite(self.temperature)):
             raise ValueError(f"`temperature` must be finite and > 0 (paper: 0.7); got {self.temperature!r}.")
         for name in ("hysteresis_up", "hysteresis_down"):
@@ -246,8 +258,12 @@ class TernaryExecutor:
 
     @property
     def remaining(self) -> int:
-        """Steps left in the current chunk (0 when none was started)."""
-        return 0 if self._probs is None else self._probs.shape[1] - self._index
+        """Steps of the current chunk left to execute before the next chunk is needed: of its K steps, the first
+        ``steps_per_chunk`` (all K when None) are executed; 0 when none was started."""
+        if self._probs is None:
+            return 0
+        executed = self._probs.shape[1] if self.config.steps_per_chunk is None else self.config.steps_per_chunk
+        return max(0, min(executed, self._probs.shape[1]) - self._index)
 
     @property
     def needs_chunk(self) -> bool:
@@ -433,6 +449,7 @@ class TernaryExecutor:
         return self._target.clone()
 
     def rollout_chunk(self, logits: Tensor, measured_state: Tensor | None) -> Tensor:
-        """Start a chunk and execute all its K steps. (B, K, D, 3) → (B, K, D)."""
+        """Start a chunk and execute all its K steps (whatever ``steps_per_chunk``: the whole decoded chunk, as
+        LeRobot's `predict_action_chunk` returns it). (B, K, D, 3) → (B, K, D)."""
         self.start_chunk(logits, measured_state)
         return torch.stack([self.step() for _ in range(logits.shape[1])], dim=1)  # (B, K, D)

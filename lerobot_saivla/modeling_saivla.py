@@ -4,9 +4,11 @@ Training (`forward`): the batch's action chunk (B, K, D) is turned into ternary 
 tokenizer, anchored on the measured state; the Cerebrum's multi-layer features of the current frame go through
 the Pons into Nc context tokens; the Cerebellum decodes (B, K, D, 3) logits; the loss is the ParaCAT loss.
 
-Inference (`select_action`): execute-and-reuse. One Cerebellum forward yields K steps that the executor runs in
-order (hysteresis, EMA, entropy cap, temperature); the Cerebrum runs once every N chunks and its context tokens
-are reused in between; `reset()` clears all of it.
+Inference (`select_action`): execute-and-reuse. One Cerebellum forward yields K steps; the executor runs the first
+`n_action_steps` of them in order (hysteresis, EMA, entropy cap, temperature; the paper: all K) before the next
+forward, as LeRobot's chunking policies do; the Cerebrum runs once every N chunks and its context tokens are reused
+in between, so it runs every N · n_action_steps control steps — the cadence the Stage-A cache is built at
+(`cache.identity.cadence_frames`) and the compute-aware evaluation's f_fwd assumes; `reset()` clears all of it.
 
 Neither the frozen Cerebrum nor a frozen text encoder is a registered submodule: their weights are never written
 into the policy checkpoint (they load from their own ids), but they follow the policy's device moves.
@@ -26,7 +28,13 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_saivla.cache.identity import cache_identity, cadence_frames, identity_differences
+from lerobot_saivla.cache.identity import (
+    cache_identity,
+    cadence_frames,
+    dataset_fingerprint,
+    fingerprint_differences,
+    identity_differences,
+)
 from lerobot_saivla.cache.store import CacheError, CacheReader
 from lerobot_saivla.calibration import calibrate_config, state_denormalization
 from lerobot_saivla.cerebellum import Cerebellum, CerebellumTextEncoder
@@ -75,7 +83,15 @@ def executor_config(config: SaiVLAConfig, conservative: bool = False) -> Executo
         reanchor_steps=config.reanchor_steps,
         delta_actions=config.delta_actions,
         decoding=config.decoding,
+        steps_per_chunk=config.n_action_steps,
     )
+
+
+def _dataset_identity(dataset_meta) -> tuple[str, str, dict] | None:
+    """(repo id, root, `dataset_fingerprint`) of the training dataset, or None (no metadata: inference, tests)."""
+    if dataset_meta is None or getattr(dataset_meta, "episodes", None) is None:
+        return None
+    return str(dataset_meta.repo_id), str(dataset_meta.root), dataset_fingerprint(dataset_meta)
 
 
 class SaiVLAPolicy(PreTrainedPolicy):
@@ -125,8 +141,10 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.register_buffer("state_shift", state_shift)
         self.register_buffer("state_scale", state_scale)
         self.use_roi = self._roi_usable()
-        # The Stage-A cache is opened on the first batch that carries dataset frame indices (`use_cache`).
+        # The Stage-A cache is opened on the first batch that carries dataset frame indices (`use_cache`), and
+        # refused if it was built on another version of the training dataset than `dataset_meta`'s.
         self._cache: CacheReader | None = None
+        self._dataset = _dataset_identity(dataset_meta)
         self._cache_interval: int | None = None
         self._live_features = False  # `use_cache(False)`: never open the cache
         n_cerebrum_layers = len(config.cerebrum_layer_indices or config.cerebrum_layer_fractions)
@@ -225,6 +243,18 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 "with `saivla cache build` for this policy, or set the policy options to match:\n  "
                 + "\n  ".join(differences)
             )
+        if self._dataset is not None:
+            name, root, fingerprint = self._dataset
+            stale = fingerprint_differences(reader.manifest.get("dataset_fingerprint"), fingerprint)
+            if stale:
+                raise CacheError(
+                    f"The Stage-A cache {config.cerebrum_cache} was built on another version of the dataset than "
+                    f"the one training reads ({name} at {root}; the cache was built on "
+                    f"{reader.manifest.get('dataset_id')!r}): " + "; ".join(stale) + ". An edited dataset "
+                    "(e.g. lerobot-edit-dataset) needs its own cache: `saivla cache build --dataset-root "
+                    f"{root} --output <new cache dir> --config <this policy's config>`, then "
+                    "--policy.cerebrum_cache=<new cache dir>."
+                )
         self._cache_interval = cadence_frames(config) if cached["cadence"]["every_frame"] else None
         return reader
 
@@ -413,8 +443,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """(B, D) the next action. A new chunk is decoded when the last one is used up; the Cerebrum runs on the
-        first chunk after `reset()` and then once every `cerebrum_interval` chunks."""
+        """(B, D) the next action. A new chunk is decoded once `n_action_steps` steps of the last one are executed;
+        the Cerebrum runs on the first chunk after `reset()` and then once every `cerebrum_interval` chunks."""
         batch = dict(batch)
         self._validate_observation(batch)
         if self.executor.needs_chunk:

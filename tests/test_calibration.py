@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import os
 
 import pytest
@@ -73,7 +74,9 @@ def test_datasets_without_meta_keep_default_prompts_and_no_rois(dataset, tmp_pat
 
     root = tmp_path / "foreign"
     shutil.copytree(dataset.root, root)
-    (root / SAIVLA_META_FILE).unlink()  # recorded elsewhere: no meta/saivla.json
+    (root / SAIVLA_META_FILE).unlink()  # recorded elsewhere: no meta/saivla.json, another robot type
+    info = json.loads((root / "meta" / "info.json").read_text())
+    (root / "meta" / "info.json").write_text(json.dumps({**info, "robot_type": "so101_follower"}))
     foreign = LeRobotDataset("local/foreign", root=root)
     config = calibrate_config(_config(foreign), foreign.meta)
     assert config.prompt_fields is None and config.roi_calibration is None

@@ -146,6 +146,25 @@ def test_a_spread_reanchoring_never_steps_back_and_joins_the_immediate_one(alpha
         ExecutorConfig(reanchor_steps=-1)
 
 
+def test_steps_per_chunk_asks_for_the_next_chunk_after_n_steps_and_rollouts_stay_whole():
+    step = torch.tensor([0.01, 0.01])
+    logits = torch.zeros(1, 4, 2, 3)
+    logits[..., 2] = 5.0  # +1 everywhere
+    executor = TernaryExecutor(step, ExecutorConfig(steps_per_chunk=2))
+    executor.start_chunk(logits, torch.zeros(1, 2))
+    assert executor.remaining == 2 and not executor.needs_chunk
+    first = executor.step()
+    assert executor.remaining == 1
+    executor.step()
+    assert executor.needs_chunk  # 2 of the 4 decoded steps executed: decode again
+    executor.start_chunk(logits, first)  # the next chunk anchors on the new measured state
+    assert executor.remaining == 2
+    assert executor.rollout_chunk(logits, first).shape == (1, 4, 2)  # predict_action_chunk's whole chunk
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="steps_per_chunk"):
+            ExecutorConfig(steps_per_chunk=bad)
+
+
 def test_the_ema_restarts_at_every_chunk_unless_told_to_carry_it_over():
     step, alpha = torch.tensor([0.01]), 0.8
     forward = perfect_logits(torch.ones(1, 20, 1).long())

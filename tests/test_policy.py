@@ -139,6 +139,47 @@ def test_select_action_chunks_and_cerebrum_cadence(policy, dataset):
     assert ((chunk[:, 0] - state).abs() <= step + 1e-6).all()
 
 
+def _count_calls(module, name: str) -> list[int]:
+    """Wrap ``module.name`` so that each call appends to the returned list (the real method still runs)."""
+    calls, original = [], getattr(module, name)
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    setattr(module, name, counted)
+    return calls
+
+
+@pytest.mark.parametrize("n_action_steps", [2, 4])
+def test_n_action_steps_gives_acts_forwards_and_the_cerebrum_runs_at_the_cache_cadence(dataset, n_action_steps):
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    from lerobot_saivla.cache.identity import cadence_frames
+
+    saivla = _policy(dataset, n_action_steps=n_action_steps).eval()  # K = 4, N = 2
+    act = make_policy(
+        ACTConfig(device="cpu", pretrained_backbone_weights=None, dim_model=16, n_heads=2, dim_feedforward=32,
+                  n_encoder_layers=1, n_decoder_layers=1, chunk_size=4, n_action_steps=n_action_steps, latent_dim=8),
+        ds_meta=dataset.meta,
+    ).eval()  # fmt: skip
+    batch = _batch(dataset, saivla, indices=(0,))
+    observation = {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
+    forwards = {"saivla": _count_calls(saivla, "chunk_logits"), "act": _count_calls(act.model, "forward")}
+    saivla.reset(), act.reset()
+    cerebrum_frames = []
+    for frame in range(12):
+        calls = saivla.cerebrum_calls
+        saivla.select_action(observation)
+        act.select_action({k: v for k, v in observation.items() if k != "task"})
+        if saivla.cerebrum_calls > calls:
+            cerebrum_frames.append(frame)
+    assert len(forwards["saivla"]) == len(forwards["act"]) == 12 // n_action_steps  # one forward per n steps
+    # The Cerebrum runs every N chunks of n_action_steps: the frames the Stage-A cache is built at.
+    interval = cadence_frames(saivla.config)
+    assert interval == 2 * n_action_steps and cerebrum_frames == list(range(0, 12, interval))
+
+
 def test_save_and_load_give_identical_parameters_and_actions(policy, dataset, tmp_path):
     policy.eval()
     policy.save_pretrained(tmp_path)

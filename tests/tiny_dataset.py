@@ -84,6 +84,7 @@ def make_sim_dataset(
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.recording.meta import SIM_ROBOT_TYPE
     from lerobot_saivla.robot.model import STATE_NAMES
 
     height, width = image_size
@@ -96,7 +97,7 @@ def make_sim_dataset(
             "names": ["height", "width", "channels"],
         },
     }
-    dataset = LeRobotDataset.create(repo_id, 20, features, root=root, use_videos=False)
+    dataset = LeRobotDataset.create(repo_id, 20, features, root=root, robot_type=SIM_ROBOT_TYPE, use_videos=False)
     env = SaiVLABimanualEnv(suite, task_id, height, width)
     for episode in range(num_episodes):
         observation, _ = env.reset(seed=seed + episode)

@@ -20,7 +20,12 @@ import numpy as np
 import torch
 from lerobot.utils.constants import OBS_STATE
 
-from lerobot_saivla.cache.identity import cache_identity, version_hash
+from lerobot_saivla.cache.identity import (
+    cache_identity,
+    dataset_fingerprint,
+    fingerprint_differences,
+    version_hash,
+)
 from lerobot_saivla.cache.store import (
     CACHE_FORMAT_VERSION,
     MANIFEST,
@@ -35,9 +40,9 @@ from lerobot_saivla.cache.store import (
 from lerobot_saivla.calibration import calibrate_from_meta
 from lerobot_saivla.cerebrum.model import FrozenCerebrum
 from lerobot_saivla.cerebrum.prompts import prompt_fields_for
+from lerobot_saivla.recording.meta import saivla_meta_or_rebuilt
 from lerobot_saivla.robot.camera import roi_confidence
 from lerobot_saivla.roi import make_roi_step
-from lerobot_saivla.utils.dataset import load_saivla_meta
 
 logger = logging.getLogger(__name__)
 
@@ -105,18 +110,14 @@ def build_cache(
 
     manifest_path = output / (MANIFEST if num_shards == 1 else shard_manifest_name(shard_index, num_shards))
     episodes_meta = dataset.meta.episodes
-    fingerprint = {
-        "total_episodes": int(dataset.meta.total_episodes),
-        "total_frames": int(dataset.meta.total_frames),
-        "fps": int(dataset.fps),
-    }
+    fingerprint = dataset_fingerprint(dataset.meta)
     manifest = read_manifest(manifest_path) if manifest_path.exists() else None
     if manifest is not None and manifest.get("version_hash") != version_hash(identity):
         raise CacheError(
             f"{manifest_path} was built for another Cerebrum configuration (version hash "
             f"{manifest.get('version_hash', '?')[:12]} ≠ {version_hash(identity)[:12]}); use a new --output."
         )
-    saivla_meta = load_saivla_meta(dataset_root) or {}
+    saivla_meta = saivla_meta_or_rebuilt(dataset_root) or {}
     main_key = dataset.meta.camera_keys[0]
     roi_step = make_roi_step(config, main_key) if tuple(dataset.meta.features[OBS_STATE]["shape"]) == (16,) else None
     if manifest is None:
@@ -152,8 +153,12 @@ def build_cache(
         }
         if num_shards > 1:
             manifest["shard"] = {"index": shard_index, "count": num_shards}
-    elif manifest.get("dataset_fingerprint") != fingerprint:
-        raise CacheError(f"{manifest_path} was built on a different dataset {manifest.get('dataset_fingerprint')}.")
+    elif differences := fingerprint_differences(manifest.get("dataset_fingerprint"), fingerprint):
+        raise CacheError(
+            f"{manifest_path} was built on another version of the dataset {dataset_root} ("
+            + "; ".join(differences)
+            + "); build into a new --output."
+        )
 
     mine = [e for e in range(fingerprint["total_episodes"]) if e % num_shards == shard_index]
     todo = [e for e in mine if not _finished(output, manifest, e)]

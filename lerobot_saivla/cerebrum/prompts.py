@@ -24,9 +24,6 @@ import random
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-
-from lerobot_saivla.utils.dataset import load_saivla_meta
 
 PROMPT_FIELDS: tuple[str, ...] = ("goal", "constraints", "objects", "failure_cases", "environment")
 """Canonical order of the JSON prompt fields (paper Appendix)."""
@@ -243,9 +240,8 @@ class PromptBuilder:
         return ", ".join(value) if value else "none"
 
 
-def load_prompt_table(dataset_root: str | Path) -> dict | None:
-    """{task: prompt fields} from the dataset's meta/saivla.json (None for datasets without it)."""
-    meta = load_saivla_meta(dataset_root)
+def prompt_table_from_meta(meta: dict | None) -> dict | None:
+    """{task: prompt fields} from a dataset's ``meta/saivla.json`` content (None for datasets without it)."""
     if not meta or not meta.get("tasks"):
         return None
     return {task: entry["prompt_fields"] for task, entry in meta["tasks"].items() if entry.get("prompt_fields")}

@@ -40,7 +40,7 @@ from lerobot_saivla.envs.expert import ScriptedExpert
 from lerobot_saivla.envs.rerun_view import save_episode_recording
 from lerobot_saivla.envs.tasks import TASKS
 from lerobot_saivla.eval.runner import PolicyDriver, check_policy_path
-from lerobot_saivla.recording.meta import base_meta
+from lerobot_saivla.recording.meta import SIM_ROBOT_TYPE, base_meta
 from lerobot_saivla.recording.saivla_sim import motor_names
 from lerobot_saivla.robot.model import ACTION_DIM, ACTION_MODES, ENVIRONMENT_STATE_NAMES, STATE_NAMES
 from lerobot_saivla.rollout import run_episodes
@@ -366,7 +366,7 @@ def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
             )
     else:
         dataset = LeRobotDataset.create(
-            config.repo_id, 20, features, root=config.root, robot_type="saivla_sim", use_videos=config.video
+            config.repo_id, 20, features, root=config.root, robot_type=SIM_ROBOT_TYPE, use_videos=config.video
         )
     recorded = (meta or {}).get("generator", {}).get("perturbation")
     if meta and meta.get("episodes") and recorded != _perturbation_meta(config):
