@@ -31,7 +31,12 @@ from lerobot_saivla.cerebrum.prompts import prompt_table_from_meta
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
 from lerobot_saivla.recording.meta import saivla_meta_or_rebuilt
 from lerobot_saivla.roi import roi_calibration_from_meta
-from lerobot_saivla.tokenizer import TernaryCalibration, calibrate_ternary_tokenizer, infer_dim_kinds
+from lerobot_saivla.tokenizer import (
+    TernaryCalibration,
+    calibrate_ternary_tokenizer,
+    infer_dim_kinds,
+    infer_joint_units,
+)
 from lerobot_saivla.utils.dataset import load_episode_columns
 
 logger = logging.getLogger(__name__)
@@ -105,6 +110,10 @@ def calibrate_tokenizer(config: SaiVLAConfig, dataset_root) -> TernaryCalibratio
     kinds = infer_dim_kinds(config.action_feature_names, action_dim, config.action_dim_kinds)
     keys = [ACTION] if config.delta_actions else [ACTION, OBS_STATE]
     episodes = load_episode_columns(dataset_root, keys)
+    # Joint units: as configured, else from the data (the states in absolute mode: deltas are small in any unit).
+    units, reason = config.joint_units, "set in the config (joint_units)"
+    if units is None:
+        units, reason = infer_joint_units(episodes[ACTION if config.delta_actions else OBS_STATE], kinds)
     calibration = calibrate_ternary_tokenizer(
         [a.float() for a in episodes[ACTION]],
         None if config.delta_actions else [s.float() for s in episodes[OBS_STATE]],
@@ -117,9 +126,37 @@ def calibrate_tokenizer(config: SaiVLAConfig, dataset_root) -> TernaryCalibratio
         class_weight_max=config.class_weight_max,
         chunk_size=config.chunk_size,
         smoothing_window=config.tokenizer_smoothing_window,
+        joint_units=units,
     )
-    logger.info("Calibrated the ternary tokenizer on %d episodes from %s", len(episodes[ACTION]), dataset_root)
+    reproduction = calibration.label_reproduction
+    logger.info(
+        "Calibrated the ternary tokenizer on %d episodes from %s: joints in %s (%s); the labels reproduce %s of "
+        "the demonstrated motion",
+        len(episodes[ACTION]), dataset_root, units, reason,
+        "none (no motion)" if reproduction is None else f"{100 * reproduction:.1f} %",
+    )  # fmt: skip
+    check_label_reproduction(config, calibration)
     return calibration
+
+
+def check_label_reproduction(config: SaiVLAConfig, calibration: TernaryCalibration) -> None:
+    """Warn (or with ``strict_label_reproduction`` raise) when the labels reproduce less of the demonstrated motion
+    than ``min_label_reproduction``: the steps do not fit the data's units (joints in degrees read as radians give
+    ~3 %) or its speeds."""
+    reproduction = calibration.label_reproduction
+    if reproduction is None or reproduction >= config.min_label_reproduction:
+        return
+    steps = {kind: sorted({round(s, 6) for s, k in zip(calibration.step, calibration.dim_kinds, strict=True)
+                           if k == kind}) for kind in sorted(set(calibration.dim_kinds))}  # fmt: skip
+    message = (
+        f"The ternary labels reproduce only {100 * reproduction:.1f} % of the demonstrated motion (expected ≥ "
+        f"{100 * config.min_label_reproduction:.0f} %): the steps {steps} (joints in {calibration.joint_units}) "
+        "do not fit the dataset. Set --policy.joint_units to the unit of its joints (radians, degrees, range_100), "
+        "or --policy.joint_step_deg / --policy.gripper_step / --policy.cartesian_step_mm to its resolution."
+    )
+    if config.strict_label_reproduction:
+        raise ValueError(message)
+    logger.warning(message)
 
 
 def state_denormalization(config: SaiVLAConfig, dataset_stats: dict | None, state_dim: int) -> tuple[Tensor, Tensor]:

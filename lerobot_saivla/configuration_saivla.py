@@ -17,6 +17,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
 from lerobot_saivla.executor import check_decoding
 from lerobot_saivla.loss import check_label_window
+from lerobot_saivla.tokenizer import check_joint_units
 
 DEFAULT_CEREBRUM_ID = "Qwen/Qwen3-VL-2B-Instruct"
 """Real default for users (the paper uses Qwen-VL 8B; 4B/32B in scaling studies). Needs the Hub or a local copy."""
@@ -95,6 +96,11 @@ class SaiVLAConfig(PreTrainedConfig):
             and conservative_ema_alpha, and returns to the normal settings when its confidence recovers.
 
         joint_step_deg: δθ, the ternary step of joint-angle dimensions, in degrees (paper: 1°).
+        joint_units: the unit of the dataset's joint angles: "radians", "degrees" (LeRobot's SO / Koch arms with
+            use_degrees=True) or "range_100" (their default −100..100 motor range; δθ = joint_step_deg units);
+            null: inferred from the data's ranges at calibration (radians, or degrees-like).
+        min_label_reproduction: calibration warns when the ternary labels reproduce less than this share of the
+            demonstrated motion (wrong units or steps); with strict_label_reproduction it raises instead.
         cartesian_step_mm: δp, the ternary step of Cartesian position dimensions, in millimetres (paper: 5 mm).
 
         label_smoothing: ε of the cross-entropy label smoothing (paper: 0.05).
@@ -223,6 +229,9 @@ class SaiVLAConfig(PreTrainedConfig):
 
     # Ternary control grid.
     joint_step_deg: float = 1.0  # δθ: ternary step of joint dims in degrees (paper: 1)
+    joint_units: str | None = None  # radians / degrees / range_100; null: inferred from the data at calibration
+    min_label_reproduction: float = 0.9  # warn below this share of the demonstrated motion reproduced by the labels
+    strict_label_reproduction: bool = False  # raise instead of warning
     cartesian_step_mm: float = 5.0  # δp: ternary step of Cartesian position dims in mm (paper: 5)
     gripper_step: float | None = None  # gripper step in its own units; null: 5 percent of its data range
     action_dim_kinds: list[str] | None = None  # per action dim: joint / cartesian / gripper; null: from names
@@ -349,6 +358,10 @@ class SaiVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"Ternary step sizes must be > 0. Got {self.joint_step_deg=} and {self.cartesian_step_mm=}"
             )
+        if self.joint_units is not None:
+            check_joint_units(self.joint_units)
+        if not 0.0 <= self.min_label_reproduction <= 1.0:
+            raise ValueError(f"`min_label_reproduction` is a share in [0, 1]; got {self.min_label_reproduction!r}.")
 
     def _check_positive(self, *names: str) -> None:
         for name in names:

@@ -53,6 +53,12 @@ _DEADBAND_MAX_FRACTION = 0.9  # deadband <= 0.9·δ: a full-step gap always trig
 # gap of exactly δ/2 is equally far from two grid points, and rounding could make the labeler flicker ±1 forever.
 _TIE_TOLERANCE = 1e-3
 _SPEED_LIMIT_SIGMAS = 3.0  # speed limit = median + 3 robust sigmas of the moving speeds
+JOINT_UNITS = ("radians", "degrees", "range_100")
+"""Units of joint-angle dimensions: radians (the sim, ALOHA, most research arms), degrees (LeRobot's SO-100 / SO-101
+and Koch arms with ``use_degrees=True``), or LeRobot's normalized motor range −100..100 (those arms' default, about
+1–1.5° per unit). The joint step δθ is ``joint_step_deg`` degrees in radians, and ``joint_step_deg`` units in the
+two others."""
+_RADIANS_MAX_SPAN = 2 * math.pi + 0.5  # a joint in radians spans less; one in degrees or −100..100 units more
 _GRIPPER_RANGE_FRACTION = 0.05  # default gripper step: 5% of the gripper's range in the data (our choice)
 _FALLBACK_GRIPPER_STEP = math.radians(1.0)  # gripper step when the data never moves the gripper
 
@@ -140,14 +146,40 @@ def _check_kinds(dim_kinds: Sequence[str]) -> list[str]:
     return kinds
 
 
+def check_joint_units(joint_units: str) -> str:
+    if joint_units not in JOINT_UNITS:
+        raise ValueError(
+            f"`joint_units` must be one of {list(JOINT_UNITS)} (the unit of the dataset's joint angles); got "
+            f"{joint_units!r}. LeRobot's SO / Koch arms record degrees with use_degrees=True, else −100..100."
+        )
+    return joint_units
+
+
+def infer_joint_units(episodes: Sequence[Tensor], dim_kinds: Sequence[str]) -> tuple[str, str]:
+    """(units, reason) of the joint-angle dimensions of (T_i, D) episodes: "radians" when every joint spans less
+    than 2π + 0.5 and stays within ±(2π + 0.5), else "degrees" (degrees and LeRobot's −100..100 motor range get the
+    same step of ``joint_step_deg`` units, so they need not be told apart)."""
+    joints = [j for j, kind in enumerate(_check_kinds(dim_kinds)) if kind == "joint"]
+    if not joints:
+        return "radians", "no joint-angle dimension"
+    values = torch.cat([torch.as_tensor(e, dtype=torch.float64)[:, joints] for e in episodes])  # (N, J)
+    span = float((values.amax(0) - values.amin(0)).max())
+    largest = float(values.abs().max())
+    if span > _RADIANS_MAX_SPAN or largest > _RADIANS_MAX_SPAN:
+        return "degrees", f"a joint spans {span:.1f} and reaches {largest:.1f} units: more than radians can"
+    return "radians", f"every joint spans at most {span:.2f} and stays within ±{largest:.2f}"
+
+
 def default_steps(
     dim_kinds: Sequence[str],
     joint_step_deg: float = 1.0,
     cartesian_step_mm: float = 5.0,
     *,
     gripper_step: float | Sequence[float] | None = None,
+    joint_units: str = "radians",
 ) -> list[float]:
-    """Ternary step δ of every dimension in physical units: radians for joints, metres for Cartesian dims.
+    """Ternary step δ of every dimension in the data's units: joints in ``joint_units`` (see `JOINT_UNITS`),
+    metres for Cartesian dims, grippers in their own unit.
 
     Args:
         dim_kinds: kind of every dimension (see `DIM_KINDS`).
@@ -155,8 +187,10 @@ def default_steps(
         cartesian_step_mm: δp in millimetres (paper: 5 mm).
         gripper_step: δ of the gripper dims in the gripper's own unit: one value for all of them, or one
             value per gripper dimension in order. Required when there is a gripper dimension.
+        joint_units: the unit of the joint dimensions' values.
     """
     kinds = _check_kinds(dim_kinds)
+    check_joint_units(joint_units)
     if not (joint_step_deg > 0 and math.isfinite(joint_step_deg)):
         raise ValueError(f"`joint_step_deg` must be a finite value > 0 (paper: 1.0); got {joint_step_deg!r}.")
     if not (cartesian_step_mm > 0 and math.isfinite(cartesian_step_mm)):
@@ -179,7 +213,7 @@ def default_steps(
     if not all(step > 0 and math.isfinite(step) for step in gripper_steps):
         raise ValueError(f"`gripper_step` values must be finite and > 0; got {gripper_steps}.")
     grippers = iter(gripper_steps)
-    joint_step = math.radians(joint_step_deg)
+    joint_step = math.radians(joint_step_deg) if joint_units == "radians" else float(joint_step_deg)
     cartesian_step = cartesian_step_mm / 1000.0
     return [
         joint_step if kind == "joint" else cartesian_step if kind == "cartesian" else next(grippers) for kind in kinds
@@ -198,6 +232,10 @@ class TernaryCalibration:
         dim_kinds: kind of every dimension (see `DIM_KINDS`).
         delta_actions: the dataset's actions already are per-step deltas (LIBERO-style).
         smoothing_window: odd width of the centred moving average applied before quantization (1 = off).
+        joint_units: the unit the joint steps were chosen for (`JOINT_UNITS`).
+        label_reproduction: share of the demonstrated arm motion the labels' reconstruction reproduces over the
+            calibration data's chunks, 1 − Σ|reconstruction − target| / Σ|target − anchor| in steps δ
+            (`label_reproduction`; None: not measured).
     """
 
     step: list[float]
@@ -207,6 +245,8 @@ class TernaryCalibration:
     dim_kinds: list[str]
     delta_actions: bool = False
     smoothing_window: int = 1
+    joint_units: str = "radians"
+    label_reproduction: float | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -227,6 +267,7 @@ class TernaryCalibration:
                     f"got {len(getattr(self, name))}."
                 )
         _check_kinds(self.dim_kinds)
+        check_joint_units(self.joint_units)
         for j, (step, deadband, limit, weights) in enumerate(
             zip(self.step, self.deadband, self.speed_limit, self.class_weights, strict=True)
         ):
@@ -261,6 +302,8 @@ class TernaryCalibration:
             "dim_kinds": [str(kind) for kind in self.dim_kinds],
             "delta_actions": bool(self.delta_actions),
             "smoothing_window": int(self.smoothing_window),
+            "joint_units": str(self.joint_units),
+            "label_reproduction": None if self.label_reproduction is None else float(self.label_reproduction),
         }
 
     @classmethod
@@ -271,7 +314,8 @@ class TernaryCalibration:
         if unknown or missing:
             raise ValueError(
                 f"A ternary calibration needs the keys {sorted(required)} (optional: delta_actions, "
-                f"smoothing_window); got unknown keys {unknown} and missing keys {missing}."
+                f"smoothing_window, joint_units, label_reproduction); got unknown keys {unknown} and missing keys "
+                f"{missing}."
             )
         return cls(
             step=[float(v) for v in data["step"]],  # type: ignore[union-attr]
@@ -281,6 +325,8 @@ class TernaryCalibration:
             dim_kinds=[str(kind) for kind in data["dim_kinds"]],  # type: ignore[union-attr]
             delta_actions=data.get("delta_actions", False),  # type: ignore[arg-type]
             smoothing_window=data.get("smoothing_window", 1),  # type: ignore[arg-type]
+            joint_units=data.get("joint_units", "radians"),  # type: ignore[arg-type]
+            label_reproduction=data.get("label_reproduction"),  # type: ignore[arg-type]
         )
 
 
@@ -475,8 +521,10 @@ def calibrate_ternary_tokenizer(
     class_weight_max: float = 2.0,
     chunk_size: int = 20,
     smoothing_window: int = 1,
+    joint_units: str = "radians",
 ) -> TernaryCalibration:
-    """Calibrate steps, deadbands, speed limits and class weights from a dataset's episodes.
+    """Calibrate steps, deadbands, speed limits and class weights from a dataset's episodes, and measure the share
+    of the demonstrated motion the labels reproduce (``label_reproduction``).
 
     Args:
         episodes_actions: one (T_i, D) tensor of unnormalized actions per episode.
@@ -491,8 +539,10 @@ def calibrate_ternary_tokenizer(
         class_weight_min / class_weight_max: clip range of the class weights (paper: [0.5, 2]).
         chunk_size: K; class frequencies are counted over the chunks training sees (one per frame).
         smoothing_window: odd moving-average width before quantization (1 = off).
+        joint_units: the unit of the joint dimensions (`JOINT_UNITS`; `infer_joint_units` guesses it).
     """
     kinds = _check_kinds(dim_kinds)
+    check_joint_units(joint_units)
     dim = len(kinds)
     if isinstance(episodes_actions, Tensor) or not episodes_actions:
         raise ValueError(
@@ -534,7 +584,7 @@ def calibrate_ternary_tokenizer(
             for span, kind in zip(spans, kinds, strict=True)
             if kind == "gripper"
         ]
-    steps = default_steps(kinds, joint_step_deg, cartesian_step_mm, gripper_step=gripper_steps)
+    steps = default_steps(kinds, joint_step_deg, cartesian_step_mm, gripper_step=gripper_steps, joint_units=joint_units)
 
     deadbands, speed_limits = [], []
     for j, step in enumerate(steps):
@@ -559,14 +609,22 @@ def calibrate_ternary_tokenizer(
     )
     tokenizer = TernaryActionTokenizer(provisional)
     counts = torch.zeros(dim, 3, dtype=torch.float64)  # (D, 3) label counts of the classes -1 / 0 / +1
+    missed = torch.zeros(dim, dtype=torch.float64)  # (D,) Σ|reconstruction − target| over the chunks training sees
+    moved = torch.zeros(dim, dtype=torch.float64)  # (D,) Σ|target − anchor|
     for episode, anchor in zip(actions, anchors, strict=True):
         length = episode.shape[0]
         index = torch.arange(length)[:, None] + torch.arange(chunk_size)[None]  # (T, K)
         is_pad = index >= length  # (T, K) LeRobot pads past the episode's end
         chunks = episode[index.clamp(max=length - 1)]  # (T, K, D)
-        labels = tokenizer.encode(chunks, anchor, is_pad).labels  # (T, K, D)
+        encoded = tokenizer.encode(chunks, anchor, is_pad)
+        labels = encoded.labels  # (T, K, D)
         for c in range(3):
             counts[:, c] += ((labels == c - 1) & ~is_pad[..., None]).sum((0, 1))
+        valid = (~is_pad)[..., None].to(chunks.dtype)  # (T, K, 1)
+        target = (chunks * valid).cumsum(1) if delta_actions else chunks  # (T, K, D)
+        base = 0.0 if delta_actions else anchor[:, None]  # the chunk's start: (T, 1, D) or 0
+        missed += ((encoded.reconstruction - target).abs() * valid).sum((0, 1))
+        moved += ((target - base).abs() * valid).sum((0, 1))
     counts_np = counts.numpy()
     seen = counts_np > 0  # (D, 3)
     inverse = np.where(seen, counts_np.sum(1, keepdims=True) / np.where(seen, counts_np, 1.0), 0.0)  # (D, 3)
@@ -581,4 +639,19 @@ def calibrate_ternary_tokenizer(
         dim_kinds=kinds,
         delta_actions=delta_actions,
         smoothing_window=smoothing_window,
+        joint_units=joint_units,
+        label_reproduction=label_reproduction(missed, moved, torch.tensor(steps, dtype=torch.float64), kinds),
     )
+
+
+def label_reproduction(missed: Tensor, moved: Tensor, step: Tensor, dim_kinds: Sequence[str]) -> float | None:
+    """1 − Σ|reconstruction − target| / Σ|target − anchor| over the arm's dimensions (joints, Cartesian), each
+    dimension's sums (D,) counted in its own steps δ so that radians and metres pool fairly; None when the arm never
+    moves. Grippers are left out (all dimensions when there is nothing else): their grid rate-limits a jump on
+    purpose (5 % of the range per step), which is not a unit error — the sim's expert snaps its hands and its
+    grippers reproduce ~80 % (benchmarks/results/robot_units.md)."""
+    arm = torch.tensor([kind != "gripper" for kind in dim_kinds])
+    if not bool(arm.any()):
+        arm = torch.ones_like(arm)
+    moved_steps = float((moved / step)[arm].sum())
+    return 1.0 - float((missed / step)[arm].sum()) / moved_steps if moved_steps > 0 else None

@@ -16,6 +16,8 @@ from lerobot_saivla.tokenizer import (
     classes_to_labels,
     default_steps,
     infer_dim_kinds,
+    infer_joint_units,
+    label_reproduction,
     labels_to_classes,
 )
 
@@ -354,3 +356,28 @@ def test_calibration_input_errors():
         calibrate_ternary_tokenizer([actions], [actions[:5]], ["joint", "joint"])
     with pytest.raises(TypeError, match="TernaryCalibration"):
         TernaryActionTokenizer({"step": [JOINT]})
+
+
+def test_label_reproduction_pools_the_arm_in_steps_and_leaves_grippers_apart():
+    step = torch.tensor([0.01, 0.005, 1.0], dtype=torch.float64)
+    kinds = ["joint", "cartesian", "gripper"]
+    moved = torch.tensor([1.0, 0.5, 100.0], dtype=torch.float64)  # 100 steps each
+    missed = torch.tensor([0.1, 0.05, 90.0], dtype=torch.float64)  # 10 % of each arm dim, 90 % of the gripper
+    assert label_reproduction(missed, moved, step, kinds) == pytest.approx(0.9)  # the gripper is left out
+    assert label_reproduction(missed[2:], moved[2:], step[2:], ["gripper"]) == pytest.approx(0.1)  # only a gripper
+    # In steps, not raw units: a joint in radians weighs as much per step as a position in metres.
+    assert label_reproduction(torch.tensor([0.0, 0.5]), torch.tensor([1.0, 0.5]), step[:2], kinds[:2]) == 0.5
+    assert label_reproduction(torch.zeros(1), torch.zeros(1), step[:1], ["joint"]) is None  # nothing moved
+
+
+def test_joint_units_set_the_joint_step_and_are_inferred_from_the_ranges():
+    assert default_steps(["joint", "gripper"], gripper_step=2.0, joint_units="degrees") == [1.0, 2.0]
+    assert default_steps(["joint"], joint_units="range_100", joint_step_deg=2.0) == [2.0]
+    assert default_steps(["joint"])[0] == pytest.approx(math.radians(1.0))
+    with pytest.raises(ValueError, match="joint_units"):
+        default_steps(["joint"], joint_units="deg")
+    radians = [torch.linspace(-3.0, 3.0, 50)[:, None].repeat(1, 2)]
+    degrees = [torch.linspace(-30.0, 30.0, 50)[:, None].repeat(1, 2)]
+    assert infer_joint_units(radians, ["joint", "gripper"])[0] == "radians"
+    assert infer_joint_units(degrees, ["joint", "gripper"])[0] == "degrees"
+    assert infer_joint_units(degrees, ["gripper", "gripper"])[0] == "radians"  # no joint: nothing to infer
