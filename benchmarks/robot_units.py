@@ -6,8 +6,8 @@ fix) and with the units inferred from the data (after), in one run.
     python -m benchmarks.robot_units --work-dir $RUNS/robot_units --sim-datasets data/joint_16 data/ee_64
 
 Reproduction = 1 − Σ|reconstruction − target| / Σ|target − anchor| of the arm's dimensions (in steps, grippers apart)
-over every chunk training sees (K = 20), from `lerobot_saivla.tokenizer.calibrate_ternary_tokenizer`; the datasets
-are written by `make_family_dataset` (the tests use the same one), as real LeRobot datasets without
+over the 20-step windows starting at every frame, from `lerobot_saivla.tokenizer.calibrate_ternary_tokenizer`; the
+datasets are written by `make_family_dataset` (the tests use the same one), as real LeRobot datasets without
 `meta/saivla.json`.
 """
 

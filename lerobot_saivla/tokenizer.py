@@ -59,6 +59,9 @@ and Koch arms with ``use_degrees=True``), or LeRobot's normalized motor range �
 1–1.5° per unit). The joint step δθ is ``joint_step_deg`` degrees in radians, and ``joint_step_deg`` units in the
 two others."""
 _RADIANS_MAX_SPAN = 2 * math.pi + 0.5  # a joint in radians spans less; one in degrees or −100..100 units more
+REPRODUCTION_HORIZON = 20
+"""Steps of the windows the labels' reproduction is measured over (the paper's K), whatever the policy's K: the
+quantization lag is a few steps δ at any horizon, so a share of the motion is only comparable at one horizon."""
 _GRIPPER_RANGE_FRACTION = 0.05  # default gripper step: 5% of the gripper's range in the data (our choice)
 _FALLBACK_GRIPPER_STEP = math.radians(1.0)  # gripper step when the data never moves the gripper
 
@@ -234,8 +237,8 @@ class TernaryCalibration:
         smoothing_window: odd width of the centred moving average applied before quantization (1 = off).
         joint_units: the unit the joint steps were chosen for (`JOINT_UNITS`).
         label_reproduction: share of the demonstrated arm motion the labels' reconstruction reproduces over the
-            calibration data's chunks, 1 − Σ|reconstruction − target| / Σ|target − anchor| in steps δ
-            (`label_reproduction`; None: not measured).
+            calibration data's 20-step windows (`REPRODUCTION_HORIZON`), 1 − Σ|reconstruction − target| /
+            Σ|target − anchor| in steps δ (`label_reproduction`; None: not measured).
     """
 
     step: list[float]
@@ -609,22 +612,21 @@ def calibrate_ternary_tokenizer(
     )
     tokenizer = TernaryActionTokenizer(provisional)
     counts = torch.zeros(dim, 3, dtype=torch.float64)  # (D, 3) label counts of the classes -1 / 0 / +1
-    missed = torch.zeros(dim, dtype=torch.float64)  # (D,) Σ|reconstruction − target| over the chunks training sees
+    missed = torch.zeros(dim, dtype=torch.float64)  # (D,) Σ|reconstruction − target| over REPRODUCTION_HORIZON windows
     moved = torch.zeros(dim, dtype=torch.float64)  # (D,) Σ|target − anchor|
     for episode, anchor in zip(actions, anchors, strict=True):
-        length = episode.shape[0]
-        index = torch.arange(length)[:, None] + torch.arange(chunk_size)[None]  # (T, K)
-        is_pad = index >= length  # (T, K) LeRobot pads past the episode's end
-        chunks = episode[index.clamp(max=length - 1)]  # (T, K, D)
-        encoded = tokenizer.encode(chunks, anchor, is_pad)
-        labels = encoded.labels  # (T, K, D)
-        for c in range(3):
-            counts[:, c] += ((labels == c - 1) & ~is_pad[..., None]).sum((0, 1))
-        valid = (~is_pad)[..., None].to(chunks.dtype)  # (T, K, 1)
-        target = (chunks * valid).cumsum(1) if delta_actions else chunks  # (T, K, D)
-        base = 0.0 if delta_actions else anchor[:, None]  # the chunk's start: (T, 1, D) or 0
-        missed += ((encoded.reconstruction - target).abs() * valid).sum((0, 1))
-        moved += ((target - base).abs() * valid).sum((0, 1))
+        for horizon in sorted({chunk_size, REPRODUCTION_HORIZON}):
+            chunks, is_pad = _windows(episode, horizon)  # (T, H, D), (T, H)
+            encoded = tokenizer.encode(chunks, anchor, is_pad)
+            if horizon == chunk_size:  # the chunks training sees
+                for c in range(3):
+                    counts[:, c] += ((encoded.labels == c - 1) & ~is_pad[..., None]).sum((0, 1))
+            if horizon == REPRODUCTION_HORIZON:
+                valid = (~is_pad)[..., None].to(chunks.dtype)  # (T, H, 1)
+                target = (chunks * valid).cumsum(1) if delta_actions else chunks  # (T, H, D)
+                base = 0.0 if delta_actions else anchor[:, None]  # the window's start: (T, 1, D) or 0
+                missed += ((encoded.reconstruction - target).abs() * valid).sum((0, 1))
+                moved += ((target - base).abs() * valid).sum((0, 1))
     counts_np = counts.numpy()
     seen = counts_np > 0  # (D, 3)
     inverse = np.where(seen, counts_np.sum(1, keepdims=True) / np.where(seen, counts_np, 1.0), 0.0)  # (D, 3)
@@ -642,6 +644,14 @@ def calibrate_ternary_tokenizer(
         joint_units=joint_units,
         label_reproduction=label_reproduction(missed, moved, torch.tensor(steps, dtype=torch.float64), kinds),
     )
+
+
+def _windows(episode: Tensor, horizon: int) -> tuple[Tensor, Tensor]:
+    """The (T, H, D) windows of H steps that start at each of an episode's T frames, padded past its end as
+    LeRobot pads an action chunk (the last frame repeated), and the (T, H) mask of padded steps."""
+    length = episode.shape[0]
+    index = torch.arange(length)[:, None] + torch.arange(horizon)[None]  # (T, H)
+    return episode[index.clamp(max=length - 1)], index >= length
 
 
 def label_reproduction(missed: Tensor, moved: Tensor, step: Tensor, dim_kinds: Sequence[str]) -> float | None:

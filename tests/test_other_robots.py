@@ -23,7 +23,6 @@ from tests.tiny_models import TINY_POLICY_OVERRIDES
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
 CASES = [("so101", "degrees"), ("so101", "range_100"), ("bi_so", "degrees"), ("aloha", "radians")]
-PAPER_CHUNK = {"chunk_size": 20, "n_action_steps": 20}  # the share reproduced is counted over chunks of K steps
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +39,7 @@ def _config(root: Path, **overrides) -> SaiVLAConfig:
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     meta = LeRobotDataset(f"local/{root.name}", root=root).meta
-    config = SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **PAPER_CHUNK, **overrides})
+    config = SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides})
     features = dataset_to_policy_features(meta.features)
     config.output_features = {key: ft for key, ft in features.items() if key == "action"}
     config.input_features = {key: ft for key, ft in features.items() if key != "action"}
@@ -59,6 +58,9 @@ def test_the_grid_follows_the_datas_units_and_reproduces_the_motion(datasets, ca
     assert joint_steps == pytest.approx([0.0174533 if units == "radians" else 1.0] * len(joint_steps), rel=1e-4)
     assert calibration.dim_kinds.count("gripper") == (2 if family != "so101" else 1)
     assert calibration.label_reproduction >= 0.9
+    # Measured over 20-step windows whatever the policy's K (the tiny K = 4 here): a unit check, not a K check.
+    paper_k = calibrate_tokenizer(_config(datasets[case], chunk_size=20, n_action_steps=20), datasets[case])
+    assert paper_k.label_reproduction == pytest.approx(calibration.label_reproduction)
     assert f"joints in {expected}" in caplog.text and "the labels reproduce" in caplog.text
     assert "reproduce only" not in caplog.text  # no warning
 
@@ -92,7 +94,7 @@ def test_calibrations_saved_before_the_units_field_load_as_radians():
 def test_lerobot_train_trains_on_each_and_the_checkpoint_acts(datasets, case, tmp_path):
     root = datasets[case]
     flags = [f"--policy.{k}={json.dumps(list(v)) if isinstance(v, tuple) else v}"
-             for k, v in {**TINY_POLICY_OVERRIDES, **PAPER_CHUNK}.items()]  # fmt: skip
+             for k, v in TINY_POLICY_OVERRIDES.items()]  # fmt: skip
     result = subprocess.run(
         [str(BIN / "lerobot-train"), "--policy.type=saivla", "--policy.push_to_hub=false",
          f"--dataset.repo_id=local/{root.name}", f"--dataset.root={root}", f"--output_dir={tmp_path / 'train'}",
