@@ -29,7 +29,6 @@ from torch import Tensor
 from lerobot_saivla.cerebrum.model import read_cerebrum_text_config
 from lerobot_saivla.cerebrum.prompts import prompt_table_from_meta
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
-from lerobot_saivla.recording.meta import saivla_meta_or_rebuilt
 from lerobot_saivla.roi import roi_calibration_from_meta
 from lerobot_saivla.tokenizer import (
     TernaryCalibration,
@@ -37,7 +36,7 @@ from lerobot_saivla.tokenizer import (
     infer_dim_kinds,
     infer_joint_units,
 )
-from lerobot_saivla.utils.dataset import load_episode_columns
+from lerobot_saivla.utils.dataset import load_episode_columns, load_sim_meta
 
 logger = logging.getLogger(__name__)
 
@@ -86,11 +85,11 @@ def calibrate_from_meta(config: SaiVLAConfig, dataset_root, main_camera_key: str
     unset; datasets recorded elsewhere have no meta file, and the fields stay None (default prompts, ROIs off).
     ``main_camera_key``: the camera the ROIs are cropped from (``observation.images.<name>``). Stage-A caching
     calls this too, so the cache and the policy see the same prompts and ROIs. A sim dataset that lost its meta file
-    (an edited copy) gets the sim's parts rebuilt, with a warning (`recording.meta.saivla_meta_or_rebuilt`)."""
+    (an edited copy) is warned about with the command that rebuilds it (`utils.dataset.load_sim_meta`)."""
     needs_roi = config.use_roi and config.roi_calibration is None and main_camera_key is not None
     if config.prompt_fields is not None and not needs_roi:
         return config
-    meta = saivla_meta_or_rebuilt(dataset_root)
+    meta = load_sim_meta(dataset_root)
     if config.prompt_fields is None:
         config.prompt_fields = prompt_table_from_meta(meta)
     if needs_roi:

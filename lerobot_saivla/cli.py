@@ -451,8 +451,8 @@ def _add_meta_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_meta_rebuild(args: argparse.Namespace) -> int:
-    from lerobot_saivla.recording.meta import SIM_ROBOT_TYPE, rebuild_sim_meta
-    from lerobot_saivla.utils.dataset import SAIVLA_META_FILE, load_saivla_meta, write_saivla_meta
+    from lerobot_saivla.recording.meta import rebuild_sim_meta
+    from lerobot_saivla.utils.dataset import SAIVLA_META_FILE, SIM_ROBOT_TYPE, load_saivla_meta, write_saivla_meta
 
     if load_saivla_meta(args.root) is not None and not args.force:
         print(f"{args.root / SAIVLA_META_FILE} exists; pass --force to replace it.", file=sys.stderr)

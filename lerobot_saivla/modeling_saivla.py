@@ -227,23 +227,13 @@ class SaiVLAPolicy(PreTrainedPolicy):
         return self._cache
 
     def _open_cache(self) -> CacheReader:
-        """The Stage-A cache, after checking it was built for exactly this Cerebrum configuration."""
+        """The Stage-A cache, after checking it was built on this version of the training dataset (its fingerprint)
+        and for exactly this Cerebrum configuration."""
         config = self.config
         if not config.cerebrum_cache:
             raise CacheError("This policy has no Stage-A cache configured (--policy.cerebrum_cache=<dir>).")
         reader = CacheReader(config.cerebrum_cache, max_episodes=config.cerebrum_cache_max_episodes)
-        cached = reader.identity
-        expected = cache_identity(config, self.cerebrum_image_keys, every_frame=cached["cadence"]["every_frame"])
-        if cached["cadence"]["every_frame"]:  # an every-frame cache serves any cadence: staleness is re-applied
-            expected["cadence"] = cached["cadence"]
-        differences = identity_differences(cached, expected)
-        if differences:
-            raise CacheError(
-                f"The Stage-A cache {config.cerebrum_cache} was built for another Cerebrum configuration; rebuild it "
-                "with `saivla cache build` for this policy, or set the policy options to match:\n  "
-                + "\n  ".join(differences)
-            )
-        if self._dataset is not None:
+        if self._dataset is not None:  # first: another dataset version explains any other difference
             name, root, fingerprint = self._dataset
             stale = fingerprint_differences(reader.manifest.get("dataset_fingerprint"), fingerprint)
             if stale:
@@ -255,6 +245,17 @@ class SaiVLAPolicy(PreTrainedPolicy):
                     f"{root} --output <new cache dir> --config <this policy's config>`, then "
                     "--policy.cerebrum_cache=<new cache dir>."
                 )
+        cached = reader.identity
+        expected = cache_identity(config, self.cerebrum_image_keys, every_frame=cached["cadence"]["every_frame"])
+        if cached["cadence"]["every_frame"]:  # an every-frame cache serves any cadence: staleness is re-applied
+            expected["cadence"] = cached["cadence"]
+        differences = identity_differences(cached, expected)
+        if differences:
+            raise CacheError(
+                f"The Stage-A cache {config.cerebrum_cache} was built for another Cerebrum configuration; rebuild it "
+                "with `saivla cache build` for this policy, or set the policy options to match:\n  "
+                + "\n  ".join(differences)
+            )
         self._cache_interval = cadence_frames(config) if cached["cadence"]["every_frame"] else None
         return reader
 

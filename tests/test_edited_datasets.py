@@ -1,6 +1,7 @@
-"""Datasets edited by LeRobot's own tools (`lerobot-edit-dataset`): what saivla needs from `meta/` is rebuilt from
-the data with a warning when the edit drops it, and a Stage-A cache built before the edit is refused by its dataset
-fingerprint instead of serving other episodes' features (issue: other robots' datasets, item 4)."""
+"""Datasets edited by LeRobot's own tools (`lerobot-edit-dataset`): when the edit drops what saivla needs from
+`meta/`, calibration warns with the command that rebuilds it from the data (`saivla meta rebuild`), and a Stage-A
+cache built before the edit is refused by its dataset fingerprint instead of serving other episodes' features
+(issue: other robots' datasets, item 4)."""
 
 import json
 import logging
@@ -17,8 +18,8 @@ from lerobot_saivla.cache.build import build_cache
 from lerobot_saivla.cache.identity import dataset_fingerprint, fingerprint_differences
 from lerobot_saivla.cache.store import read_manifest
 from lerobot_saivla.calibration import calibrate_from_meta
-from lerobot_saivla.recording.meta import saivla_meta_or_rebuilt
-from lerobot_saivla.utils.dataset import SAIVLA_META_FILE, load_saivla_meta
+from lerobot_saivla.recording.meta import rebuild_sim_meta
+from lerobot_saivla.utils.dataset import SAIVLA_META_FILE, load_saivla_meta, load_sim_meta
 from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES
 
@@ -47,28 +48,30 @@ def _config(**overrides) -> SaiVLAConfig:
     return SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides})  # wrist ROIs on (the default)
 
 
-def test_the_edit_drops_the_meta_and_saivla_rebuilds_the_sims_part_from_the_data(original_and_edited, caplog):
+def test_the_edit_drops_the_meta_and_saivla_meta_rebuild_restores_it_from_the_data(original_and_edited, caplog):
     original, edited = original_and_edited
     assert LeRobotDatasetMetadata("local/e", root=edited).total_episodes == 2
     assert not (edited / SAIVLA_META_FILE).exists()  # LeRobot writes its own meta files only
+    # Calibration says so and names the command: ROIs off and default prompts until the meta is rebuilt.
     with caplog.at_level(logging.WARNING):
-        rebuilt = saivla_meta_or_rebuilt(edited)
-    assert "no meta/saivla.json" in caplog.text and "saivla meta rebuild" in caplog.text
-    recorded = load_saivla_meta(original)
+        lost = calibrate_from_meta(_config(), edited, "observation.images.main")
+    assert "has no meta/saivla.json" in caplog.text and f"saivla meta rebuild {edited}" in caplog.text
+    assert lost.prompt_fields is None and lost.roi_calibration is None
+
+    recorded, rebuilt = load_saivla_meta(original), rebuild_sim_meta(edited)
     for key in ("robot_model_id", "state_names", "fps", "camera_calibration", "tasks"):
         assert rebuilt[key] == recorded[key], key
     assert "episodes" not in rebuilt and "splits" not in rebuilt  # seeds and splits are not recoverable
-    # What the policy takes from the meta is the same on the edited copy as on the original.
-    from_original = calibrate_from_meta(_config(), original, "observation.images.main")
-    from_edited = calibrate_from_meta(_config(), edited, "observation.images.main")
-    assert from_edited.prompt_fields == from_original.prompt_fields and from_original.prompt_fields
-    assert from_edited.roi_calibration == from_original.roi_calibration and from_original.roi_calibration is not None
 
-    # `saivla meta rebuild` writes it (once; --force replaces).
+    # `saivla meta rebuild` writes it (once; --force replaces); the policy then calibrates as on the original.
     command = [str(BIN / "saivla"), "meta", "rebuild", str(edited)]
     written = subprocess.run(command, capture_output=True, text=True, timeout=300, env=ENV)
     assert written.returncode == 0, written.stderr[-2000:]
     assert load_saivla_meta(edited)["camera_calibration"] == recorded["camera_calibration"]
+    from_original = calibrate_from_meta(_config(), original, "observation.images.main")
+    from_edited = calibrate_from_meta(_config(), edited, "observation.images.main")
+    assert from_edited.prompt_fields == from_original.prompt_fields and from_original.prompt_fields
+    assert from_edited.roi_calibration == from_original.roi_calibration and from_original.roi_calibration is not None
     again = subprocess.run(command, capture_output=True, text=True, timeout=300, env=ENV)
     assert again.returncode == 1 and "--force" in again.stderr
     (edited / SAIVLA_META_FILE).unlink()  # leave the copy as LeRobot wrote it
@@ -79,7 +82,7 @@ def test_a_dataset_the_sim_did_not_record_gets_no_rebuilt_meta(tmp_path):
 
     root = tmp_path / "other"
     make_tiny_dataset(root)
-    assert saivla_meta_or_rebuilt(root) is None
+    assert rebuild_sim_meta(root) is None and load_sim_meta(root) is None
     result = subprocess.run([str(BIN / "saivla"), "meta", "rebuild", str(root)], capture_output=True, text=True,
                             timeout=300, env=ENV)  # fmt: skip
     assert result.returncode == 1 and "not a dataset the sim recorded" in result.stderr

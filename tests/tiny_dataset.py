@@ -84,8 +84,8 @@ def make_sim_dataset(
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
-    from lerobot_saivla.recording.meta import SIM_ROBOT_TYPE
     from lerobot_saivla.robot.model import STATE_NAMES
+    from lerobot_saivla.utils.dataset import SIM_ROBOT_TYPE
 
     height, width = image_size
     features = {

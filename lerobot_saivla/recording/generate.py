@@ -40,11 +40,11 @@ from lerobot_saivla.envs.expert import ScriptedExpert
 from lerobot_saivla.envs.rerun_view import save_episode_recording
 from lerobot_saivla.envs.tasks import TASKS
 from lerobot_saivla.eval.runner import PolicyDriver, check_policy_path
-from lerobot_saivla.recording.meta import SIM_ROBOT_TYPE, base_meta
+from lerobot_saivla.recording.meta import base_meta
 from lerobot_saivla.recording.saivla_sim import motor_names
 from lerobot_saivla.robot.model import ACTION_DIM, ACTION_MODES, ENVIRONMENT_STATE_NAMES, STATE_NAMES
 from lerobot_saivla.rollout import run_episodes
-from lerobot_saivla.utils.dataset import load_saivla_meta, write_saivla_meta
+from lerobot_saivla.utils.dataset import SIM_ROBOT_TYPE, load_saivla_meta, write_saivla_meta
 
 logger = logging.getLogger(__name__)
 

@@ -4,17 +4,19 @@ camera calibrations, the task table, the robot model id."""
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 from lerobot_saivla.envs.tasks import TASKS
 from lerobot_saivla.robot.camera import camera_calibration_from_model
 from lerobot_saivla.robot.kinematics import ROBOT_MODEL_ID
-from lerobot_saivla.robot.model import CONTROL_FPS, TIMESTEP, action_mode_of, compile_bimanual_model
-from lerobot_saivla.utils.dataset import load_saivla_meta
+from lerobot_saivla.robot.model import (
+    CONTROL_FPS,
+    TIMESTEP,
+    action_mode_of,
+    compile_bimanual_model,
+)
+from lerobot_saivla.utils.dataset import SIM_ROBOT_TYPE
 from lerobot_saivla.utils.io import jsonable
-
-logger = logging.getLogger(__name__)
 
 
 def camera_calibrations(env) -> dict[str, dict]:
@@ -52,10 +54,6 @@ def base_meta(env, state_names: list[str]) -> dict:
         "camera_calibration": camera_calibrations(env),
         "tasks": task_entry(env),
     }
-
-
-SIM_ROBOT_TYPE = "saivla_sim"
-"""``robot_type`` of the datasets the sim writes (`saivla generate`, `lerobot-record --robot.type=saivla_sim`)."""
 
 
 def rebuild_sim_meta(root: str | Path) -> dict | None:
@@ -100,21 +98,3 @@ def rebuild_sim_meta(root: str | Path) -> dict | None:
         "rebuilt_from": "the dataset's LeRobot files (meta/saivla.json was missing)",
     }
     return json.loads(json.dumps(jsonable(rebuilt)))  # as read back from the file
-
-
-def saivla_meta_or_rebuilt(root: str | Path) -> dict | None:
-    """The dataset's ``meta/saivla.json``; for a sim dataset that lost it (an edited copy), the sim's parts
-    rebuilt from its LeRobot files with a warning (`rebuild_sim_meta`); None for datasets recorded elsewhere."""
-    meta = load_saivla_meta(root)
-    if meta is not None:
-        return meta
-    rebuilt = rebuild_sim_meta(root)
-    if rebuilt is not None:
-        logger.warning(
-            "%s has no meta/saivla.json (LeRobot's edit tools do not copy it): rebuilt the camera calibration and "
-            "the task prompts from the sim's models and the dataset's tasks; episode seeds and splits are not "
-            "recoverable. `saivla meta rebuild %s` writes it into the dataset.",
-            root,
-            root,
-        )
-    return rebuilt

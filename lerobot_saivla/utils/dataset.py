@@ -22,6 +22,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -30,7 +31,11 @@ import torch
 
 from lerobot_saivla.utils.io import atomic_write_json
 
+logger = logging.getLogger(__name__)
+
 SAIVLA_META_FILE = "meta/saivla.json"
+SIM_ROBOT_TYPE = "saivla_sim"
+"""``robot_type`` of the datasets the sim writes (`saivla generate`, `lerobot-record --robot.type=saivla_sim`)."""
 SAIVLA_META_VERSION = 1
 
 
@@ -67,6 +72,23 @@ def write_saivla_meta(root: str | Path, meta: dict) -> Path:
     path = Path(root) / SAIVLA_META_FILE
     atomic_write_json(path, {"version": SAIVLA_META_VERSION, **meta})
     return path
+
+
+def load_sim_meta(root: str | Path) -> dict | None:
+    """`load_saivla_meta`, warning when a dataset the sim recorded (``robot_type`` `SIM_ROBOT_TYPE` in its
+    ``meta/info.json``) has no meta file: an edited copy (LeRobot's ``lerobot-edit-dataset`` writes LeRobot's meta
+    files only), which then trains without ROIs and with default prompts unless ``saivla meta rebuild`` restores it."""
+    meta = load_saivla_meta(root)
+    info = Path(root) / "meta" / "info.json"
+    if meta is None and info.is_file() and json.loads(info.read_text()).get("robot_type") == SIM_ROBOT_TYPE:
+        logger.warning(
+            "%s was recorded by the sim but has no meta/saivla.json (LeRobot's edit tools do not copy it): the wrist "
+            "ROIs are off and the prompts default to the task strings. `saivla meta rebuild %s` rebuilds it from the "
+            "dataset's own files (camera calibration, task prompts).",
+            root,
+            root,
+        )
+    return meta
 
 
 def load_saivla_meta(root: str | Path) -> dict | None:
