@@ -201,7 +201,8 @@ _STOP = {"requested": False}  # set by SIGTERM: every training stops right after
 
 def _request_stop(*_) -> None:
     _STOP["requested"] = True
-    print("train_budget: SIGTERM — each training stops after its next checkpoint (SIGINT: at once)", flush=True)
+    print("train_budget: SIGTERM — each training stops after its next checkpoint, then the driver exits (SIGINT: at "
+          "once)", flush=True)  # fmt: skip
 
 
 def _default_sigint() -> None:
@@ -643,6 +644,9 @@ def main() -> None:
         if stage in args.stages:
             print(f"[{stage}]", flush=True)
             run(args, state)
+        if _STOP["requested"]:  # SIGTERM: the trainings stopped at a checkpoint; evaluating them is the rerun's job
+            print("train_budget: stopped; rerun the same command to resume", flush=True)
+            return
 
 
 if __name__ == "__main__":

@@ -198,3 +198,29 @@ def test_a_stopped_runs_curve_ends_at_its_latest_checkpoint(tmp_path):
     points = train_budget.curve_points(tmp_path, record, 1200.0)
     assert [point["step"] for point in points] == [50, 600, 1200, 1550]
     assert points[-1]["cpu_s"] == 3114.0 and not points[-1]["estimated"]
+
+
+def test_sigterm_stops_the_training_at_a_checkpoint_and_the_driver_before_its_evaluation(tmp_path):
+    import signal
+    import time
+
+    root, work = tmp_path / "dataset", tmp_path / "work"
+    make_sim_dataset(root, suite="move_by_distance", task_id=1, num_episodes=1, episode_length=24)
+    command = [sys.executable, "-m", "experiments.train_budget", "--dataset-root", str(root),
+               "--repo-id", "local/saivla_sim_tiny", "--work-dir", str(work), "--variants", "act",
+               "--budget-cpu-min", "30", "--max-steps", "100000", "--save-freq", "2", "--batch-size", "2",
+               "--tasks", "move_by_distance:1", "--runs", "1", "--episodes", "1", "--name", "stop",
+               "--output-dir", str(tmp_path / "results")]  # fmt: skip
+    driver = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV, cwd=REPO)
+    last = work / "train" / "act_seed1000" / "checkpoints" / "last"
+    deadline = time.monotonic() + 600
+    while not last.exists() and time.monotonic() < deadline and driver.poll() is None:
+        time.sleep(1)
+    assert last.exists(), "no checkpoint within 10 minutes"
+    driver.send_signal(signal.SIGTERM)
+    output, _ = driver.communicate(timeout=600)
+    assert driver.returncode == 0, output[-3000:]
+    assert "stopped; rerun the same command to resume" in output and "[eval]" not in output
+    run = json.loads((work / "state.json").read_text())["runs"]["act_seed1000"]
+    assert not run["trained"] and run["checkpoint_cpu_s"]  # resumable, its checkpoints' CPU recorded
+    assert not (work / "eval").exists()
