@@ -42,7 +42,7 @@ from lerobot_saivla.cerebrum.model import FrozenCerebrum
 from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from lerobot_saivla.robot.camera import roi_confidence
 from lerobot_saivla.roi import make_roi_step
-from lerobot_saivla.utils.dataset import load_sim_meta
+from lerobot_saivla.utils.dataset import load_saivla_meta
 
 logger = logging.getLogger(__name__)
 
@@ -117,7 +117,7 @@ def build_cache(
             f"{manifest_path} was built for another Cerebrum configuration (version hash "
             f"{manifest.get('version_hash', '?')[:12]} ≠ {version_hash(identity)[:12]}); use a new --output."
         )
-    saivla_meta = load_sim_meta(dataset_root) or {}
+    saivla_meta = load_saivla_meta(dataset_root) or {}  # calibrate_from_meta warned if a sim copy lost it
     main_key = dataset.meta.camera_keys[0]
     roi_step = make_roi_step(config, main_key) if tuple(dataset.meta.features[OBS_STATE]["shape"]) == (16,) else None
     if manifest is None:

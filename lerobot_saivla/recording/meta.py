@@ -46,13 +46,18 @@ def task_entry(env) -> dict[str, dict]:
 
 def base_meta(env, state_names: list[str]) -> dict:
     """The parts of the meta that come from the sim itself."""
+    return _sim_fields(state_names, camera_calibrations(env), task_entry(env))
+
+
+def _sim_fields(state_names: list[str], calibrations: dict[str, dict], tasks: dict[str, dict]) -> dict:
+    """The sim's fields of the meta file (what a recorder writes and `rebuild_sim_meta` rebuilds)."""
     return {
         "robot_model_id": ROBOT_MODEL_ID,
         "state_names": state_names,
         "fps": CONTROL_FPS,
         "physics_timestep_s": TIMESTEP,
-        "camera_calibration": camera_calibrations(env),
-        "tasks": task_entry(env),
+        "camera_calibration": calibrations,
+        "tasks": tasks,
     }
 
 
@@ -84,17 +89,11 @@ def rebuild_sim_meta(root: str | Path) -> dict | None:
     model = compile_bimanual_model(wrist_cameras=wrist)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)  # the main camera is fixed; wrist cameras keep only their intrinsics
-    rebuilt = {
-        "robot_model_id": ROBOT_MODEL_ID,
-        "state_names": list(meta.features["observation.state"]["names"]),
-        "fps": CONTROL_FPS,
-        "physics_timestep_s": TIMESTEP,
-        "camera_calibration": _calibrations(model, data, sizes),
-        "tasks": {
-            task.instruction: {"suite": task.suite, "task_id": task.task_id, "prompt_fields": task.prompt_fields}
-            for task in known
-        },
-        "action_mode": action_mode_of(int(meta.features["action"]["shape"][0])),
-        "rebuilt_from": "the dataset's LeRobot files (meta/saivla.json was missing)",
+    tasks = {
+        task.instruction: {"suite": task.suite, "task_id": task.task_id, "prompt_fields": task.prompt_fields}
+        for task in known
     }
+    rebuilt = _sim_fields(list(meta.features["observation.state"]["names"]), _calibrations(model, data, sizes), tasks)
+    rebuilt["action_mode"] = action_mode_of(int(meta.features["action"]["shape"][0]))
+    rebuilt["rebuilt_from"] = "the dataset's LeRobot files (meta/saivla.json was missing)"
     return json.loads(json.dumps(jsonable(rebuilt)))  # as read back from the file
