@@ -10,16 +10,21 @@ A new policy needs, besides LeRobot's features and normalization statistics:
 - the Cerebrum's hidden width, from the VLM's config file (not its weights), to size the Pons;
 - the executor's EMA α where unset, from the action's kinds (`default_ema_alpha`).
 
-`calibrate_config` fills whichever of these config fields are still unset and leaves set ones alone, so a
-checkpoint (whose config holds them all) is never recalibrated; they are saved in `config.json` with the weights.
-`SaiVLAPolicy.__init__` runs it for LeRobot's factory (`make_policy` builds the policy right after reading the
-dataset's metadata); call it yourself to calibrate once and build many policies. `state_denormalization` gives
-the affine map that undoes LeRobot's state normalization, from the statistics LeRobot passes the policy.
+`calibrate_config` fills whichever of these config fields are still unset and leaves set ones alone; they are
+saved in `config.json` with the weights, with the fingerprint of the dataset they come from
+(``calibration_dataset``). A checkpoint is never recalibrated on its own dataset (resuming, evaluating); fine-tuned
+(``--policy.path``) on another one, its data-dependent fields are recalibrated on the new dataset
+(`forget_other_datasets_calibration`; ``keep_calibration`` keeps them), as LeRobot gives the normalizer the new
+dataset's statistics. `SaiVLAPolicy.__init__` runs it for LeRobot's factory (`make_policy` builds the policy right
+after reading the dataset's metadata); call it yourself to calibrate once and build many policies.
+`state_denormalization` gives the affine map that undoes LeRobot's state normalization, from the statistics LeRobot
+passes the policy (on a fine-tune, the new dataset's: the policy's buffers follow them).
 """
 
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import torch
 from lerobot.configs.types import NormalizationMode
@@ -36,7 +41,13 @@ from lerobot_saivla.tokenizer import (
     infer_dim_kinds,
     infer_joint_units,
 )
-from lerobot_saivla.utils.dataset import load_episode_columns, load_sim_meta
+from lerobot_saivla.utils.dataset import (
+    dataset_fingerprint,
+    dataset_metadata,
+    fingerprint_differences,
+    load_episode_columns,
+    load_sim_meta,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -59,15 +70,56 @@ def _dataset_root(dataset_meta):
     return getattr(dataset_meta, "root", None)
 
 
+def _fingerprint(dataset_meta) -> dict | None:
+    """The dataset's fingerprint, or None for metadata without an episode table (nothing to compare)."""
+    if dataset_meta is None or not hasattr(dataset_meta, "episodes"):
+        return None
+    return dataset_fingerprint(dataset_metadata(dataset_meta))
+
+
+def forget_other_datasets_calibration(config: SaiVLAConfig, dataset_meta=None) -> bool:
+    """Unset ``tokenizer_calibration``, ``prompt_fields`` and ``roi_calibration`` when ``config`` was calibrated on
+    another dataset than ``dataset_meta`` (its ``calibration_dataset`` fingerprint differs): a checkpoint fine-tuned
+    on a new dataset is then recalibrated on it, unless ``keep_calibration``. Returns whether it unset them. The
+    Stage-A cache build calls it too, so the cache sees the prompts and ROIs the fine-tuned policy will."""
+    recorded, current = config.calibration_dataset, _fingerprint(dataset_meta)
+    if recorded is None or current is None:
+        return False
+    differences = fingerprint_differences(recorded.get("fingerprint"), current)
+    if not differences:
+        return False
+    name = getattr(dataset_meta, "repo_id", _dataset_root(dataset_meta))
+    if config.keep_calibration:
+        logger.info(
+            "%s is not the dataset %s this policy was calibrated on (%s); keeping the checkpoint's tokenizer "
+            "calibration, prompts and ROI calibration (keep_calibration).",
+            name, recorded.get("repo_id"), "; ".join(differences),
+        )  # fmt: skip
+        return False
+    logger.info(
+        "Fine-tuning on %s, not the dataset %s this checkpoint was calibrated on (%s): recalibrating the ternary "
+        "tokenizer, the prompts and the ROI calibration on it, as LeRobot's normalizer takes its statistics. "
+        "--policy.keep_calibration=true keeps the checkpoint's.",
+        name, recorded.get("repo_id"), "; ".join(differences),
+    )  # fmt: skip
+    config.tokenizer_calibration = config.prompt_fields = config.roi_calibration = None
+    config.calibration_dataset = None
+    return True
+
+
 def calibrate_config(config: SaiVLAConfig, dataset_meta=None) -> SaiVLAConfig:
     """Fill the dataset-dependent fields of ``config`` that are unset (``tokenizer_calibration``, ``ema_alpha``,
     ``prompt_fields``, ``roi_calibration``, ``cerebrum_hidden_size``) from ``dataset_meta`` (a
-    `LeRobotDatasetMetadata`; its ``root`` is read) and the Cerebrum's config file. Returns ``config``, modified.
+    `LeRobotDatasetMetadata`; its episodes and ``root`` are read) and the Cerebrum's config file, first unsetting
+    those of another dataset (`forget_other_datasets_calibration`). Returns ``config``, modified.
 
     Needs the config's features (LeRobot's `make_policy` sets them from the dataset)."""
+    forget_other_datasets_calibration(config, dataset_meta)
     root = _dataset_root(dataset_meta)
     if config.tokenizer_calibration is None:
-        config.tokenizer_calibration = calibrate_tokenizer(config, root).to_dict()
+        config.tokenizer_calibration = calibrate_tokenizer(config, dataset_meta).to_dict()
+        if (fingerprint := _fingerprint(dataset_meta)) is not None:
+            config.calibration_dataset = {"repo_id": str(dataset_meta.repo_id), "fingerprint": fingerprint}
     if config.ema_alpha is None:
         config.ema_alpha = default_ema_alpha(config.tokenizer_calibration["dim_kinds"])
     if root is not None:
@@ -97,9 +149,11 @@ def calibrate_from_meta(config: SaiVLAConfig, dataset_root, main_camera_key: str
     return config
 
 
-def calibrate_tokenizer(config: SaiVLAConfig, dataset_root) -> TernaryCalibration:
-    """The ternary tokenizer's calibration from every episode of the dataset at ``dataset_root``."""
-    if dataset_root is None:
+def calibrate_tokenizer(config: SaiVLAConfig, dataset) -> TernaryCalibration:
+    """The ternary tokenizer's calibration from every episode of ``dataset`` (its `LeRobotDatasetMetadata`, or a
+    local dataset folder): the episodes LeRobot's statistics cover, read through its metadata
+    (`utils.dataset.load_episode_columns`)."""
+    if dataset is None or (not isinstance(dataset, str | Path) and _dataset_root(dataset) is None):
         raise ValueError(
             "The ternary tokenizer is calibrated from the dataset's episodes, but no dataset metadata was "
             "given. Build the policy with `make_policy(cfg, ds_meta=...)` (lerobot-train does), load a "
@@ -108,7 +162,7 @@ def calibrate_tokenizer(config: SaiVLAConfig, dataset_root) -> TernaryCalibratio
     action_dim = int(config.action_feature.shape[0])
     kinds = infer_dim_kinds(config.action_feature_names, action_dim, config.action_dim_kinds)
     keys = [ACTION] if config.delta_actions else [ACTION, OBS_STATE]
-    episodes = load_episode_columns(dataset_root, keys)
+    episodes = load_episode_columns(dataset, keys)
     # Joint units: as configured, else from the data (the states in absolute mode: deltas are small in any unit).
     units, reason = config.joint_units, "set in the config (joint_units)"
     if units is None:
@@ -131,7 +185,7 @@ def calibrate_tokenizer(config: SaiVLAConfig, dataset_root) -> TernaryCalibratio
     logger.info(
         "Calibrated the ternary tokenizer on %d episodes from %s: joints in %s (%s); the labels reproduce %s of "
         "the demonstrated motion",
-        len(episodes[ACTION]), dataset_root, units, reason,
+        len(episodes[ACTION]), getattr(dataset, "repo_id", dataset), units, reason,
         "none (no motion)" if reproduction is None else f"{100 * reproduction:.1f} %",
     )  # fmt: skip
     check_label_reproduction(config, calibration)

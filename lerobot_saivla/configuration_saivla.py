@@ -101,6 +101,12 @@ class SaiVLAConfig(PreTrainedConfig):
             null: inferred from the data's ranges at calibration (radians, or degrees-like).
         min_label_reproduction: calibration warns when the ternary labels reproduce less than this share of the
             demonstrated motion (wrong units or steps); with strict_label_reproduction it raises instead.
+        calibration_dataset: the dataset the data-dependent fields (tokenizer_calibration, prompt_fields,
+            roi_calibration) were computed from: its repo id and fingerprint (`utils.dataset.dataset_fingerprint`),
+            set at calibration. Fine-tuning a checkpoint (``--policy.path``) on a dataset with another fingerprint
+            recalibrates those fields on it, as LeRobot gives the normalizer the new dataset's statistics.
+        keep_calibration: on such a fine-tune, keep the checkpoint's tokenizer calibration, prompts and ROI
+            calibration instead (the state statistics always follow LeRobot's normalizer).
         cartesian_step_mm: δp, the ternary step of Cartesian position dimensions, in millimetres (paper: 5 mm).
 
         label_smoothing: ε of the cross-entropy label smoothing (paper: 0.05).
@@ -232,6 +238,8 @@ class SaiVLAConfig(PreTrainedConfig):
     joint_units: str | None = None  # radians / degrees / range_100; null: inferred from the data at calibration
     min_label_reproduction: float = 0.9  # warn below this share of the demonstrated motion reproduced by the labels
     strict_label_reproduction: bool = False  # raise instead of warning
+    calibration_dataset: dict[str, Any] | None = None  # {repo_id, fingerprint} the calibration comes from; saved
+    keep_calibration: bool = False  # fine-tuning on another dataset keeps the checkpoint's calibration
     cartesian_step_mm: float = 5.0  # δp: ternary step of Cartesian position dims in mm (paper: 5)
     gripper_step: float | None = None  # gripper step in its own units; null: 5 percent of its data range
     action_dim_kinds: list[str] | None = None  # per action dim: joint / cartesian / gripper; null: from names

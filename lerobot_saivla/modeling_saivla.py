@@ -31,8 +31,6 @@ from torch import Tensor, nn
 from lerobot_saivla.cache.identity import (
     cache_identity,
     cadence_frames,
-    dataset_fingerprint,
-    fingerprint_differences,
     identity_differences,
 )
 from lerobot_saivla.cache.store import CacheError, CacheReader
@@ -49,6 +47,7 @@ from lerobot_saivla.pons import PonsAdapter
 from lerobot_saivla.robot.model import ACTION_DIM, EE_ACTION_DIM
 from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
 from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
+from lerobot_saivla.utils.dataset import dataset_fingerprint, fingerprint_differences
 from lerobot_saivla.utils.validation import check_finite
 
 logger = logging.getLogger(__name__)
@@ -322,7 +321,20 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 "config, or load the config yourself and set `cerebrum_trust_remote_code=True` on it if you trust "
                 f"the Cerebrum repository {config.cerebrum_model_id!r}."
             )
-        return super().from_pretrained(folder, config=config, strict=strict, **kwargs)
+        policy = super().from_pretrained(folder, config=config, strict=strict, **kwargs)
+        policy._buffers_follow_the_data(kwargs.get("dataset_stats"))
+        return policy
+
+    def _buffers_follow_the_data(self, dataset_stats: dict | None) -> None:
+        """After loading a checkpoint's tensors: the buffers that are the dataset's, not learned, follow the config's
+        tokenizer calibration (recalibrated when fine-tuning on another dataset, `calibration.calibrate_config`) and,
+        when LeRobot passes statistics (lerobot-train), the ones its normalizer uses: on a fine-tune the new
+        dataset's, so the state the tokenizer anchors on is the measured one."""
+        self.class_weights.copy_(torch.tensor(self.tokenizer.calibration.class_weights, dtype=torch.float32))
+        if dataset_stats is not None:
+            shift, scale = state_denormalization(self.config, dataset_stats, self.state_dim)
+            self.state_shift.copy_(shift)
+            self.state_scale.copy_(scale)
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):

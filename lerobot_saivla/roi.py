@@ -110,7 +110,7 @@ class SaiVLAROIStep(ObservationProcessorStep):
             missing = {"K", "R", "t", "width", "height"} - set(self.calibration)
             if missing:
                 raise ValueError(f"ROI calibration needs K, R, t, width and height; missing {sorted(missing)}.")
-            self.calibration = {k: (np.asarray(v).tolist() if k in ("K", "R", "t") else v)
+            self.calibration = {k: (np.asarray(v).tolist() if k in ("K", "R", "t", "dist") else v)
                                 for k, v in self.calibration.items() if v is not None}  # fmt: skip
         self.roi_size = tuple(self.roi_size)
 

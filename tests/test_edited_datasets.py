@@ -15,11 +15,16 @@ from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
 from lerobot_saivla import SaiVLAConfig
 from lerobot_saivla.cache.build import build_cache
-from lerobot_saivla.cache.identity import dataset_fingerprint, fingerprint_differences
 from lerobot_saivla.cache.store import read_manifest
 from lerobot_saivla.calibration import calibrate_from_meta
 from lerobot_saivla.recording.meta import rebuild_sim_meta
-from lerobot_saivla.utils.dataset import SAIVLA_META_FILE, load_saivla_meta, load_sim_meta
+from lerobot_saivla.utils.dataset import (
+    SAIVLA_META_FILE,
+    dataset_fingerprint,
+    fingerprint_differences,
+    load_saivla_meta,
+    load_sim_meta,
+)
 from tests.tiny_dataset import make_sim_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES
 

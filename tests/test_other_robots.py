@@ -18,7 +18,7 @@ from benchmarks.robot_units import FAMILIES, make_family_dataset
 from lerobot_saivla import SaiVLAConfig
 from lerobot_saivla.calibration import calibrate_tokenizer
 from lerobot_saivla.tokenizer import TernaryCalibration
-from tests.tiny_models import TINY_POLICY_OVERRIDES
+from tests.tiny_models import TINY_POLICY_OVERRIDES, tiny_config_for
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
@@ -36,15 +36,7 @@ def datasets(tmp_path_factory):
 
 def _config(root: Path, **overrides) -> SaiVLAConfig:
     """A tiny saivla config with the dataset's features (as `make_policy` sets them), uncalibrated."""
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    meta = LeRobotDataset(f"local/{root.name}", root=root).meta
-    config = SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides})
-    features = dataset_to_policy_features(meta.features)
-    config.output_features = {key: ft for key, ft in features.items() if key == "action"}
-    config.input_features = {key: ft for key, ft in features.items() if key != "action"}
-    config.action_feature_names = list(meta.features["action"]["names"])
-    return config
+    return tiny_config_for(LeRobotDataset(f"local/{root.name}", root=root).meta, **overrides)
 
 
 @pytest.mark.parametrize("case", CASES, ids=["-".join(case) for case in CASES])

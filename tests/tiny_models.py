@@ -44,3 +44,18 @@ def save_checkpoint(policy_config, dataset_meta, directory, seed: int = 0):
     for part in (policy, preprocessor, postprocessor):
         part.save_pretrained(directory)
     return directory
+
+
+def tiny_config_for(dataset_meta, **overrides):
+    """A tiny, uncalibrated saivla config with ``dataset_meta``'s features and action names, as LeRobot's
+    `make_policy` sets them before building the policy."""
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_saivla import SaiVLAConfig
+
+    config = SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides})
+    features = dataset_to_policy_features(dataset_meta.features)
+    config.output_features = {key: ft for key, ft in features.items() if key == "action"}
+    config.input_features = {key: ft for key, ft in features.items() if key != "action"}
+    config.action_feature_names = list(dataset_meta.features["action"]["names"])
+    return config

@@ -20,12 +20,7 @@ import numpy as np
 import torch
 from lerobot.utils.constants import OBS_STATE
 
-from lerobot_saivla.cache.identity import (
-    cache_identity,
-    dataset_fingerprint,
-    fingerprint_differences,
-    version_hash,
-)
+from lerobot_saivla.cache.identity import cache_identity, version_hash
 from lerobot_saivla.cache.store import (
     CACHE_FORMAT_VERSION,
     MANIFEST,
@@ -37,12 +32,12 @@ from lerobot_saivla.cache.store import (
     write_episode,
     write_manifest,
 )
-from lerobot_saivla.calibration import calibrate_from_meta
+from lerobot_saivla.calibration import calibrate_from_meta, forget_other_datasets_calibration
 from lerobot_saivla.cerebrum.model import FrozenCerebrum
 from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from lerobot_saivla.robot.camera import roi_confidence
 from lerobot_saivla.roi import make_roi_step
-from lerobot_saivla.utils.dataset import load_saivla_meta
+from lerobot_saivla.utils.dataset import dataset_fingerprint, fingerprint_differences, load_saivla_meta
 
 logger = logging.getLogger(__name__)
 
@@ -103,6 +98,7 @@ def build_cache(
     repo_id = repo_id or f"local/{Path(dataset_root).name}"
     dataset = LeRobotDataset(repo_id, root=dataset_root)
     dataset_root = Path(dataset.root)
+    forget_other_datasets_calibration(config, dataset.meta)  # a checkpoint's config, fine-tuned on this dataset
     calibrate_from_meta(config, dataset_root, dataset.meta.camera_keys[0])  # as the policy's calibration does
     image_keys = resolve_cerebrum_image_keys(config, list(dataset.meta.camera_keys))
     identity = cache_identity(config, image_keys, every_frame=every_frame)

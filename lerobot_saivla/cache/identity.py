@@ -61,37 +61,6 @@ def cadence_frames(config) -> int:
     return int(config.cerebrum_interval) * int(config.n_action_steps)
 
 
-def dataset_fingerprint(meta) -> dict:
-    """What ties a cache's rows to a dataset's frames, from its `LeRobotDatasetMetadata`: the totals and a SHA-256
-    over every episode's index, first global frame, length and tasks. An edit that deletes, reorders or re-splits
-    episodes (``lerobot-edit-dataset``) changes it, so a cache built before the edit is refused, not misread."""
-    episodes = meta.episodes
-    rows = [
-        [int(index), int(start), int(length), sorted(tasks)]
-        for index, start, length, tasks in zip(
-            episodes["episode_index"], episodes["dataset_from_index"], episodes["length"], episodes["tasks"],
-            strict=True,
-        )
-    ]  # fmt: skip
-    return {
-        "total_episodes": int(meta.total_episodes),
-        "total_frames": int(meta.total_frames),
-        "fps": int(meta.fps),
-        "episodes_sha256": hashlib.sha256(json.dumps(rows).encode()).hexdigest(),
-    }
-
-
-def fingerprint_differences(cached: dict | None, current: dict) -> list[str]:
-    """The fields in which a cache's dataset fingerprint differs from the dataset's (only fields both have: a cache
-    built before the per-episode hash existed is compared on its totals)."""
-    cached = cached or {}
-    return [
-        f"{key}: cache {cached[key]!r}, dataset {current[key]!r}"
-        for key in sorted(set(cached) & set(current))
-        if cached[key] != current[key]
-    ]
-
-
 def version_hash(identity: dict) -> str:
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
 

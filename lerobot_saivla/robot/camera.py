@@ -21,7 +21,7 @@ def camera_calibration_from_model(model, data, camera: str, height: int, width: 
 
     K = [[f, 0, cx], [0, f, cy], [0, 0, 1]] with f = (H / 2) / tan(fovy / 2), cx = W / 2, cy = H / 2 (pixel
     centres at half-integers: pixel (u, v) covers [u, u + 1) x [v, v + 1)). Extrinsics map world to camera:
-    x_cam = R x_world + t, with the camera's z forward, x right and y down in the image.
+    x_cam = R x_world + t, with the camera's z forward, x right and y down in the image; no distortion.
     """
     cam = model.camera(camera)
     fovy = math.radians(float(cam.fovy[0]))
@@ -35,13 +35,25 @@ def camera_calibration_from_model(model, data, camera: str, height: int, width: 
 
 
 def project_points(points: np.ndarray, calibration: dict) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) → pixel coordinates (N, 2) (u right, v down) and depth (N,) along the optical axis."""
-    cam = points @ np.asarray(calibration["R"]).T + np.asarray(calibration["t"])  # (N, 3)
-    depth = cam[:, 2]
-    pixels = cam @ np.asarray(calibration["K"]).T  # (N, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = pixels[:, :2] / pixels[:, 2:3]
-    return uv, depth
+    """World points (N, 3) → pixel coordinates (N, 2) (u right, v down) and depth (N,) along the optical axis.
+
+    OpenCV's camera model (`cv2.projectPoints`): K, R, t and, when the calibration has them (a real camera
+    calibrated with `cv2.calibrateCamera`), its distortion coefficients ``dist`` (k1, k2, p1, p2[, k3, ...]);
+    the sim's cameras are ideal pinholes (no ``dist``)."""
+    import cv2
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    rotation = np.asarray(calibration["R"], dtype=np.float64)
+    translation = np.asarray(calibration["t"], dtype=np.float64).reshape(3)
+    depth = points @ rotation[2] + translation[2]
+    if len(points) == 0:
+        return np.zeros((0, 2)), depth
+    distortion = np.asarray(calibration.get("dist") or np.zeros(5), dtype=np.float64)
+    rotation_vector, _ = cv2.Rodrigues(rotation)
+    uv, _ = cv2.projectPoints(
+        points[:, None], rotation_vector, translation, np.asarray(calibration["K"], dtype=np.float64), distortion
+    )
+    return uv.reshape(-1, 2), depth
 
 
 HAND_RADIUS_M = 0.09  # m: the sphere around the grasp centre that a wrist ROI must contain (fingers + palm)

@@ -15,21 +15,27 @@
   - ``teleoperation``: source, control rate, rate and safety limits, and counts of clamped / refused commands.
 
   Writes are atomic (`lerobot_saivla.utils.io.atomic_write_json`).
-- Whole episodes of low-dimensional columns (`load_episode_columns`), read from the parquet frames only (no video
-  decoding), e.g. for the tokenizer's calibration.
+- Whole episodes of low-dimensional columns (`load_episode_columns`), located through LeRobot's metadata and read
+  from the parquet frames only (no image or video decoding), e.g. for the tokenizer's calibration.
+- The dataset's fingerprint (`dataset_fingerprint`), which the Stage-A cache and the calibration record.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from lerobot_saivla.utils.io import atomic_write_json
+
+if TYPE_CHECKING:
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
 logger = logging.getLogger(__name__)
 
@@ -39,28 +45,103 @@ SIM_ROBOT_TYPE = "saivla_sim"
 SAIVLA_META_VERSION = 1
 
 
-def load_episode_columns(root: str | Path, keys: Sequence[str]) -> dict[str, list[torch.Tensor]]:
-    """{key: [episode tensor (T_i, width)]} for each requested column, episodes in index order."""
+def dataset_fingerprint(meta) -> dict:
+    """What identifies a dataset's frames, from its `LeRobotDatasetMetadata`: the totals, a SHA-256 over every
+    episode's index, first global frame, length and tasks, and one over the ``meta/stats.json`` file (the content:
+    two recordings of the same shape differ there). An edit that deletes, reorders or re-splits episodes
+    (``lerobot-edit-dataset``) changes it, so a cache built before the edit is refused, not misread, and a policy
+    calibrated on another dataset is recalibrated (`calibration.calibrate_config`)."""
+    episodes = meta.episodes
+    rows = [
+        [int(index), int(start), int(length), sorted(tasks)]
+        for index, start, length, tasks in zip(
+            episodes["episode_index"], episodes["dataset_from_index"], episodes["length"], episodes["tasks"],
+            strict=True,
+        )
+    ]  # fmt: skip
+    stats_file = Path(meta.root) / "meta" / "stats.json"  # the file: LeRobot edits the in-memory stats (ImageNet)
+    return {
+        "total_episodes": int(meta.total_episodes),
+        "total_frames": int(meta.total_frames),
+        "fps": int(meta.fps),
+        "episodes_sha256": hashlib.sha256(json.dumps(rows).encode()).hexdigest(),
+        "stats_sha256": hashlib.sha256(stats_file.read_bytes()).hexdigest() if stats_file.is_file() else None,
+    }
+
+
+def fingerprint_differences(cached: dict | None, current: dict) -> list[str]:
+    """The fields in which a recorded fingerprint (a cache's, a calibration's) differs from the dataset's (only fields
+    both have: a cache built before the per-episode hash existed is compared on its totals)."""
+    cached = cached or {}
+    return [
+        f"{key}: cache {cached[key]!r}, dataset {current[key]!r}"
+        for key in sorted(set(cached) & set(current))
+        if cached[key] != current[key]
+    ]
+
+
+def dataset_metadata(dataset) -> LeRobotDatasetMetadata:
+    """``dataset`` as a `LeRobotDatasetMetadata` with its episode table: itself, or read from the local dataset folder
+    it names (or, for the metadata of a dataset just written, whose table LeRobot does not reload, its folder)."""
+    if hasattr(dataset, "episodes") and hasattr(dataset, "root"):
+        if dataset.episodes is not None or not getattr(dataset, "total_episodes", 0):
+            return dataset
+        dataset = dataset.root  # a dataset just written: LeRobot's writer does not reload its episode table
+    if not isinstance(dataset, str | Path):
+        dataset = dataset.root  # metadata-like objects that only know their folder
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    root = Path(dataset)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(
+            f"{root} is not a LeRobotDataset v3 folder (no meta/info.json). Pass --dataset.root=<dataset folder>, "
+            "or set --policy.tokenizer_calibration (e.g. load a calibrated checkpoint with --policy.path)."
+        )
+    return LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+
+
+def load_episode_columns(dataset, keys: Sequence[str]) -> dict[str, list[torch.Tensor]]:
+    """{key: [episode tensor (T_i, width)]} for each requested column and every episode of ``dataset`` (a
+    `LeRobotDatasetMetadata` or a local dataset folder), in the metadata's episode order.
+
+    The episodes and their data files come from LeRobot's metadata (``meta/episodes``, `get_data_file_path`), the
+    same episodes its ``meta/stats.json`` covers (``--dataset.episodes`` selects training samples, not these);
+    only the requested low-dimensional columns are read, no image or video. A data file that is not on disk (a
+    streamed Hub dataset, a partial download) raises an error that says how to get it."""
     import pandas as pd
     import pyarrow.parquet as pq
 
-    files = sorted(Path(root, "data").glob("**/*.parquet"))
-    if not files:
-        raise FileNotFoundError(
-            f"No parquet data files under {Path(root, 'data')}; expected a LeRobotDataset v3 root "
-            "(pass --dataset.root=<dir> or set --policy.tokenizer_calibration explicitly)."
+    meta = dataset_metadata(dataset)
+    root = Path(meta.root)
+    if not meta.episodes:
+        raise ValueError(f"The dataset {meta.repo_id} at {root} has no episodes (meta/episodes is empty).")
+    by_file: dict[Path, list[int]] = {}
+    for position in range(len(meta.episodes)):
+        by_file.setdefault(root / meta.get_data_file_path(position), []).append(
+            int(meta.episodes[position]["episode_index"])
         )
     columns = ["episode_index", "frame_index", *keys]
-    tables = []
-    for file in files:
-        table = pq.read_table(file)
-        missing = [c for c in columns if c not in table.column_names]
+    frames = []
+    for file, episode_indices in by_file.items():
+        if not file.is_file():
+            raise FileNotFoundError(
+                f"The episodes' {list(keys)} columns are read from {file}, which is not on disk (with "
+                "--dataset.streaming=true LeRobot reads the data from the Hub as it trains, and only meta/ is "
+                f"local). Download the dataset once (`hf download {meta.repo_id} --repo-type dataset --local-dir "
+                "<dir>`, then --dataset.root=<dir>), or calibrate elsewhere and pass the checkpoint "
+                "(--policy.path) or --policy.tokenizer_calibration."
+            )
+        schema = pq.read_schema(file)
+        missing = [c for c in columns if c not in schema.names]
         if missing:
-            raise KeyError(f"{file} lacks the columns {missing}; it has {table.column_names}.")
-        tables.append(table.select(columns).to_pandas())
-    frames = pd.concat(tables, ignore_index=True).sort_values(["episode_index", "frame_index"])
+            raise KeyError(f"{file} lacks the columns {missing}; it has {schema.names}.")
+        table = pq.read_table(file, columns=columns).to_pandas()
+        frames.append(table[table["episode_index"].isin(episode_indices)])
+    ordered = [int(meta.episodes[position]["episode_index"]) for position in range(len(meta.episodes))]
+    grouped = dict(tuple(pd.concat(frames, ignore_index=True).groupby("episode_index", sort=False)))
     episodes: dict[str, list[torch.Tensor]] = {key: [] for key in keys}
-    for _, episode in frames.groupby("episode_index", sort=True):
+    for episode_index in ordered:
+        episode = grouped[episode_index].sort_values("frame_index")
         for key in keys:
             values = np.stack([np.asarray(v, dtype=np.float64) for v in episode[key].to_numpy()])
             episodes[key].append(torch.from_numpy(values.reshape(len(episode), -1)))
