@@ -224,6 +224,8 @@ def _add_cache_parser(subparsers: argparse._SubParsersAction) -> None:
     merge.set_defaults(handler=_run_cache_merge)
     validate = commands.add_parser("validate", help="Check versions, hashes, checksums, shapes, dtypes, NaN/inf.")
     validate.add_argument("cache_dir", type=Path)
+    validate.add_argument("--clean", action="store_true",
+                          help="Remove temporary files a killed build left (never while a build runs).")  # fmt: skip
     validate.set_defaults(handler=_run_cache_validate)
     view = commands.add_parser("view", help="PNG of random samples: token norms per layer and a PCA of tokens.")
     view.add_argument("cache_dir", type=Path)
@@ -278,7 +280,7 @@ def _run_cache_merge(args: argparse.Namespace) -> int:
 def _run_cache_validate(args: argparse.Namespace) -> int:
     from lerobot_saivla.cache.validate import validate_cache
 
-    problems = validate_cache(args.cache_dir)
+    problems = validate_cache(args.cache_dir, clean=args.clean)
     if problems:
         print(f"{args.cache_dir}: {len(problems)} problem(s):", file=sys.stderr)
         for problem in problems:

@@ -339,3 +339,43 @@ def test_cache_viewer_writes_a_png_of_random_samples(cache_dir, tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     png = (tmp_path / "samples.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_the_reader_refuses_a_swapped_or_truncated_file_naming_it(cache_dir, sim_root, tmp_path):
+    """A file replaced by another episode's valid one (same arrays, another episode's features) or cut short is
+    refused on first read, with the file and the rebuild command; rerunning the build repairs it (issue: crash
+    safety, item 3)."""
+    swapped = tmp_path / "swapped"
+    shutil.copytree(cache_dir, swapped)
+    files = sorted((swapped / "episodes").glob("*.npz"))
+    shutil.copyfile(files[1], files[0])  # episode 1's valid file where episode 0's was
+    reader = CacheReader(swapped)
+    with pytest.raises(CacheError, match=r"episode_000000\.npz has SHA-256 .* replaced or damaged.*saivla cache build"):
+        reader.features(torch.tensor([0]))
+    assert reader.features(torch.tensor([25]))[1].any()  # the untouched episode 1 still reads
+    files[1].write_bytes(files[1].read_bytes()[:1000])
+    with pytest.raises(CacheError, match=r"episode_000001\.npz has SHA-256"):
+        CacheReader(swapped).features(torch.tensor([25]))
+    build_cache(_config(), sim_root, swapped, repo_id=REPO_ID, variants=2, batch_size=4, progress=False)
+    repaired, original = CacheReader(swapped), CacheReader(cache_dir)
+    for index in (0, 25):
+        assert torch.equal(
+            repaired.features(torch.tensor([index]))[0][0], original.features(torch.tensor([index]))[0][0]
+        )
+
+
+def test_validate_reports_and_cleans_a_killed_builds_temporary_files(cache_dir, tmp_path):
+    from lerobot_saivla.utils.locks import exclusive_writer
+
+    cache = tmp_path / "cache"
+    shutil.copytree(cache_dir, cache)
+    leftover = cache / "episodes" / ".episode_000001.npz.abc123.tmp"
+    leftover.write_bytes(b"half an episode")
+    assert any("temporary file left by a killed build" in p and "--clean" in p for p in validate_cache(cache))
+    with exclusive_writer(cache / "manifest.json", "saivla cache build"):  # a build running: nothing is touched
+        assert validate_cache(cache, clean=True) == [validate_cache(cache)[0]]
+        assert "a build is writing this cache now" in validate_cache(cache)[0] and leftover.exists()
+    result = subprocess.run([SAIVLA, "cache", "validate", "--clean", str(cache)], capture_output=True, text=True,
+                            env=ENV)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert not leftover.exists() and validate_cache(cache) == []

@@ -38,6 +38,7 @@ from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from lerobot_saivla.robot.camera import roi_confidence
 from lerobot_saivla.roi import make_roi_step
 from lerobot_saivla.utils.dataset import dataset_fingerprint, fingerprint_differences, load_saivla_meta
+from lerobot_saivla.utils.locks import exclusive_writer
 
 logger = logging.getLogger(__name__)
 
@@ -84,7 +85,19 @@ def build_cache(
 ) -> dict:
     """Build (or resume) the cache of a LeRobotDataset for the Cerebrum of ``config`` (a `SaiVLAConfig`) in
     ``output``; returns the (shard) manifest. ``dataset_root`` is a local dataset folder; None loads ``repo_id``
-    from the Hugging Face Hub (or its local cache)."""
+    from the Hugging Face Hub (or its local cache). One writer per manifest: a second build of the same cache (or
+    shard) while one runs is refused (`utils.locks.exclusive_writer`); shards of one cache build side by side."""
+    manifest_name = MANIFEST if num_shards == 1 else shard_manifest_name(shard_index, num_shards)
+    with exclusive_writer(Path(output) / manifest_name, "saivla cache build"):
+        return _build_cache(config, dataset_root, output, repo_id=repo_id, every_frame=every_frame,
+                            variants=variants, batch_size=batch_size, num_shards=num_shards,
+                            shard_index=shard_index, device=device, progress=progress)  # fmt: skip
+
+
+def _build_cache(
+    config, dataset_root, output, *, repo_id, every_frame, variants, batch_size, num_shards, shard_index, device,
+    progress,
+) -> dict:  # fmt: skip
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -95,6 +108,11 @@ def build_cache(
     output = Path(output)
     if dataset_root is None and repo_id is None:
         raise ValueError("Give the dataset as a local folder (dataset_root) or a Hub repo id (repo_id).")
+    if dataset_root is not None and not (Path(dataset_root) / "meta" / "info.json").is_file():
+        raise FileNotFoundError(  # LeRobot would look for it on the Hub and report an offline or network error
+            f"--dataset-root {dataset_root} is not a LeRobotDataset folder (no meta/info.json there). Give the folder "
+            "`saivla generate` / `lerobot-record` wrote, or --repo-id alone for a Hub dataset."
+        )
     repo_id = repo_id or f"local/{Path(dataset_root).name}"
     dataset = LeRobotDataset(repo_id, root=dataset_root)
     dataset_root = Path(dataset.root)

@@ -8,15 +8,19 @@
         call_frames    (C,) int64             frame index (within the episode) of each Cerebrum call
         variant_seeds  (C, V) int64           prompt-augmentation seed of each variant (-1: canonical)
 
-Every file is written to a temp file in the same folder and renamed, so a killed run leaves only whole files;
-the manifest is rewritten after every episode, so a restarted run skips what is done.
+Every file is written to a temp file in the same folder and renamed, so a killed run leaves only whole files (and
+perhaps a ``.*.tmp`` file, which ``saivla cache validate --clean`` removes); the manifest is rewritten after every
+episode, so a restarted run skips what is done. Readers check each episode file's SHA-256 against the manifest the
+first time they load it.
 """
 
 from __future__ import annotations
 
 import bisect
 import hashlib
+import io
 import json
+import zipfile
 from collections import OrderedDict
 from datetime import UTC, datetime
 from pathlib import Path
@@ -157,6 +161,7 @@ class CacheReader:
         self.max_episodes = max_episodes
         self.max_bytes = max_bytes
         self._loaded_bytes = 0
+        self._verified: set[int] = set()  # episodes whose file matched its manifest checksum
         self.num_layers = len(self.manifest["identity"]["layers"])
 
     @property
@@ -171,8 +176,22 @@ class CacheReader:
         path = self.cache_dir / entry["file"]
         if not path.exists():
             raise CacheError(f"Cache file {path} is missing; validate the cache (`saivla cache validate`).")
-        with np.load(path) as data:
-            arrays = {name: data[name] for name in data.files}
+        blob = path.read_bytes()
+        if key not in self._verified:  # once per file and process: ~1 ms for an episode's ~0.5 MB
+            digest = hashlib.sha256(blob).hexdigest()
+            if digest != entry["sha256"]:
+                raise CacheError(
+                    f"Cache file {path} has SHA-256 {digest[:16]}…, its manifest {entry['sha256'][:16]}…: it was "
+                    "replaced or damaged after the build. Rerun `saivla cache build` with the build's arguments (it "
+                    f"rebuilds every file that does not match the manifest); `saivla cache validate {self.cache_dir}` "
+                    "lists every such file."
+                )
+            self._verified.add(key)
+        try:
+            with np.load(io.BytesIO(blob)) as data:
+                arrays = {name: data[name] for name in data.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+            raise CacheError(f"Cache file {path} is unreadable ({type(error).__name__}: {error}).") from error
         self._loaded[key] = arrays
         self._loaded_bytes += sum(array.nbytes for array in arrays.values())
         while len(self._loaded) > 1 and (len(self._loaded) > self.max_episodes or self._loaded_bytes > self.max_bytes):

@@ -1,5 +1,6 @@
 """Integrity check of a Stage-A cache: versions, version hash, manifest checksum, timestamps, every episode
-file's presence, checksum, arrays, shapes, dtypes and NaN / inf. Every problem names its file."""
+file's presence, checksum, arrays, shapes, dtypes and NaN / inf, and temporary files a killed build left. Every
+problem names its file."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from lerobot_saivla.cache.store import (
     read_manifest,
     sha256_file,
 )
+from lerobot_saivla.utils.locks import LOCK_SUFFIX, held_by_another
 
 
 def _timestamp_problem(value, what: str) -> str | None:
@@ -30,15 +32,38 @@ def _timestamp_problem(value, what: str) -> str | None:
     return None
 
 
-def validate_cache(cache_dir: str | Path, manifest_name: str = MANIFEST) -> list[str]:
-    """All problems found (empty: the cache is sound)."""
+def stale_temporary_files(cache_dir: str | Path, clean: bool = False) -> tuple[list[str], list[Path]]:
+    """(problems, removed) about the ``.*.tmp`` files a build writes before renaming them: a build still running
+    (one of the folder's writer locks held) is a problem and nothing is touched; left by a killed build they are
+    a problem, or with ``clean`` removed."""
+    cache_dir = Path(cache_dir)
+    temporary = sorted(cache_dir.rglob(".*.tmp"))
+    running = [holder for lock in sorted(cache_dir.glob(f".*{LOCK_SUFFIX}"))
+               if (holder := held_by_another(lock, lock_file=lock)) is not None]  # fmt: skip
+    if running:
+        pids = ", ".join(str(holder.get("pid", "?")) for holder in running)
+        return [f"a build is writing this cache now (pid {pids}): validate it once it has finished"], []
+    if not clean:
+        return [f"{file.relative_to(cache_dir)}: temporary file left by a killed build; `saivla cache validate "
+                f"--clean {cache_dir}` removes it" for file in temporary], []  # fmt: skip
+    for file in temporary:
+        file.unlink(missing_ok=True)
+    return [], temporary
+
+
+def validate_cache(cache_dir: str | Path, manifest_name: str = MANIFEST, clean: bool = False) -> list[str]:
+    """All problems found (empty: the cache is sound). ``clean`` removes the temporary files of a killed build
+    (`stale_temporary_files`)."""
     cache_dir = Path(cache_dir)
     path = cache_dir / manifest_name
+    temporary_problems, _ = stale_temporary_files(cache_dir, clean)
+    if temporary_problems and temporary_problems[0].startswith("a build is writing"):
+        return temporary_problems
     try:
         manifest = read_manifest(path)
     except CacheError as error:
-        return [str(error)]
-    problems = []
+        return [str(error), *temporary_problems]
+    problems = list(temporary_problems)
     name = path.name
     if manifest.get("format_version") != CACHE_FORMAT_VERSION:
         problems.append(f"{name}: format_version {manifest.get('format_version')!r} ≠ {CACHE_FORMAT_VERSION}")

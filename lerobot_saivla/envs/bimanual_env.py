@@ -99,6 +99,17 @@ GUARD_BISECTIONS = 8  # the workspace guard keeps 1 - 2⁻⁸ of an arm's step a
 DEFAULT_IMAGE_SIZE = (800, 1028)  # (H, W): the paper's main view, captured at 1028x800
 
 
+IMAGE_SIDE_RANGE = (16, 1028)
+"""Pixels per side a rendered view may have."""
+
+
+def check_image_size(size, what: str) -> None:
+    """Raise a ValueError naming ``what`` unless ``size`` is (height, width) within `IMAGE_SIDE_RANGE`."""
+    low, high = IMAGE_SIDE_RANGE
+    if len(size) != 2 or not all(low <= int(side) <= high for side in size):
+        raise ValueError(f"{what} size must be (height, width), {low}..{high} pixels per side; got {tuple(size)}.")
+
+
 class SaiVLABimanualEnv(gym.Env):
     """The bimanual tabletop env for one task of a suite (see `lerobot_saivla.envs.tasks`).
 
@@ -142,10 +153,7 @@ class SaiVLABimanualEnv(gym.Env):
                 f"{action_mode!r}."
             )
         self.action_mode = action_mode
-        if not (16 <= observation_height <= 1028 and 16 <= observation_width <= 1028):
-            raise ValueError(
-                f"Main view size must be within 16..1028 pixels per side, got {observation_height}x{observation_width}."
-            )
+        check_image_size((observation_height, observation_width), "Main view")
         self.spec_task: TaskSpec = get_task(task, task_id)
         self.suite, self.task_id = task, task_id
         self.image_size = (observation_height, observation_width)
@@ -154,6 +162,7 @@ class SaiVLABimanualEnv(gym.Env):
         self.invalid_action = invalid_action
         self.render_mode = render_mode
         self.roi_visibility = roi_visibility
+        self._needs_reset = True  # gym.make's OrderEnforcing wrapper says so too; a directly built env needs this
         self.environment_state = environment_state
         if environment_state and self.spec_task.obj is None:
             raise ValueError(
@@ -274,6 +283,7 @@ class SaiVLABimanualEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self._needs_reset = False
         mujoco = self._mujoco
         mujoco.mj_resetDataKeyframe(self.model, self.data, self.index.home_key)
         task = self.spec_task
@@ -303,6 +313,11 @@ class SaiVLABimanualEnv(gym.Env):
         return self._observation(), info
 
     def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError(
+                f"{type(self).__name__}.step() was called before reset(): call env.reset(seed=...) first "
+                "(Gymnasium's API: an episode starts with reset)."
+            )
         flags = {"action_clamped": False, "action_rejected": False, "workspace_violation": False,
                  "safety_clamped": False, "hand_saturated": False,
                  "joint_limit_clamped": np.zeros(ACTION_DIM, dtype=bool),

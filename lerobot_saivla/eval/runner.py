@@ -37,6 +37,7 @@ from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS, STATE_NAMES,
 from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
 from lerobot_saivla.rollout import run_episodes, stack_observations
 from lerobot_saivla.utils.io import atomic_write, atomic_write_json
+from lerobot_saivla.utils.locks import exclusive_writer
 
 logger = logging.getLogger(__name__)
 
@@ -70,6 +71,10 @@ class EvalConfig:
         if self.runs < 1 or self.episodes < 1 or self.batch_size < 1:
             raise ValueError(f"runs, episodes and batch_size must be ≥ 1, got {self.runs}, {self.episodes}, "
                              f"{self.batch_size}.")  # fmt: skip
+        if self.episode_length is not None and self.episode_length < 1:
+            raise ValueError(
+                f"episode_length must be ≥ 1 step, got {self.episode_length}; leave it unset for the task's horizon."
+            )
         if self.seed + 1000 * self.runs + self.episodes >= EVAL_SEED_LIMIT:
             raise ValueError(f"Evaluation seeds must stay below {EVAL_SEED_LIMIT} (the generators' range).")
 
@@ -136,16 +141,30 @@ def load_policy(config: EvalConfig, env_config):
     return policy, preprocessor, postprocessor, env_pre, env_post
 
 
+def episode_key(record: dict) -> tuple:
+    """What identifies an evaluated episode: (suite, task id, run, episode)."""
+    return record.get("suite"), record.get("task_id"), record.get("run"), record.get("episode")
+
+
 def read_episodes(path: Path) -> list[dict]:
-    """The finished episodes, dropping a last line cut by a kill (that episode is evaluated again)."""
+    """The finished episodes, each once: a last line cut by a kill is dropped (that episode is evaluated again), and
+    an episode recorded twice (by two evaluations that wrote one folder before it had a writer lock) counts once."""
     if not path.exists():
         return []
-    records = []
+    records, seen, repeated = [], set(), 0
     for line in path.read_text().splitlines():
         try:
-            records.append(json.loads(line))
+            record = json.loads(line)
         except json.JSONDecodeError:
             logger.warning("Ignoring a damaged line of %s (an interrupted write): %.60s", path, line)
+            continue
+        if episode_key(record) in seen:
+            repeated += 1
+            continue
+        seen.add(episode_key(record))
+        records.append(record)
+    if repeated:
+        logger.warning("%s records %d episodes more than once; each counts once (the first record).", path, repeated)
     return records
 
 
@@ -329,14 +348,20 @@ def rollout_batch(
 
 
 def evaluate(config: EvalConfig, progress: bool = True) -> dict:
-    """Run (or resume) the evaluation and write its reports; returns the results dict."""
+    """Run (or resume) the evaluation and write its reports; returns the results dict. One writer per output folder:
+    a second evaluation into a folder another one is writing is refused (`utils.locks.exclusive_writer`)."""
+    with exclusive_writer(config.output_dir, "saivla eval"):
+        return _evaluate(config, progress)
+
+
+def _evaluate(config: EvalConfig, progress: bool) -> dict:
     from tqdm import tqdm
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     config.output_dir.mkdir(parents=True, exist_ok=True)
     episodes_path = config.output_dir / EPISODES_FILE
     _check_settings(config)
-    done = {(r["suite"], r["task_id"], r["run"], r["episode"]) for r in _repair(episodes_path)}
+    done = {episode_key(r) for r in _repair(episodes_path)}
     action_mode = checkpoint_action_mode(config)  # the envs act in the checkpoint's action layout
     env_config = SaiVLABimanualEnvConfig(
         task=",".join(config.suites), observation_height=config.image_size[0],

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv, check_image_size
 from lerobot_saivla.envs.configs import EVAL_SEED_LIMIT
 from lerobot_saivla.envs.expert import ScriptedExpert
 from lerobot_saivla.envs.rerun_view import save_episode_recording
@@ -45,6 +45,7 @@ from lerobot_saivla.recording.saivla_sim import motor_names
 from lerobot_saivla.robot.model import ACTION_DIM, ACTION_MODES, ENVIRONMENT_STATE_NAMES, STATE_NAMES
 from lerobot_saivla.rollout import run_episodes
 from lerobot_saivla.utils.dataset import SIM_ROBOT_TYPE, load_saivla_meta, write_saivla_meta
+from lerobot_saivla.utils.locks import exclusive_writer
 
 logger = logging.getLogger(__name__)
 
@@ -103,6 +104,9 @@ class GeneratorConfig:
                 raise ValueError(f"Episode counts must be ≥ 1, got {count} for {name}.")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
+        check_image_size(self.image_size, "--image-size: the main view")  # before any file is written
+        if self.wrist_cameras:
+            check_image_size((self.wrist_size, self.wrist_size), "--wrist-size: the wrist view")
         for suite, ids in self.tasks.items():
             if suite not in TASKS:
                 raise ValueError(f"Unknown suite {suite!r}; expected one of {list(TASKS)}.")
@@ -340,7 +344,13 @@ def _stratified_splits(episodes: list[dict], val_fraction: float) -> dict[str, l
 
 
 def generate_dataset(config: GeneratorConfig, command: str = "") -> dict:
-    """Write the dataset; returns the meta it wrote (with ``generator`` statistics)."""
+    """Write the dataset; returns the meta it wrote (with ``generator`` statistics). One writer per dataset folder: a
+    second generator on a folder another one is writing is refused (`utils.locks.exclusive_writer`)."""
+    with exclusive_writer(config.root, "saivla generate"):
+        return _generate_dataset(config, command)
+
+
+def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 

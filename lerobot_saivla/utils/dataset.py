@@ -148,6 +148,17 @@ def load_episode_columns(dataset, keys: Sequence[str]) -> dict[str, list[torch.T
     return episodes
 
 
+def read_json(path: Path) -> dict:
+    """A JSON file's content; a damaged file (cut by a kill, edited by hand) raises an error that names it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(
+            f"{path} is not valid JSON ({error}): the file is damaged (cut short by a killed writer, or edited). "
+            "Restore it from a copy, or rebuild it (`saivla meta rebuild <dataset>` for meta/saivla.json)."
+        ) from error
+
+
 def write_saivla_meta(root: str | Path, meta: dict) -> Path:
     """Write (replace) ``<root>/meta/saivla.json``; returns its path."""
     path = Path(root) / SAIVLA_META_FILE
@@ -161,7 +172,7 @@ def load_sim_meta(root: str | Path) -> dict | None:
     files only), which then trains without ROIs and with default prompts unless ``saivla meta rebuild`` restores it."""
     meta = load_saivla_meta(root)
     info = Path(root) / "meta" / "info.json"
-    if meta is None and info.is_file() and json.loads(info.read_text()).get("robot_type") == SIM_ROBOT_TYPE:
+    if meta is None and info.is_file() and read_json(info).get("robot_type") == SIM_ROBOT_TYPE:
         logger.warning(
             "%s was recorded by the sim but has no meta/saivla.json (LeRobot's edit tools do not copy it): the wrist "
             "ROIs are off and the prompts default to the task strings. `saivla meta rebuild %s` rebuilds it from the "
@@ -177,7 +188,7 @@ def load_saivla_meta(root: str | Path) -> dict | None:
     path = Path(root) / SAIVLA_META_FILE
     if not path.exists():
         return None
-    meta = json.loads(path.read_text())
+    meta = read_json(path)
     if meta.get("version") != SAIVLA_META_VERSION:
         raise ValueError(
             f"{path} has SaiVLA meta version {meta.get('version')!r}; this lerobot_saivla reads version "
