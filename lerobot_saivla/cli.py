@@ -120,6 +120,8 @@ def _add_generate_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--keep-failures", action="store_true", help="Also write demonstrations that failed.")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="Simulation processes.")
     parser.add_argument("--resume", action="store_true", help="Continue an interrupted or smaller dataset.")
+    parser.add_argument("--durable-every", type=int, default=10,
+                        help="Finalize every N episodes: what a kill keeps (--resume goes on from there).")  # fmt: skip
     parser.add_argument("--rerun", type=Path, default=None, help="Save a Rerun .rrd of the first episode written.")
     parser.add_argument("--push-deg", type=float, default=0.0,
                         help="DART-style pushes: std (degrees) of each arm joint's push; the expert recovers and its "
@@ -168,6 +170,7 @@ def _run_generate(args: argparse.Namespace) -> int:
         keep_failures=args.keep_failures,
         workers=args.workers,
         resume=args.resume,
+        durable_every=args.durable_every,
         rerun_path=args.rerun,
         push_deg=args.push_deg,
         push_every=args.push_every,

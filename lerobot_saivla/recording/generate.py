@@ -27,6 +27,8 @@ import logging
 import math
 import multiprocessing
 import os
+import signal
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -40,6 +42,7 @@ from lerobot_saivla.envs.expert import ScriptedExpert
 from lerobot_saivla.envs.rerun_view import save_episode_recording
 from lerobot_saivla.envs.tasks import TASKS
 from lerobot_saivla.eval.runner import PolicyDriver, check_policy_path
+from lerobot_saivla.recording.durable import restore_durable_point, save_durable_point
 from lerobot_saivla.recording.meta import base_meta
 from lerobot_saivla.recording.saivla_sim import motor_names
 from lerobot_saivla.robot.model import ACTION_DIM, ACTION_MODES, ENVIRONMENT_STATE_NAMES, STATE_NAMES
@@ -82,6 +85,7 @@ class GeneratorConfig:
     takeover_policy: str | None = None  # a checkpoint that drives each episode first; the expert's recovery is kept
     takeover_steps: tuple[int, int] = (20, 160)  # the policy's share of an episode: uniform in [lo, hi] steps
     action_mode: str = "joint"  # "end_effector": record grasp-centre poses (`SaiVLABimanualEnv` action_mode)
+    durable_every: int = 10  # finalize and record a durable point every this many episodes (what kill -9 keeps)
 
     @property
     def takeover(self) -> tuple[str, int, int] | None:
@@ -104,6 +108,8 @@ class GeneratorConfig:
                 raise ValueError(f"Episode counts must be ≥ 1, got {count} for {name}.")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
+        if self.durable_every < 1:
+            raise ValueError(f"durable_every must be ≥ 1 episode, got {self.durable_every}.")
         check_image_size(self.image_size, "--image-size: the main view")  # before any file is written
         if self.wrist_cameras:
             check_image_size((self.wrist_size, self.wrist_size), "--wrist-size: the wrist view")
@@ -362,9 +368,16 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
         config.environment_state,
         config.action_mode,
     )
+    if config.resume and config.root.exists():
+        restore_durable_point(config.root)  # a killed run's partial episodes and totals are dropped
     meta = load_saivla_meta(config.root) if config.resume and config.root.exists() else None
     if config.resume and config.root.exists():
         dataset = LeRobotDataset.resume(config.repo_id, root=config.root)
+        if meta is None and dataset.meta.total_episodes:
+            raise ValueError(
+                f"{config.root} holds {dataset.meta.total_episodes} episodes but no meta/saivla.json, which records "
+                "their seeds: a resume could record a seed twice. Restore the meta file, or write a new --root."
+            )
         recorded_width = tuple(dataset.meta.features.get("action", {}).get("shape", ()))  # 16 joint / 14 EE
         if dataset.meta.features.keys() - {"timestamp", "frame_index", "episode_index", "index", "task_index"} != (
             features.keys()
@@ -392,6 +405,7 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
             "dataset written by saivla generate, or write a new --root."
         )
     meta = {"tasks": {}, "episodes": [], **(meta or {})}
+    previous_generator = dict(meta.get("generator", {}))  # this run's statistics add to the earlier runs'
     episodes: list[dict] = meta["episodes"]
     used = {(e["suite"], e["task_id"], e["seed"]) for e in episodes}
     stats = {"attempts": 0, "failures": 0, "skipped_duplicate_seeds": 0, "policy_ended": 0}
@@ -416,12 +430,25 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
     start = time.perf_counter()
     sim_meta = None
     interrupted = False
+    since_durable = 0
     progress = tqdm(total=total, desc="episodes", unit="ep")
+
+    def durable_point(dataset, interrupted: bool = False):
+        """Finalize, write the meta file and record the durable point (`recording.durable`)."""
+        dataset.finalize()
+        if sim_meta is not None or meta.get("camera_calibration"):
+            _update_meta(meta, config, sim_meta, stats, previous_generator, time.perf_counter() - start, command,
+                         interrupted)  # fmt: skip
+            write_saivla_meta(config.root, meta)
+        save_durable_point(config.root)
+
     try:
         # Spawned workers (fork is unsafe in a process with threads, such as LeRobot's image writers); one
         # worker runs in this process.
         pool = (
-            ProcessPoolExecutor(max_workers=config.workers, mp_context=multiprocessing.get_context("spawn"))
+            ProcessPoolExecutor(
+                max_workers=config.workers, mp_context=multiprocessing.get_context("spawn"), initializer=end_with_parent
+            )
             if config.workers > 1
             else None
         )
@@ -460,32 +487,49 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
                             save_episode_recording(config.rerun_path, result, result["meta"]["camera_calibration"])
                         written += 1
                         progress.update(1)
+                        since_durable += 1
+                        if since_durable >= config.durable_every:  # what a kill -9 after this point keeps
+                            durable_point(dataset)
+                            dataset = LeRobotDataset.resume(config.repo_id, root=config.root)
+                            since_durable = 0
     except KeyboardInterrupt:
         interrupted = True
         logger.warning("Interrupted: keeping the %d finished episodes; rerun with --resume to continue.", len(episodes))
     finally:
         progress.close()
-        dataset.finalize()
-        if sim_meta is not None or meta.get("camera_calibration"):
-            meta.update({k: v for k, v in (sim_meta or {}).items() if k != "tasks"})
-            meta["splits"] = _stratified_splits(episodes, config.val_fraction)
-            previous = meta.get("generator", {})
-            meta["generator"] = {
-                "command": command,
-                "wall_s": previous.get("wall_s", 0.0) + time.perf_counter() - start,
-                "attempts": previous.get("attempts", 0) + stats["attempts"],
-                "failures": previous.get("failures", 0) + stats["failures"],
-                "skipped_duplicate_seeds": stats["skipped_duplicate_seeds"],
-                "kept_failures": config.keep_failures,
-                "perturbation": _perturbation_meta(config),
-                "takeover": _takeover_meta(config, stats["policy_ended"]),
-                "interrupted": interrupted,
-            }
-            meta["teleoperation"] = {"source": "scripted_expert (saivla generate)", "rate_hz": 20}
-            write_saivla_meta(config.root, meta)
+        durable_point(dataset, interrupted)
     if interrupted:
         raise KeyboardInterrupt
     return meta
+
+
+def _update_meta(meta: dict, config: GeneratorConfig, sim_meta: dict | None, stats: dict, previous: dict,
+                 elapsed_s: float, command: str, interrupted: bool) -> None:  # fmt: skip
+    """The meta file's sim fields, splits and generator statistics (this run's added to ``previous`` runs')."""
+    meta.update({k: v for k, v in (sim_meta or {}).items() if k != "tasks"})
+    meta["splits"] = _stratified_splits(meta["episodes"], config.val_fraction)
+    meta["generator"] = {
+        "command": command,
+        "wall_s": previous.get("wall_s", 0.0) + elapsed_s,
+        "attempts": previous.get("attempts", 0) + stats["attempts"],
+        "failures": previous.get("failures", 0) + stats["failures"],
+        "skipped_duplicate_seeds": stats["skipped_duplicate_seeds"],
+        "kept_failures": config.keep_failures,
+        "perturbation": _perturbation_meta(config),
+        "takeover": _takeover_meta(config, stats["policy_ended"]),
+        "interrupted": interrupted,
+        "durable_every": config.durable_every,
+    }
+    meta["teleoperation"] = {"source": "scripted_expert (saivla generate)", "rate_hz": 20}
+
+
+def end_with_parent() -> None:
+    """Worker initializer: the kernel kills this worker when the generator dies, ``kill -9`` included (Linux's
+    PR_SET_PDEATHSIG; elsewhere the pool's own shutdown applies)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
 
 
 def _perturbation_meta(config: GeneratorConfig) -> dict | None:

@@ -1,0 +1,102 @@
+"""`saivla generate` killed with SIGKILL (issue: crash safety, item 1): every episode finished before the last
+durable point (``--durable-every``) is kept, partial ones are dropped, ``--resume`` after any kill yields a dataset
+that loads with no seed recorded twice, and the simulation workers die with the generator."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from lerobot_saivla.recording.durable import DURABLE_FILE
+
+SAIVLA = str(Path(sys.executable).parent / "saivla")
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+EPISODES = 5
+
+
+def _command(root: Path, *extra: str) -> list[str]:
+    return [SAIVLA, "generate", "--root", str(root), "--repo-id", "local/killed", "--tasks", "move_by_distance:2",
+            "--episodes-per-task", str(EPISODES), "--image-size", "32", "32", "--durable-every", "2",
+            *extra]  # fmt: skip
+
+
+def _durable_episodes(root: Path) -> int:
+    try:
+        return json.loads((root / DURABLE_FILE).read_text())["total_episodes"]
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def _children(pid: int) -> list[int]:
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            children.append(int(stat.parent.name))
+    return children
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _run_and_kill(command: list[str], root: Path, kill_after_durable: int) -> list[int]:
+    """Start ``command``, SIGKILL it once its durable point holds ``kill_after_durable`` episodes and the next
+    episode has begun; returns the worker pids it had."""
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    workers: set[int] = set()
+    try:
+        while _durable_episodes(root) < kill_after_durable:
+            assert process.poll() is None, "the generator ended before the kill point"
+            workers |= {child for child in _children(process.pid) if _alive(child)}
+            time.sleep(0.2)
+        time.sleep(1.0)  # into the next episode: a partial one for the kill to cut
+        workers |= {child for child in _children(process.pid) if _alive(child)}
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=60)
+    return sorted(workers)
+
+
+@pytest.mark.integration
+def test_kill_9_during_generate_and_during_resume_loses_nothing_finished(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "data"
+    workers = _run_and_kill(_command(root, "--workers", "2"), root, kill_after_durable=2)
+    for _ in range(100):  # the kernel delivers the workers' death signal asynchronously
+        if not any(_alive(pid) for pid in workers):
+            break
+        time.sleep(0.1)
+    assert workers and not any(_alive(pid) for pid in workers), "workers outlived the killed generator"
+
+    _run_and_kill(_command(root, "--workers", "1", "--resume"), root, kill_after_durable=4)  # killed while resuming
+    kept = _durable_episodes(root)
+    assert kept >= 4
+    result = subprocess.run(_command(root, "--workers", "1", "--resume"), capture_output=True, text=True, env=ENV,
+                            timeout=900)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+
+    dataset = LeRobotDataset("local/killed", root=root)
+    meta = json.loads((root / "meta" / "saivla.json").read_text())
+    assert dataset.meta.total_episodes == len(meta["episodes"]) == EPISODES
+    seeds = [episode["seed"] for episode in meta["episodes"]]
+    assert len(set(seeds)) == EPISODES  # no seed recorded twice
+    assert [episode["episode_index"] for episode in meta["episodes"]] == list(range(EPISODES))
+    assert dataset.meta.total_frames == len(dataset) == sum(episode["length"] for episode in meta["episodes"])
+    assert len(dataset.hf_dataset.unique("episode_index")) == EPISODES
+    frame = dataset[len(dataset) - 1]
+    assert frame["observation.images.main"].shape == (3, 32, 32)
+    assert sorted(i for split in meta["splits"].values() for i in split) == list(range(EPISODES))  # one split each
