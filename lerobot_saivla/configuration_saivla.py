@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,8 @@ DEFAULT_CEREBRUM_ID = "Qwen/Qwen3-VL-2B-Instruct"
 """Real default for users (the paper uses Qwen-VL 8B; 4B/32B in scaling studies). Needs the Hub or a local copy."""
 
 _DTYPE_NAMES = ("float32", "float16", "bfloat16")
+
+logger = logging.getLogger(__name__)
 
 
 ACTION_QUERY_LAYOUTS = ("per_dimension", "per_step")
@@ -283,6 +286,15 @@ class SaiVLAConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        try:
+            self._validate()
+        except (TypeError, ValueError) as error:
+            # draccus (lerobot-train's parser) reports only "Couldn't instantiate class SaiVLAConfig": say why.
+            logger.error("Invalid saivla policy config: %s", error)
+            raise
+
+    def _validate(self) -> None:
+        """Every field's check; `__post_init__` runs it."""
         self._check_positive(
             "chunk_size",
             "n_action_steps",

@@ -64,3 +64,18 @@ def test_a_damaged_meta_file_is_named(tmp_path):
     (tmp_path / "meta" / "info.json").write_text('{"robot_type": "saivla_s')
     with pytest.raises(ValueError, match=r"info\.json is not valid JSON"):
         load_sim_meta(tmp_path)
+
+
+def test_lerobot_train_shows_why_the_saivla_config_is_invalid(tmp_path):
+    """draccus reports "Couldn't instantiate class SaiVLAConfig" only; the config's own check is logged above it."""
+    from benchmarks.robot_units import make_family_dataset
+
+    root = make_family_dataset(tmp_path / "so", "so101", "degrees", num_episodes=1, episode_length=20).root
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=saivla", "--policy.image_size=[30,30]",
+         "--policy.push_to_hub=false", "--dataset.repo_id=local/so", f"--dataset.root={root}",
+         f"--output_dir={tmp_path / 'out'}", "--steps=1"],
+        capture_output=True, text=True, env={**ENV, "WANDB_MODE": "disabled"}, timeout=600,
+    )  # fmt: skip
+    assert result.returncode != 0
+    assert "Invalid saivla policy config: `image_size` must be a multiple of `patch_size`" in result.stderr
