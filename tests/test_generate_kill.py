@@ -100,3 +100,34 @@ def test_kill_9_during_generate_and_during_resume_loses_nothing_finished(tmp_pat
     frame = dataset[len(dataset) - 1]
     assert frame["observation.images.main"].shape == (3, 32, 32)
     assert sorted(i for split in meta["splits"].values() for i in split) == list(range(EPISODES))  # one split each
+
+
+@pytest.mark.integration
+def test_a_kill_before_the_first_episode_resumes_from_the_empty_dataset(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "data"
+    command = [SAIVLA, "generate", "--root", str(root), "--repo-id", "local/early", "--tasks", "move_by_distance:2",
+               "--episodes-per-task", "2", "--image-size", "32", "32", "--workers", "1"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    try:
+        while not (root / DURABLE_FILE).is_file():  # recorded right after LeRobot created the folder
+            assert process.poll() is None
+            time.sleep(0.1)
+        time.sleep(2.0)  # inside the first episode
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=60)
+    assert _durable_episodes(root) == 0
+    result = subprocess.run([*command, "--resume"], capture_output=True, text=True, env=ENV, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert LeRobotDataset("local/early", root=root).meta.total_episodes == 2
+
+
+def test_a_folder_killed_while_being_created_is_refused_with_what_to_do(tmp_path):
+    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
+
+    root = tmp_path / "data"
+    (root / "meta").mkdir(parents=True)  # LeRobot had made the folder, not yet meta/info.json
+    with pytest.raises(ValueError, match=r"no meta/info\.json: a generator was killed .* without --resume"):
+        generate_dataset(GeneratorConfig(root=root, resume=True, episodes_per_task=1, image_size=(32, 32)))

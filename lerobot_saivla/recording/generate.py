@@ -369,6 +369,11 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
         config.action_mode,
     )
     if config.resume and config.root.exists():
+        if not (config.root / "meta" / "info.json").is_file():
+            raise ValueError(
+                f"{config.root} has no meta/info.json: a generator was killed while creating it, before its first "
+                "episode. Delete the folder and run again without --resume."
+            )
         restore_durable_point(config.root)  # a killed run's partial episodes and totals are dropped
     meta = load_saivla_meta(config.root) if config.resume and config.root.exists() else None
     if config.resume and config.root.exists():
@@ -391,6 +396,7 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
         dataset = LeRobotDataset.create(
             config.repo_id, 20, features, root=config.root, robot_type=SIM_ROBOT_TYPE, use_videos=config.video
         )
+        save_durable_point(config.root)  # the empty dataset: a kill before the first durable point resumes from it
     recorded = (meta or {}).get("generator", {}).get("perturbation")
     if meta and meta.get("episodes") and recorded != _perturbation_meta(config):
         raise ValueError(
