@@ -77,12 +77,13 @@ def _fingerprint(dataset_meta) -> dict | None:
     return dataset_fingerprint(dataset_metadata(dataset_meta))
 
 
-def forget_other_datasets_calibration(config: SaiVLAConfig, dataset_meta=None) -> bool:
+def forget_other_datasets_calibration(config: SaiVLAConfig, dataset_meta=None, fingerprint: dict | None = None) -> bool:
     """Unset ``tokenizer_calibration``, ``prompt_fields`` and ``roi_calibration`` when ``config`` was calibrated on
     another dataset than ``dataset_meta`` (its ``calibration_dataset`` fingerprint differs): a checkpoint fine-tuned
     on a new dataset is then recalibrated on it, unless ``keep_calibration``. Returns whether it unset them. The
-    Stage-A cache build calls it too, so the cache sees the prompts and ROIs the fine-tuned policy will."""
-    recorded, current = config.calibration_dataset, _fingerprint(dataset_meta)
+    Stage-A cache build calls it too, so the cache sees the prompts and ROIs the fine-tuned policy will.
+    ``fingerprint``: the dataset's, when the caller has computed it already."""
+    recorded, current = config.calibration_dataset, fingerprint or _fingerprint(dataset_meta)
     if recorded is None or current is None:
         return False
     differences = fingerprint_differences(recorded.get("fingerprint"), current)
@@ -114,11 +115,12 @@ def calibrate_config(config: SaiVLAConfig, dataset_meta=None) -> SaiVLAConfig:
     those of another dataset (`forget_other_datasets_calibration`). Returns ``config``, modified.
 
     Needs the config's features (LeRobot's `make_policy` sets them from the dataset)."""
-    forget_other_datasets_calibration(config, dataset_meta)
+    fingerprint = _fingerprint(dataset_meta)
+    forget_other_datasets_calibration(config, dataset_meta, fingerprint)
     root = _dataset_root(dataset_meta)
     if config.tokenizer_calibration is None:
         config.tokenizer_calibration = calibrate_tokenizer(config, dataset_meta).to_dict()
-        if (fingerprint := _fingerprint(dataset_meta)) is not None:
+        if fingerprint is not None:
             config.calibration_dataset = {"repo_id": str(dataset_meta.repo_id), "fingerprint": fingerprint}
     if config.ema_alpha is None:
         config.ema_alpha = default_ema_alpha(config.tokenizer_calibration["dim_kinds"])

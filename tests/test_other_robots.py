@@ -22,7 +22,8 @@ from tests.tiny_models import TINY_POLICY_OVERRIDES, tiny_config_for
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
-CASES = [("so101", "degrees"), ("so101", "range_100"), ("bi_so", "degrees"), ("aloha", "radians")]
+CASES = [("so101", "degrees"), ("so101", "range_100"), ("bi_so", "degrees"), ("bi_so", "range_100"),
+         ("aloha", "radians")]  # fmt: skip
 
 
 @pytest.fixture(scope="module")

@@ -116,7 +116,8 @@ def _build_cache(
     repo_id = repo_id or f"local/{Path(dataset_root).name}"
     dataset = LeRobotDataset(repo_id, root=dataset_root)
     dataset_root = Path(dataset.root)
-    forget_other_datasets_calibration(config, dataset.meta)  # a checkpoint's config, fine-tuned on this dataset
+    fingerprint = dataset_fingerprint(dataset.meta)
+    forget_other_datasets_calibration(config, dataset.meta, fingerprint)  # a checkpoint's config, fine-tuned here
     calibrate_from_meta(config, dataset_root, dataset.meta.camera_keys[0])  # as the policy's calibration does
     image_keys = resolve_cerebrum_image_keys(config, list(dataset.meta.camera_keys))
     identity = cache_identity(config, image_keys, every_frame=every_frame)
@@ -124,7 +125,6 @@ def _build_cache(
 
     manifest_path = output / (MANIFEST if num_shards == 1 else shard_manifest_name(shard_index, num_shards))
     episodes_meta = dataset.meta.episodes
-    fingerprint = dataset_fingerprint(dataset.meta)
     manifest = read_manifest(manifest_path) if manifest_path.exists() else None
     if manifest is not None and manifest.get("version_hash") != version_hash(identity):
         raise CacheError(

@@ -32,23 +32,23 @@ def _timestamp_problem(value, what: str) -> str | None:
     return None
 
 
-def stale_temporary_files(cache_dir: str | Path, clean: bool = False) -> tuple[list[str], list[Path]]:
-    """(problems, removed) about the ``.*.tmp`` files a build writes before renaming them: a build still running
-    (one of the folder's writer locks held) is a problem and nothing is touched; left by a killed build they are
-    a problem, or with ``clean`` removed."""
+def stale_temporary_files(cache_dir: str | Path, clean: bool = False) -> tuple[list[str], bool]:
+    """(problems, a build is running) about the ``.*.tmp`` files a build writes before renaming them: with a build
+    still running (one of the folder's writer locks held) that is the problem and nothing is touched; left by a
+    killed build they are problems, or with ``clean`` removed."""
     cache_dir = Path(cache_dir)
     temporary = sorted(cache_dir.rglob(".*.tmp"))
     running = [holder for lock in sorted(cache_dir.glob(f".*{LOCK_SUFFIX}"))
                if (holder := held_by_another(lock, lock_file=lock)) is not None]  # fmt: skip
     if running:
         pids = ", ".join(str(holder.get("pid", "?")) for holder in running)
-        return [f"a build is writing this cache now (pid {pids}): validate it once it has finished"], []
+        return [f"a build is writing this cache now (pid {pids}): validate it once it has finished"], True
     if not clean:
         return [f"{file.relative_to(cache_dir)}: temporary file left by a killed build; `saivla cache validate "
-                f"--clean {cache_dir}` removes it" for file in temporary], []  # fmt: skip
+                f"--clean {cache_dir}` removes it" for file in temporary], False  # fmt: skip
     for file in temporary:
         file.unlink(missing_ok=True)
-    return [], temporary
+    return [], False
 
 
 def validate_cache(cache_dir: str | Path, manifest_name: str = MANIFEST, clean: bool = False) -> list[str]:
@@ -56,8 +56,8 @@ def validate_cache(cache_dir: str | Path, manifest_name: str = MANIFEST, clean: 
     (`stale_temporary_files`)."""
     cache_dir = Path(cache_dir)
     path = cache_dir / manifest_name
-    temporary_problems, _ = stale_temporary_files(cache_dir, clean)
-    if temporary_problems and temporary_problems[0].startswith("a build is writing"):
+    temporary_problems, building = stale_temporary_files(cache_dir, clean)
+    if building:
         return temporary_problems
     try:
         manifest = read_manifest(path)

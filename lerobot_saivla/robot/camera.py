@@ -48,7 +48,7 @@ def project_points(points: np.ndarray, calibration: dict) -> tuple[np.ndarray, n
     depth = points @ rotation[2] + translation[2]
     if len(points) == 0:
         return np.zeros((0, 2)), depth
-    distortion = np.asarray(calibration.get("dist") or np.zeros(5), dtype=np.float64)
+    distortion = np.zeros(5) if calibration.get("dist") is None else np.asarray(calibration["dist"], dtype=np.float64)
     rotation_vector, _ = cv2.Rodrigues(rotation)
     uv, _ = cv2.projectPoints(
         points[:, None], rotation_vector, translation, np.asarray(calibration["K"], dtype=np.float64), distortion

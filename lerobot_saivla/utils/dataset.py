@@ -83,12 +83,10 @@ def fingerprint_differences(cached: dict | None, current: dict) -> list[str]:
 def dataset_metadata(dataset) -> LeRobotDatasetMetadata:
     """``dataset`` as a `LeRobotDatasetMetadata` with its episode table: itself, or read from the local dataset folder
     it names (or, for the metadata of a dataset just written, whose table LeRobot does not reload, its folder)."""
-    if hasattr(dataset, "episodes") and hasattr(dataset, "root"):
-        if dataset.episodes is not None or not getattr(dataset, "total_episodes", 0):
-            return dataset
-        dataset = dataset.root  # a dataset just written: LeRobot's writer does not reload its episode table
     if not isinstance(dataset, str | Path):
-        dataset = dataset.root  # metadata-like objects that only know their folder
+        if hasattr(dataset, "episodes") and (dataset.episodes is not None or not dataset.total_episodes):
+            return dataset
+        dataset = dataset.root  # just written (LeRobot's writer does not reload its episode table), or root-only
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     root = Path(dataset)
@@ -115,11 +113,10 @@ def load_episode_columns(dataset, keys: Sequence[str]) -> dict[str, list[torch.T
     root = Path(meta.root)
     if not meta.episodes:
         raise ValueError(f"The dataset {meta.repo_id} at {root} has no episodes (meta/episodes is empty).")
+    ordered = [int(index) for index in meta.episodes["episode_index"]]
     by_file: dict[Path, list[int]] = {}
-    for position in range(len(meta.episodes)):
-        by_file.setdefault(root / meta.get_data_file_path(position), []).append(
-            int(meta.episodes[position]["episode_index"])
-        )
+    for position, episode_index in enumerate(ordered):
+        by_file.setdefault(root / meta.get_data_file_path(position), []).append(episode_index)
     columns = ["episode_index", "frame_index", *keys]
     frames = []
     for file, episode_indices in by_file.items():
@@ -137,7 +134,6 @@ def load_episode_columns(dataset, keys: Sequence[str]) -> dict[str, list[torch.T
             raise KeyError(f"{file} lacks the columns {missing}; it has {schema.names}.")
         table = pq.read_table(file, columns=columns).to_pandas()
         frames.append(table[table["episode_index"].isin(episode_indices)])
-    ordered = [int(meta.episodes[position]["episode_index"]) for position in range(len(meta.episodes))]
     grouped = dict(tuple(pd.concat(frames, ignore_index=True).groupby("episode_index", sort=False)))
     episodes: dict[str, list[torch.Tensor]] = {key: [] for key in keys}
     for episode_index in ordered:
