@@ -62,6 +62,7 @@ from pathlib import Path
 
 from benchmarks.report import BIN, CPU_PRESET, EXPERIMENT_RESULTS, command_line, write_report
 from benchmarks.train_step import NEEDS_CACHE, VARIANTS
+from lerobot_saivla.utils.checkpoints import last_complete_checkpoint
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
@@ -119,8 +120,9 @@ def training_episodes(args) -> list[int] | None:
 
 def train_command(args, name: str, variant: str, seed: int) -> list[str]:
     output = args.work_dir / "train" / name
-    last = output / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    if last.is_file():
+    checkpoint = last_complete_checkpoint(output)
+    if checkpoint is not None:
+        last = checkpoint / "pretrained_model" / "train_config.json"
         # A resumed run would keep its first launch's save_freq: a budget stop loses the steps since its last save.
         return [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true", f"--save_freq={args.save_freq}"]
     command = [str(BIN / "lerobot-train"), *VARIANTS[variant](args), f"--dataset.repo_id={args.repo_id}",
@@ -175,12 +177,14 @@ def prune_checkpoints(output: Path, checkpoint_cpu_s: dict[str, float], keep_eve
     Checkpoints without a recorded CPU time (saved before it was recorded) are left alone. Returns the deleted steps.
     """
     last = _last_step(output)
+    if last is None:  # no complete checkpoint to resume from: delete nothing
+        return []
     recorded = sorted((int(step), cpu) for step, cpu in checkpoint_cpu_s.items())
     keep = set(first_after_each_mark(recorded, keep_every_s))
     deleted, folders = [], _checkpoints(output)
     for step, _ in recorded:
         folder = folders.get(step)
-        if step == last or folder is None:
+        if step >= last or folder is None:
             continue
         if step in keep:
             shutil.rmtree(folder / "training_state", ignore_errors=True)
@@ -191,9 +195,9 @@ def prune_checkpoints(output: Path, checkpoint_cpu_s: dict[str, float], keep_eve
 
 
 def _last_step(output: Path) -> int | None:
-    """Step of the last complete checkpoint: lerobot-train points ``checkpoints/last`` at it once it is saved."""
-    last = output / "checkpoints" / "last"
-    return int(last.resolve().name) if last.is_symlink() and last.resolve().name.isdigit() else None
+    """Step of the last complete checkpoint (`last_complete_checkpoint`)."""
+    checkpoint = last_complete_checkpoint(output)
+    return int(checkpoint.name) if checkpoint is not None else None
 
 
 _STOP = {"requested": False}  # set by SIGTERM: every training stops right after its next checkpoint

@@ -476,6 +476,39 @@ def _run_meta_rebuild(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_resume_train_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "resume-train",
+        help="Print the lerobot-train command that resumes a killed run from its last complete checkpoint.",
+        description="LeRobot saves a checkpoint file by file, then moves checkpoints/last: a kill can leave a "
+        "partial newest checkpoint or no `last` link. This finds the last complete checkpoint of the run in "
+        'OUTPUT_DIR and prints the command that resumes from it: eval "$(saivla resume-train OUTPUT_DIR)".',
+    )
+    parser.add_argument("output_dir", type=Path, help="The run's --output_dir.")
+    parser.set_defaults(handler=_run_resume_train)
+
+
+def _run_resume_train(args: argparse.Namespace) -> int:
+    import shlex
+
+    from lerobot_saivla.utils.checkpoints import last_complete_checkpoint
+
+    if not args.output_dir.is_dir():
+        raise ValueError(f"{args.output_dir} does not exist: no run to resume. Start it with lerobot-train "
+                         f"--output_dir={args.output_dir} ...")  # fmt: skip
+    checkpoint = last_complete_checkpoint(args.output_dir)
+    if checkpoint is None:
+        raise ValueError(
+            f"{args.output_dir} holds no complete checkpoint: the run stopped before its first save finished, so "
+            f"nothing finished is lost. Delete {args.output_dir} and start the training again (lerobot-train refuses "
+            "an existing --output_dir without --resume)."
+        )
+    lerobot_train = Path(sys.executable).parent / "lerobot-train"
+    config = checkpoint / "pretrained_model" / "train_config.json"
+    print(shlex.join([str(lerobot_train), f"--config_path={config}", "--resume=true"]))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="saivla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -490,6 +523,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_rl_parser(subparsers)
     _add_publish_parser(subparsers)
     _add_meta_parser(subparsers)
+    _add_resume_train_parser(subparsers)
     return parser
 
 

@@ -28,6 +28,7 @@ from lerobot_saivla.cache.build import build_cache
 from lerobot_saivla.configuration_saivla import load_policy_preset, preset_path
 from lerobot_saivla.eval.runner import EvalConfig, evaluate, format_mean_std, write_reports
 from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
+from lerobot_saivla.utils.checkpoints import last_complete_checkpoint
 from lerobot_saivla.utils.io import atomic_write, atomic_write_json
 
 STATE_FILE = "demo_state.json"
@@ -219,9 +220,10 @@ def train_command(config: DemoConfig, resume: bool = True) -> list[str]:
     """The `lerobot-train` command of the train stage; with ``resume``, after a kill, the one that continues from
     the last checkpoint."""
     bin_dir = Path(sys.executable).parent
-    if resume and (config.checkpoint / "train_config.json").is_file():
-        return [str(bin_dir / "lerobot-train"), f"--config_path={config.checkpoint / 'train_config.json'}",
-                "--resume=true"]  # fmt: skip
+    checkpoint = last_complete_checkpoint(config.train_dir) if resume else None
+    if checkpoint is not None:
+        return [str(bin_dir / "lerobot-train"),
+                f"--config_path={checkpoint / 'pretrained_model' / 'train_config.json'}", "--resume=true"]  # fmt: skip
     overrides = [
         f"--policy.{key}={json.dumps(value) if isinstance(value, list) else value}".replace(" ", "")
         for key, value in config.policy_overrides.items()

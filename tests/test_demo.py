@@ -11,6 +11,7 @@ import matplotlib.image
 import pytest
 
 from lerobot_saivla.demo import STAGES, DemoConfig, train_command
+from tests.checkpoint_tree import checkpoint_tree
 
 pytestmark = pytest.mark.integration
 
@@ -73,6 +74,9 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint(tmp_path):
     fresh = train_command(config)
     assert fresh[1].startswith("--config_path=") and fresh[1].endswith("policy/saivla_cpu.json")  # the CPU preset
     assert "--policy.cerebrum_cache=" + str(config.cache_dir) in fresh
-    (config.checkpoint).mkdir(parents=True)
-    (config.checkpoint / "train_config.json").write_text("{}")
-    assert train_command(config)[1:] == [f"--config_path={config.checkpoint / 'train_config.json'}", "--resume=true"]
+    checkpoint_tree(config.train_dir, [75], last=None)
+    (config.train_dir / "checkpoints" / "000075" / "training_state" / "training_step.json").unlink()
+    assert train_command(config) == fresh  # killed during its first save: nothing to resume, starts over
+    checkpoint_tree(config.train_dir, [150], last=None)  # killed between LeRobot's unlink and symlink of `last`
+    resumed = config.train_dir / "checkpoints" / "000150" / "pretrained_model" / "train_config.json"
+    assert train_command(config)[1:] == [f"--config_path={resumed}", "--resume=true"]

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.fault_injection import process_alive, process_children
 from lerobot_saivla.recording.durable import DURABLE_FILE
 
 SAIVLA = str(Path(sys.executable).parent / "saivla")
@@ -32,26 +33,6 @@ def _durable_episodes(root: Path) -> int:
         return 0
 
 
-def _children(pid: int) -> list[int]:
-    children = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            children.append(int(stat.parent.name))
-    return children
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def _run_and_kill(command: list[str], root: Path, kill_after_durable: int) -> list[int]:
     """Start ``command``, SIGKILL it once its durable point holds ``kill_after_durable`` episodes and the next
     episode has begun; returns the worker pids it had."""
@@ -60,10 +41,10 @@ def _run_and_kill(command: list[str], root: Path, kill_after_durable: int) -> li
     try:
         while _durable_episodes(root) < kill_after_durable:
             assert process.poll() is None, "the generator ended before the kill point"
-            workers |= {child for child in _children(process.pid) if _alive(child)}
+            workers |= {child for child in process_children(process.pid) if process_alive(child)}
             time.sleep(0.2)
         time.sleep(1.0)  # into the next episode: a partial one for the kill to cut
-        workers |= {child for child in _children(process.pid) if _alive(child)}
+        workers |= {child for child in process_children(process.pid) if process_alive(child)}
     finally:
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=60)
@@ -77,10 +58,10 @@ def test_kill_9_during_generate_and_during_resume_loses_nothing_finished(tmp_pat
     root = tmp_path / "data"
     workers = _run_and_kill(_command(root, "--workers", "2"), root, kill_after_durable=2)
     for _ in range(100):  # the kernel delivers the workers' death signal asynchronously
-        if not any(_alive(pid) for pid in workers):
+        if not any(process_alive(pid) for pid in workers):
             break
         time.sleep(0.1)
-    assert workers and not any(_alive(pid) for pid in workers), "workers outlived the killed generator"
+    assert workers and not any(process_alive(pid) for pid in workers), "workers outlived the killed generator"
 
     _run_and_kill(_command(root, "--workers", "1", "--resume"), root, kill_after_durable=4)  # killed while resuming
     kept = _durable_episodes(root)

@@ -11,23 +11,15 @@ from pathlib import Path
 import pytest
 
 from experiments import train_budget
+from tests.checkpoint_tree import checkpoint_tree
 from tests.tiny_dataset import make_sim_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
 
 
-def _checkpoint_tree(output: Path, steps: list[int], last: int) -> None:
-    """lerobot-train's layout: checkpoints/<step>/{pretrained_model,training_state} and a `last` link."""
-    for step in steps:
-        for part in ("pretrained_model", "training_state"):
-            (output / "checkpoints" / f"{step:06d}" / part).mkdir(parents=True)
-        (output / "checkpoints" / f"{step:06d}" / "pretrained_model" / "config.json").write_text("{}")
-    (output / "checkpoints" / "last").symlink_to(f"{last:06d}")
-
-
 def test_pruning_keeps_the_last_checkpoint_and_the_first_after_each_cpu_mark(tmp_path):
-    _checkpoint_tree(tmp_path, [50, 100, 150, 200, 250, 300], last=300)
+    checkpoint_tree(tmp_path, [50, 100, 150, 200, 250, 300], last=300)
     cpu = {"50": 40.0, "100": 80.0, "150": 125.0, "200": 170.0, "250": 240.0, "300": 280.0}
     deleted = train_budget.prune_checkpoints(tmp_path, cpu, keep_every_s=120.0)
     # marks 0, 120, 240 s → 50, 150, 250 kept (model only); 300 is the last (resumable: its optimizer state stays)
@@ -38,13 +30,13 @@ def test_pruning_keeps_the_last_checkpoint_and_the_first_after_each_cpu_mark(tmp
     assert all((folders[s] / "pretrained_model" / "config.json").is_file() for s in folders)
 
     # A checkpoint without a recorded CPU time (saved before the driver recorded them) is left alone.
-    _checkpoint_tree(tmp_path / "old", [50, 100], last=100)
+    checkpoint_tree(tmp_path / "old", [50, 100], last=100)
     assert train_budget.prune_checkpoints(tmp_path / "old", {"100": 90.0}, keep_every_s=0) == []
     assert sorted(train_budget._checkpoints(tmp_path / "old")) == [50, 100]
 
 
 def test_learning_curve_points_use_recorded_cpu_and_estimate_older_checkpoints(tmp_path):
-    _checkpoint_tree(tmp_path, [50, 100, 150, 200], last=200)
+    checkpoint_tree(tmp_path, [50, 100, 150, 200], last=200)
     record = {"cpu_s": 400.0, "checkpoint_step": 200, "checkpoint_cpu_s": {"150": 330.0, "200": 400.0}}
     points = train_budget.curve_points(tmp_path, record, every_s=150.0)
     # 50 and 100 estimated from the step (2 CPU-s per step); marks 0, 150, 300 s → 50, 100, 150; and the last one
