@@ -23,7 +23,6 @@ writes; a kill that lands after the writer ended is drawn again once and otherwi
 from __future__ import annotations
 
 import argparse
-import base64
 import hashlib
 import json
 import os
@@ -37,10 +36,12 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from tqdm import tqdm
 
 from benchmarks.report import BENCHMARK_RESULTS, BIN, CPU_PRESET, command_line, write_report
+from lerobot_saivla.recording.durable import durable_seeds
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
@@ -96,9 +97,14 @@ def process_alive(pid: int) -> bool:
     return state != "Z"
 
 
-def run_and_kill(command: list[str], kill_when: Callable[[float], bool], timeout_s: float = 900) -> tuple[bool, int]:
-    """Start ``command``, SIGKILL it once ``kill_when(elapsed seconds)`` holds; returns (whether it was still running
-    at the kill, how many of its children outlived it by 10 s)."""
+class Killed(NamedTuple):
+    running: bool  # the command still ran at the kill (else it had ended: nothing was killed)
+    children: list[int]  # its child processes seen while it ran
+    orphans: list[int]  # those alive 10 s after the kill (then killed, so they do not disturb what follows)
+
+
+def run_and_kill(command: list[str], kill_when: Callable[[float], bool], timeout_s: float = 900) -> Killed:
+    """Start ``command`` and SIGKILL it once ``kill_when(elapsed seconds)`` holds."""
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
     start, children = time.perf_counter(), set()
     try:
@@ -116,9 +122,9 @@ def run_and_kill(command: list[str], kill_when: Callable[[float], bool], timeout
             break
         time.sleep(0.1)
     orphans = [child for child in children if process_alive(child)]
-    for child in orphans:  # do not let them disturb the next trial
+    for child in orphans:
         os.kill(child, signal.SIGKILL)
-    return running, len(orphans)
+    return Killed(running, sorted(children), orphans)
 
 
 def run(command: list[str], timeout_s: float = 1800) -> subprocess.CompletedProcess:
@@ -146,9 +152,9 @@ def generate_command(root: Path, episodes: int, resume: bool = False) -> list[st
 
 def policy_flags() -> list[str]:
     """The demo's quick policy (same architecture as the CPU preset, tiny widths) as `lerobot-train` flags."""
-    from lerobot_saivla.demo import QUICK_POLICY
+    from lerobot_saivla.demo import QUICK_POLICY, policy_override_flags
 
-    return [f"--policy.{key}={json.dumps(value).replace(' ', '')}" for key, value in QUICK_POLICY.items()]
+    return policy_override_flags(QUICK_POLICY)
 
 
 def write_policy_config(path: Path) -> Path:
@@ -184,18 +190,6 @@ def resume_train_command(checkpoint: Path) -> list[str]:
 
 
 # What is finished.
-
-
-def durable_seeds(root: Path) -> list[int]:
-    """Seeds of the episodes of the dataset's durable point (none: no durable point yet)."""
-    from lerobot_saivla.recording.durable import DURABLE_FILE
-
-    try:
-        point = json.loads((root / DURABLE_FILE).read_text())
-    except (OSError, ValueError):
-        return []
-    meta = point["contents"].get("meta/saivla.json")
-    return [episode["seed"] for episode in json.loads(base64.b64decode(meta))["episodes"]] if meta else []
 
 
 def check_dataset(root: Path, episodes: int, kept_seeds: list[int], kill: Kill) -> None:
@@ -251,8 +245,9 @@ def complete_checkpoints(output: Path) -> dict[int, str]:
 
 
 def _kill(kill: Kill, command: list[str], kill_when: Callable[[float], bool]) -> None:
-    running, kill.orphans = run_and_kill(command, kill_when)
-    if not running:
+    killed = run_and_kill(command, kill_when)
+    kill.orphans = len(killed.orphans)
+    if not killed.running:
         kill.notes.append("ended before the kill")
 
 

@@ -216,6 +216,12 @@ def _run_cache(config: DemoConfig) -> dict:
             "cerebrum": manifest["big_brain_id"], "layers": manifest["layers"], "d": manifest["d"]}  # fmt: skip
 
 
+def policy_override_flags(overrides: dict) -> list[str]:
+    """``{name: value}`` policy fields as `lerobot-train` flags (``--policy.<name>=<value>``, lists as JSON)."""
+    return [f"--policy.{key}={json.dumps(value) if isinstance(value, list) else value}".replace(" ", "")
+            for key, value in overrides.items()]  # fmt: skip
+
+
 def train_command(config: DemoConfig, resume: bool = True) -> list[str]:
     """The `lerobot-train` command of the train stage; with ``resume``, after a kill, the one that continues from
     the last checkpoint."""
@@ -224,10 +230,6 @@ def train_command(config: DemoConfig, resume: bool = True) -> list[str]:
     if checkpoint is not None:
         return [str(bin_dir / "lerobot-train"),
                 f"--config_path={checkpoint / 'pretrained_model' / 'train_config.json'}", "--resume=true"]  # fmt: skip
-    overrides = [
-        f"--policy.{key}={json.dumps(value) if isinstance(value, list) else value}".replace(" ", "")
-        for key, value in config.policy_overrides.items()
-    ]
     return [
         str(bin_dir / "lerobot-train"),
         f"--config_path={preset_path(config.preset)}",
@@ -244,7 +246,7 @@ def train_command(config: DemoConfig, resume: bool = True) -> list[str]:
         f"--save_freq={max(config.log_freq, config.steps // 4 // config.log_freq * config.log_freq)}",
         f"--seed={config.seed}",
         "--wandb.enable=false",
-        *overrides,
+        *policy_override_flags(config.policy_overrides),
     ]
 
 

@@ -4,16 +4,14 @@ that loads with no seed recorded twice, and the simulation workers die with the 
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from benchmarks.fault_injection import process_alive, process_children
-from lerobot_saivla.recording.durable import DURABLE_FILE
+from benchmarks.fault_injection import Killed, run_and_kill
+from lerobot_saivla.recording.durable import DURABLE_FILE, durable_seeds
 
 SAIVLA = str(Path(sys.executable).parent / "saivla")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
@@ -27,28 +25,27 @@ def _command(root: Path, *extra: str) -> list[str]:
 
 
 def _durable_episodes(root: Path) -> int:
-    try:
-        return json.loads((root / DURABLE_FILE).read_text())["total_episodes"]
-    except (OSError, ValueError, KeyError):
-        return 0
+    return len(durable_seeds(root))
 
 
-def _run_and_kill(command: list[str], root: Path, kill_after_durable: int) -> list[int]:
-    """Start ``command``, SIGKILL it once its durable point holds ``kill_after_durable`` episodes and the next
-    episode has begun; returns the worker pids it had."""
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
-    workers: set[int] = set()
-    try:
-        while _durable_episodes(root) < kill_after_durable:
-            assert process.poll() is None, "the generator ended before the kill point"
-            workers |= {child for child in process_children(process.pid) if process_alive(child)}
-            time.sleep(0.2)
-        time.sleep(1.0)  # into the next episode: a partial one for the kill to cut
-        workers |= {child for child in process_children(process.pid) if process_alive(child)}
-    finally:
-        process.send_signal(signal.SIGKILL)
-        process.wait(timeout=60)
-    return sorted(workers)
+def _once_then(condition, delay_s: float):
+    """A `run_and_kill` trigger: ``delay_s`` seconds after ``condition()`` first holds."""
+    since: list[float] = []
+
+    def kill_when(elapsed: float) -> bool:
+        if not since and condition():
+            since.append(elapsed)
+        return bool(since) and elapsed >= since[0] + delay_s
+
+    return kill_when
+
+
+def _run_and_kill(command: list[str], root: Path, kill_after_durable: int) -> Killed:
+    """Run ``command``, SIGKILL it 1 s after its durable point holds ``kill_after_durable`` episodes (into the next
+    episode: a partial one for the kill to cut)."""
+    killed = run_and_kill(command, _once_then(lambda: _durable_episodes(root) >= kill_after_durable, 1.0))
+    assert killed.running, "the generator ended before the kill point"
+    return killed
 
 
 @pytest.mark.integration
@@ -56,12 +53,8 @@ def test_kill_9_during_generate_and_during_resume_loses_nothing_finished(tmp_pat
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "data"
-    workers = _run_and_kill(_command(root, "--workers", "2"), root, kill_after_durable=2)
-    for _ in range(100):  # the kernel delivers the workers' death signal asynchronously
-        if not any(process_alive(pid) for pid in workers):
-            break
-        time.sleep(0.1)
-    assert workers and not any(process_alive(pid) for pid in workers), "workers outlived the killed generator"
+    killed = _run_and_kill(_command(root, "--workers", "2"), root, kill_after_durable=2)
+    assert killed.children and not killed.orphans, "workers outlived the killed generator"
 
     _run_and_kill(_command(root, "--workers", "1", "--resume"), root, kill_after_durable=4)  # killed while resuming
     kept = _durable_episodes(root)
@@ -90,15 +83,8 @@ def test_a_kill_before_the_first_episode_resumes_from_the_empty_dataset(tmp_path
     root = tmp_path / "data"
     command = [SAIVLA, "generate", "--root", str(root), "--repo-id", "local/early", "--tasks", "move_by_distance:2",
                "--episodes-per-task", "2", "--image-size", "32", "32", "--workers", "1"]  # fmt: skip
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
-    try:
-        while not (root / DURABLE_FILE).is_file():  # recorded right after LeRobot created the folder
-            assert process.poll() is None
-            time.sleep(0.1)
-        time.sleep(2.0)  # inside the first episode
-    finally:
-        process.send_signal(signal.SIGKILL)
-        process.wait(timeout=60)
+    # 2 s after the durable point recorded right after LeRobot created the folder: inside the first episode
+    assert run_and_kill(command, _once_then((root / DURABLE_FILE).is_file, 2.0)).running
     assert _durable_episodes(root) == 0
     result = subprocess.run([*command, "--resume"], capture_output=True, text=True, env=ENV, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]

@@ -54,6 +54,17 @@ def save_durable_point(root: str | Path) -> dict:
     return point
 
 
+def durable_seeds(root: str | Path) -> list[int]:
+    """Seeds of the episodes the dataset at ``root`` keeps at its durable point (none without one, or before its
+    first episode): what a ``kill -9`` cannot lose."""
+    try:
+        point = json.loads((Path(root) / DURABLE_FILE).read_text())
+    except (OSError, ValueError):
+        return []
+    meta = point["contents"].get("meta/saivla.json")
+    return [episode["seed"] for episode in json.loads(base64.b64decode(meta))["episodes"]] if meta else []
+
+
 def restore_durable_point(root: str | Path) -> int:
     """Roll the dataset at ``root`` back to its durable point (no-op without one): delete the files added since, and
     write back the meta files it recorded. Returns how many episodes the totals counted beyond it (dropped). Raises
