@@ -10,6 +10,8 @@ Subcommands:
     rl         Cerebellum-only reinforcement learning in the sim from a behaviour-cloned checkpoint.
     publish    push a checkpoint folder (weights, config, processors, our model card, an evaluation) to the Hub.
     meta       rebuild a sim dataset's meta/saivla.json after LeRobot's edit tools dropped it.
+    resume-train  print the lerobot-train command that resumes a killed run from its last complete checkpoint.
+    serve      LeRobot's async policy server with saivla admitted (clients: lerobot.async_inference.robot_client).
 
 Each subcommand imports its module when it runs (the only function-level imports of the package's own modules),
 so ``saivla --help`` and LeRobot's plugin discovery never load the sim, the VLM or the training stack.
@@ -509,6 +511,34 @@ def _run_resume_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "serve",
+        help="Serve saivla (and LeRobot's own policies) to LeRobot's async RobotClient over gRPC.",
+        description="LeRobot's async PolicyServer with saivla admitted and its state kept per client episode "
+        "(Cerebrum cadence in control steps, executor continued from the step the robot reached; see "
+        "lerobot_saivla/serve.py). Clients run `python -m lerobot.async_inference.robot_client --policy_type=saivla "
+        "...`. The server unpickles what clients send: keep it on loopback (the default) or a trusted network.",
+    )
+    parser.add_argument("--host", default="localhost", help="Address to bind (default: localhost, loopback only).")
+    parser.add_argument("--port", type=int, default=8080)
+    parser.add_argument("--fps", type=int, default=30, help="The client's control rate (stamps action times).")
+    parser.add_argument("--inference-latency", type=float, default=None,
+                        help="Pad each answer to at least this many seconds (LeRobot's default: 1/fps).")  # fmt: skip
+    parser.add_argument("--obs-queue-timeout", type=float, default=2.0,
+                        help="Seconds an action request waits for an observation.")  # fmt: skip
+    parser.set_defaults(handler=_run_serve)
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    from lerobot_saivla.serve import PolicyServerConfig, serve
+
+    latency = 1.0 / args.fps if args.inference_latency is None else args.inference_latency
+    serve(PolicyServerConfig(host=args.host, port=args.port, fps=args.fps, inference_latency=latency,
+                             obs_queue_timeout=args.obs_queue_timeout))  # fmt: skip
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="saivla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -524,6 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_publish_parser(subparsers)
     _add_meta_parser(subparsers)
     _add_resume_train_parser(subparsers)
+    _add_serve_parser(subparsers)
     return parser
 
 

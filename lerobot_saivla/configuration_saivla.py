@@ -57,7 +57,10 @@ class SaiVLAConfig(PreTrainedConfig):
         cerebrum_torch_dtype: dtype the VLM runs in.
         cerebrum_feature_dtype: dtype of the exposed features; float16 as in the Stage-A cache, so live and
             cached features are identical inputs to the Pons.
-        cerebrum_interval: N, the Cerebrum runs once every N Cerebellum chunks (paper: 5).
+        cerebrum_interval: N, the Cerebrum runs once every N Cerebellum chunks (paper: 5), i.e. once every
+            N · n_action_steps control steps (`lerobot_saivla.schedule`).
+        async_cerebrum: compute the next context in a background thread while the Cerebellum keeps decoding with
+            the last one (beyond the paper's synchronous schedule; the first context of an episode still waits).
         prompt_template: "json" (paper default), "concise" or "extended".
         prompt_shuffle_prob: probability of shuffling the JSON field order, in training only (paper: 0.5).
         prompt_synonym_prob: per-word probability of synonym substitution, in training only.
@@ -189,6 +192,7 @@ class SaiVLAConfig(PreTrainedConfig):
     cerebrum_torch_dtype: str = "float32"  # dtype the VLM runs in: float32, bfloat16 or float16
     cerebrum_feature_dtype: str = "float16"  # dtype of exposed features (= Stage-A cache dtype)
     cerebrum_interval: int = 5  # N: one Cerebrum call every N chunks (paper: 5)
+    async_cerebrum: bool = False  # background Cerebrum, context reused until ready (paper: synchronous)
     cerebrum_image_keys: list[str] | None = None  # cameras the Cerebrum sees; null: the first camera
     cerebrum_hidden_size: int | None = None  # filled from the VLM's config when the policy is first built
 

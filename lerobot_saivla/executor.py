@@ -256,6 +256,30 @@ class TernaryExecutor:
         self._correction_left = 0  # steps of it still to pay
         self._residual: Tensor | None = None  # (B, D) sigma-delta decoding: expected decisions not yet executed
 
+    _CARRIED_STATE = ("_decision", "_ema", "_target", "_correction", "_correction_left", "_residual")
+
+    def snapshot(self) -> dict:
+        """The state carried from one step to the next (decision memory, EMA, commanded target, re-anchoring and
+        sigma-delta residuals), copied; the current chunk is not part of it. See `restore`."""
+        return {
+            name: value.clone() if isinstance(value, Tensor) else value
+            for name in self._CARRIED_STATE
+            for value in [getattr(self, name)]
+        }
+
+    def restore(self, snapshot: dict) -> None:
+        """Continue from a `snapshot` taken after some step, as if that step had been the last one executed (a
+        policy server whose client executed only part of a chunk). The current chunk is dropped: start the next."""
+        missing = [name for name in self._CARRIED_STATE if name not in snapshot]
+        if missing:
+            raise ValueError(f"Not an executor snapshot (missing {missing}); pass what `snapshot()` returned.")
+        for name in self._CARRIED_STATE:
+            value = snapshot[name]
+            setattr(self, name, value.clone() if isinstance(value, Tensor) else value)
+        self._probs = None
+        self._chunk_step = None
+        self._index = 0
+
     @property
     def remaining(self) -> int:
         """Steps of the current chunk left to execute before the next chunk is needed: of its K steps, the first

@@ -46,6 +46,7 @@ from lerobot_saivla.model_card import render_model_card, train_command_from_conf
 from lerobot_saivla.pons import PonsAdapter
 from lerobot_saivla.robot.model import ACTION_DIM, EE_ACTION_DIM
 from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
+from lerobot_saivla.schedule import ContextSchedule
 from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
 from lerobot_saivla.utils.dataset import dataset_fingerprint, fingerprint_differences
 from lerobot_saivla.utils.validation import check_finite
@@ -193,6 +194,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             class_weights=self.class_weights,  # the loss's weights (buffer above)
         )
         self.cerebrum_calls = 0
+        self._schedule: ContextSchedule | None = None
         self.reset()
 
     # Construction helpers.
@@ -278,6 +280,18 @@ class SaiVLAPolicy(PreTrainedPolicy):
             cerebrum.to(self.state_shift.device).train(self.training)
             self._frozen["cerebrum"] = cerebrum
         return self._frozen["cerebrum"]
+
+    def set_cerebrum(self, cerebrum: nn.Module) -> None:
+        """Replace the frozen Cerebrum (e.g. by a wrapper that injects a deployment's latency) with a module of the
+        same interface: ``(views, tasks)`` → features with this policy's hidden size. Like the original, it stays
+        out of the state dict."""
+        hidden_size = getattr(cerebrum, "hidden_size", None)
+        if hidden_size != self.config.cerebrum_hidden_size:
+            raise ValueError(
+                f"The replacement Cerebrum has hidden size {hidden_size}; this policy's Pons was built for "
+                f"{self.config.cerebrum_hidden_size}. Wrap or pass a Cerebrum of that size."
+            )
+        self._frozen["cerebrum"] = cerebrum
 
     def _apply(self, fn, recurse=True):
         super()._apply(fn, recurse)
@@ -371,11 +385,29 @@ class SaiVLAPolicy(PreTrainedPolicy):
     def get_optim_params(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
 
+    @property
+    def context_schedule(self) -> ContextSchedule:
+        """When the Cerebrum runs: once every `cerebrum_interval · n_action_steps` control steps, synchronously or
+        (``async_cerebrum``) in a background thread (`lerobot_saivla.schedule`)."""
+        period = self.config.cerebrum_interval * self.config.n_action_steps
+        if self._schedule is None or (self._schedule.period, self._schedule.asynchronous) != (
+            period,
+            self.config.async_cerebrum,
+        ):  # built lazily, and again after the config's schedule fields changed
+            self._schedule = ContextSchedule(period, asynchronous=self.config.async_cerebrum)
+        return self._schedule
+
+    @context_schedule.setter
+    def context_schedule(self, schedule: ContextSchedule) -> None:
+        """Use another schedule (e.g. one with its own background executor); its period and mode must be the
+        config's, or the next access rebuilds the config's schedule."""
+        self._schedule = schedule
+
     def reset(self) -> None:
         """Clear per-episode state: executor memory, reused context, Cerebrum cadence (forces a Cerebrum call)."""
         self.executor.reset()
-        self._context: Tensor | None = None
-        self._chunks_since_cerebrum = 0
+        self.context_schedule.reset()
+        self._control_step = 0  # control steps executed since reset
 
     def set_roi_confidence(self, confidence: Tensor) -> Tensor:
         """(B, R) confidences of the wrist ROIs for the current frame (`lerobot_saivla.roi.roi_confidence`).
@@ -459,18 +491,28 @@ class SaiVLAPolicy(PreTrainedPolicy):
         """(B, D) the next action. A new chunk is decoded once `n_action_steps` steps of the last one are executed;
         the Cerebrum runs on the first chunk after `reset()` and then once every `cerebrum_interval` chunks."""
         batch = dict(batch)
-        self._validate_observation(batch)
         if self.executor.needs_chunk:
-            if self._context is None or self._chunks_since_cerebrum >= self.config.cerebrum_interval:
-                self._context = self.context_tokens(batch)
-                self._chunks_since_cerebrum = 0
-            if self.use_roi:  # low-confidence ROIs: conservative decoding for this chunk (paper §ROI)
-                self.set_roi_confidence(batch[ROI_CONFIDENCE_KEY])
-            logits = self.chunk_logits(batch, self._context)
-            self._chunks_since_cerebrum += 1
-            measured = None if self.config.delta_actions else self.physical_state(batch)
-            self.executor.start_chunk(logits, measured)
+            self.start_chunk(batch, self._control_step)
+        else:
+            self._validate_observation(batch)
+        self._control_step += 1
         return self.executor.step()
+
+    def start_chunk(self, batch: dict[str, Tensor], step: int) -> None:
+        """Decode the chunk that starts at control step ``step`` into the running executor: the context from the
+        schedule (a Cerebrum call when one is due), conservative decoding where the ROIs are unsure (paper §ROI),
+        one Cerebellum forward, the executor anchored on the measured state."""
+        self._validate_observation(batch)
+        context = self.context_schedule.context(step, lambda: self._context_in_background(batch))
+        if self.use_roi:  # low-confidence ROIs: conservative decoding for this chunk (paper §ROI)
+            self.set_roi_confidence(batch[ROI_CONFIDENCE_KEY])
+        logits = self.chunk_logits(batch, context)
+        measured = None if self.config.delta_actions else self.physical_state(batch)
+        self.executor.start_chunk(logits, measured)
+
+    def _context_in_background(self, batch: dict[str, Tensor]) -> Tensor:
+        with torch.no_grad():  # grad mode is per thread: the schedule may run this in its worker
+            return self.context_tokens(batch)
 
     # Internals.
 

@@ -13,6 +13,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 NOT_LISTED = {"rerun": "rerun-sdk"}  # import names `packages_distributions` does not map (namespace-less wheels)
+# Modules only an optional feature imports (behind an ImportError naming the extra): the extra that brings them.
+OPTIONAL = {"grpc": "async"}
 
 
 def _normalized(name: str) -> str:
@@ -33,10 +35,25 @@ def test_every_imported_third_party_module_is_declared():
             else:
                 continue
             for top in {name.split(".")[0] for name in names} - set(sys.stdlib_module_names) - {"lerobot_saivla"}:
+                if top in OPTIONAL:
+                    continue  # test_optional_modules_come_with_their_extra
                 providers = {_normalized(d) for d in distributions.get(top, [])} | {NOT_LISTED.get(top, top)}
                 if not providers & declared:
                     undeclared.setdefault(top, []).append(str(path.relative_to(REPO)))
     assert not undeclared, f"imported but not declared in pyproject.toml's dependencies: {undeclared}"
+
+
+def test_optional_modules_come_with_their_extra():
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    lerobot_requires = importlib.metadata.requires("lerobot") or []
+    for module, extra in OPTIONAL.items():
+        requirements = pyproject["optional-dependencies"][extra]
+        assert requirements == ["lerobot[async]>=0.6.1,<0.7"], requirements
+        assert "grpcio" in importlib.metadata.packages_distributions()[module]
+        assert any("grpcio" in r and f'extra == "{extra}"' in r for r in lerobot_requires)  # lerobot[async] has it
+        assert any("async" in r for r in pyproject["optional-dependencies"]["test"]), "the suite tests it"
+        source = (REPO / "lerobot_saivla" / "serve.py").read_text()
+        assert f"pip install 'lerobot[{extra}]'" in source  # the ImportError says how to get it
 
 
 def _declared_requirements() -> dict[str, str]:
