@@ -13,12 +13,18 @@ takes longer than 1/fps misses its deadline, and the robot holds its last target
 defaults, random weights, the same camera and state) is timed on the same observations; its actions are not sent
 (the robot holds still).
 
+Success with that latency (``--success-checkpoint``, the best committed checkpoint until a shipped one exists): the
+same scenes with the synchronous schedule and with the asynchronous one whose context arrives ⌈call time · fps⌉
+control steps after it was requested — in simulated time (`ContextSchedule(latency_steps=…)`), as the sim waits
+for the policy and wall-clock latency would not age the context there.
+
     python -m benchmarks.async_cerebrum --output-dir benchmarks/results
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import shutil
@@ -39,6 +45,7 @@ from tqdm import tqdm
 from benchmarks.report import BENCHMARK_RESULTS, REPO, command_line, write_report
 
 DEFAULT_CHECKPOINT = REPO / "pretrained" / "ladder-r2-pixels-ee" / "pretrained_model"
+SUCCESS_CHECKPOINT = REPO / "pretrained" / "ladder-r1-pose-ee" / "pretrained_model"
 CEREBRUM_2B = "Qwen3-VL-2B-shaped (random weights)"
 
 
@@ -77,6 +84,10 @@ def load_cerebrum_2b(directory: Path, image_size: tuple[int, int]):
     model_dir, params = make_random_cerebrum(directory, text, vision)
     cerebrum = FrozenCerebrum(str(model_dir), image_size=image_size, local_files_only=True)
     return cerebrum, params
+
+
+def _relative(path) -> str:
+    return os.path.relpath(path, REPO) if Path(path).resolve().is_relative_to(REPO) else str(path)
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -167,6 +178,49 @@ def run_paced(policy, env, episodes: int, fps: int, episode_length: int, send: b
     }
 
 
+def success_with_latency(args: argparse.Namespace, latency_steps: int) -> list[dict]:
+    """Success of ``args.success_checkpoint`` on ``args.success_tasks`` (seeds 0 … episodes-1, the evaluation's first
+    run), synchronous vs asynchronous with a Cerebrum ``latency_steps`` control steps late (simulated time)."""
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.tasks import TASKS
+    from lerobot_saivla.eval.runner import EvalConfig, PolicyDriver, checkpoint_action_mode, needs_environment_state
+    from lerobot_saivla.rollout import run_episode
+    from lerobot_saivla.schedule import ContextSchedule, InlineExecutor
+
+    checkpoint = str(args.success_checkpoint)
+    action_mode = checkpoint_action_mode(EvalConfig(policy_path=checkpoint, output_dir=Path("unused")))
+    rows = []
+    for asynchronous in (False, True):
+        for task in args.success_tasks:
+            suite, _, ids = task.partition(":")
+            driver = PolicyDriver(checkpoint, suite, image_size=tuple(args.image_size),
+                                  policy_overrides={"async_cerebrum": asynchronous})  # fmt: skip
+            policy = driver.policy
+            if asynchronous:
+                period = policy.context_schedule.period
+                policy.context_schedule = ContextSchedule(period, True, InlineExecutor(), latency_steps=latency_steps)
+            for task_id in [int(i) for i in ids.split(",")]:
+                env = SaiVLABimanualEnv(suite, task_id, *args.image_size, action_mode=action_mode,
+                                        environment_state=needs_environment_state(policy.config))  # fmt: skip
+                ages, successes = [], []
+                label = f"success {suite}/{task_id} {'async' if asynchronous else 'sync'}"
+
+                def act(env, observation, step, driver=driver):
+                    return driver.act(env, observation)
+
+                for seed in tqdm(range(args.success_episodes), desc=label, leave=False):
+                    episode = run_episode(env, act, seed, max_steps=TASKS[suite][task_id].max_steps,
+                                          reset=lambda env, driver=driver: driver.reset())  # fmt: skip
+                    successes.append(bool(episode.info.get("is_success", False)))
+                    ages += [use.age for use in policy.context_schedule.uses]
+                env.close()
+                rows.append({"task": f"{suite}/{task_id}", "async": asynchronous, "episodes": len(successes),
+                             "success": sum(successes) / len(successes), "context_age_max_steps": max(ages),
+                             "context_age_mean_steps": statistics.fmean(ages)})  # fmt: skip
+                print(rows[-1])
+    return rows
+
+
 def _cerebrum_calls(policy) -> int:
     return getattr(getattr(policy, "policy", None), "cerebrum_calls", 0)
 
@@ -196,7 +250,7 @@ def run(args: argparse.Namespace) -> dict:
     report = {
         "command": command_line(),
         "machine": f"{platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} threads",
-        "checkpoint": os.path.relpath(checkpoint, REPO) if Path(checkpoint).is_relative_to(REPO) else checkpoint,
+        "checkpoint": _relative(checkpoint),
         "fps": args.fps,
         "episodes": args.episodes,
         "episode_length": args.episode_length,
@@ -242,6 +296,13 @@ def run(args: argparse.Namespace) -> dict:
     finally:
         env.close()
         shutil.rmtree(work, ignore_errors=True)
+    if args.success_checkpoint is not None:
+        latency_steps = math.ceil(report["cerebrum_2b"]["call_s"] * args.fps)
+        report["success"] = {
+            "checkpoint": _relative(args.success_checkpoint),
+            "latency_steps": latency_steps,
+            "rows": success_with_latency(args, latency_steps),
+        }
     by = {(row["setting"], row["async"]): row for row in report["rows"]}
     act_row = report["rows"][-1]
     for setting, _ in settings:
@@ -288,6 +349,23 @@ def to_markdown(report: dict) -> str:
             f"2B {setting}: worst step sync / async = {ratio['worst_sync_over_async']:.1f}×, p99 sync / async = "
             f"{ratio['p99_sync_over_async']:.1f}×, worst step async / ACT = {ratio['worst_async_over_act']:.1f}×."
         )
+    if "success" in report:
+        success = report["success"]
+        lines += [
+            "",
+            f"Success of `{success['checkpoint']}` with that Cerebrum, in simulated time (the asynchronous context "
+            f"arrives {success['latency_steps']} control steps after it is requested; the synchronous schedule makes "
+            "the sim wait):",
+            "",
+            "| task | schedule | episodes | success % | context age mean / max (steps) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for row in success["rows"]:
+            schedule = "async" if row["async"] else "sync"
+            lines.append(
+                f"| {row['task']} | {schedule} | {row['episodes']} | {100 * row['success']:.0f} | "
+                f"{row['context_age_mean_steps']:.0f} / {row['context_age_max_steps']} |"
+            )
     act = report["act_chunk"]
     lines += [
         "",
@@ -316,6 +394,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="Timed calls of the 2B-shaped Cerebrum.")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-on-cpu", action="store_true", help="Only the injected-delay rows.")
+    parser.add_argument("--success-checkpoint", type=Path, default=SUCCESS_CHECKPOINT,
+                        help="Checkpoint whose success is measured with the latency (none: skip).")  # fmt: skip
+    parser.add_argument("--success-tasks", nargs="+", default=["put_in_pot:0,1,2"])
+    parser.add_argument("--success-episodes", type=int, default=10, help="Episodes per task and schedule.")
     args = parser.parse_args(argv)
     report = run(args)
     write_report(args.output_dir, "async_cerebrum", report, to_markdown(report))

@@ -26,6 +26,18 @@ from torch import Tensor
 logger = logging.getLogger(__name__)
 
 
+class InlineExecutor(Executor):
+    """Runs each submitted call inside `submit` (in the caller's thread): a background call that finishes at once."""
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as error:  # delivered where the result is read, as from a worker thread
+            future.set_exception(error)
+        return future
+
+
 @dataclass(frozen=True)
 class ContextUse:
     """One chunk's context: at control step ``step``, computed from the observation of step ``step - age``;
@@ -44,15 +56,22 @@ class ContextSchedule:
         period: control steps between Cerebrum calls (≥ 1): `cerebrum_interval · n_action_steps`.
         asynchronous: compute due contexts in the background instead of waiting for them.
         executor: where background calls run (default: one worker thread, created on first use).
-            An executor that runs the call inside `submit` makes the asynchronous schedule identical to the
-            synchronous one (the call "finishes at once").
+            `InlineExecutor` runs the call inside `submit`: the asynchronous schedule is then the synchronous one
+            (the call "finishes at once"), or, with ``latency_steps``, a deterministic simulation of a slow one.
+        latency_steps: adopt a background result no earlier than this many control steps after its submission:
+            a Cerebrum's latency in simulated time (where the sim waits for the policy, wall-clock latency would
+            not age the context). 0: as soon as it is done.
     """
 
-    def __init__(self, period: int, asynchronous: bool = False, executor: Executor | None = None) -> None:
+    def __init__(self, period: int, asynchronous: bool = False, executor: Executor | None = None,
+                 latency_steps: int = 0) -> None:  # fmt: skip
         if period < 1:
             raise ValueError(f"The Cerebrum period must be ≥ 1 control step, got {period}.")
+        if latency_steps < 0:
+            raise ValueError(f"latency_steps must be ≥ 0 control steps, got {latency_steps}.")
         self.period = int(period)
         self.asynchronous = asynchronous
+        self.latency_steps = int(latency_steps)
         self._executor = executor
         self.uses: list[ContextUse] = []
         self.reset()
@@ -78,8 +97,9 @@ class ContextSchedule:
         done, _ = futures_wait([self._pending], timeout=timeout)
         return bool(done)
 
-    def _adopt_if_done(self) -> None:
-        if self._pending is not None and self._pending.done():
+    def _adopt_if_done(self, step: int) -> None:
+        old_enough = step - self._pending_step >= self.latency_steps
+        if self._pending is not None and self._pending.done() and old_enough:
             future, self._pending = self._pending, None
             self._context = future.result()  # a failed call raises here, in the control thread
             self._context_step = self._pending_step
@@ -87,7 +107,7 @@ class ContextSchedule:
     def context(self, step: int, compute: Callable[[], Tensor]) -> Tensor:
         """The context for a chunk starting at control step ``step``; ``compute()`` runs the Cerebrum (and Pons) on
         this step's observation when a new context is due. (B, Nc, d)."""
-        self._adopt_if_done()
+        self._adopt_if_done(step)
         due = self._context is None or step - self._context_step >= self.period
         submitted = False
         if due and self._pending is None:
@@ -98,7 +118,7 @@ class ContextSchedule:
                 if self._executor is None:
                     self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="saivla-cerebrum")
                 self._pending, self._pending_step = self._executor.submit(compute), step
-                self._adopt_if_done()
+                self._adopt_if_done(step)
         use = ContextUse(step=step, age=step - self._context_step, submitted=submitted, pending=self.pending)
         self.uses.append(use)
         logger.debug("chunk at step %d: context age %d steps%s", step, use.age, " (Cerebrum pending)" * use.pending)

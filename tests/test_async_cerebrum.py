@@ -8,7 +8,6 @@ a background thread while the Cerebellum keeps decoding with the last one.
 """
 
 import threading
-from concurrent.futures import Executor, Future
 
 import pytest
 import torch
@@ -17,21 +16,12 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from benchmarks.async_cerebrum import DelayedCerebrum
 from lerobot_saivla import SaiVLAConfig
-from lerobot_saivla.schedule import ContextSchedule
+from lerobot_saivla.schedule import ContextSchedule, InlineExecutor
 from tests.tiny_dataset import make_tiny_dataset
 from tests.tiny_models import TINY_POLICY_OVERRIDES
 
 K = TINY_POLICY_OVERRIDES["n_action_steps"]
 PERIOD = TINY_POLICY_OVERRIDES["cerebrum_interval"] * K
-
-
-class InlineExecutor(Executor):
-    """Runs each submitted call inside `submit`: a background call that finishes at once."""
-
-    def submit(self, fn, /, *args, **kwargs):
-        future = Future()
-        future.set_result(fn(*args, **kwargs))
-        return future
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +77,24 @@ def test_the_schedule_counts_control_steps_and_waits_only_for_the_first_context(
     assert torch.equal(adopted, torch.ones(1, 2, 3)) and background.uses[-1].age == 8  # computed from step 8
     background.reset()  # an episode reset forgets the context: the next one is waited for again
     assert not background.pending and background.context(0, compute).eq(len(calls)).all()
+
+
+def test_a_simulated_latency_ages_the_context_deterministically():
+    calls = []
+
+    def compute():
+        calls.append(len(calls))
+        return torch.full((1,), float(len(calls)))
+
+    schedule = ContextSchedule(period=8, asynchronous=True, executor=InlineExecutor(), latency_steps=6)
+    for step in range(0, 32, 4):
+        schedule.context(step, compute)
+    # Computed at 0 (waited for); from 8 on, each call is adopted at the first chunk start ≥ 6 steps after it, when
+    # that context is already a period old, so the next call starts at once: contexts 8 or 12 steps old.
+    assert [(use.step, use.age, use.submitted) for use in schedule.uses] == [
+        (0, 0, True), (4, 4, False), (8, 8, True), (12, 12, False), (16, 8, True), (20, 12, False), (24, 8, True),
+        (28, 12, False)]  # fmt: skip
+    assert len(calls) == 4
 
 
 def test_a_failed_background_call_raises_in_the_control_thread():
