@@ -24,14 +24,16 @@ Stages (each resumable; rerunning skips what is done):
 2. ``train``: two fine-tunings from ``--policy-path`` with the same seed, settings and CPU budget
    (`experiments.train_budget`, ``pretrained_path=<policy-path>`` plus ``--fine-tune-override``): ``control`` on the
    original dataset, ``dagger`` on the aggregated one, side by side (one core each). The start checkpoint must have
-   the CPU preset's architecture (train_budget's ``saivla`` variant): its weights are loaded into that model.
+   the architecture of ``--variant`` (train_budget's ``saivla``, the CPU preset, by default): its weights are loaded
+   into that model. Takeovers are recorded as the base dataset was (image size, video, action mode, environment
+   state), and the checkpoints are evaluated at its image size.
 3. ``eval``: the starting checkpoint and both fine-tunings through `saivla eval` with the same seeds.
 4. ``report``: ``<name>.{json,md,png}``: per suite success, closest hand–object approach, object moved and
    jitter, the DAgger / control ratio of the closest approach, and what each arm cost (fine-tuning CPU-minutes; the
    takeover episodes' generation wall time).
 
 Round k + 1: ``--dataset-root`` = round k's aggregate, ``--policy-path`` = round k's dagger checkpoint
-(``<work-dir>/dagger/train/saivla_seed<seed>/checkpoints/last/pretrained_model``); ``--arms dagger`` skips the
+(``<work-dir>/dagger/train/<variant>_seed<seed>/checkpoints/last/pretrained_model``); ``--arms dagger`` skips the
 control fine-tuning. `experiments.dagger_rounds` puts a chain of rounds' reports in one table and plot.
 """
 
@@ -60,17 +62,29 @@ def aggregate_command(args) -> list[str]:
     from lerobot_saivla.utils.dataset import load_saivla_meta
 
     base = load_saivla_meta(args.dataset_root)
-    info = json.loads((args.dataset_root / "meta" / "info.json").read_text())
-    image_size = [str(n) for n in info["features"]["observation.images.main"]["shape"][:2]]  # (H, W, 3)
+    features = json.loads((args.dataset_root / "meta" / "info.json").read_text())["features"]
     command = [str(BIN / "saivla"), "generate", "--root", str(args.aggregate_root), "--repo-id", args.repo_id,
                "--resume", "--tasks", *(f"{spec}@{args.takeover_episodes}" for spec in args.tasks),
-               "--image-size", *image_size, "--workers", str(args.workers), "--takeover-policy",
-               str(args.policy_path), "--takeover-steps", *(str(n) for n in args.takeover_steps)]  # fmt: skip
+               "--image-size", *map(str, dataset_image_size(args.dataset_root)), "--workers", str(args.workers),
+               "--takeover-policy", str(args.policy_path), "--takeover-steps", *(str(n) for n in args.takeover_steps),
+               "--action-mode", base.get("action_mode", "joint")]  # fmt: skip
+    # The takeovers are recorded as the base was (generate --resume refuses other features).
+    if features["observation.images.main"]["dtype"] != "video":
+        command.append("--no-video")
+    if "observation.environment_state" in features:
+        command.append("--environment-state")
     pushes = base.get("generator", {}).get("perturbation")
     if pushes:
         command += ["--push-deg", str(pushes["push_deg"]), "--push-every", str(pushes["push_every"]),
                     "--push-steps", str(pushes["push_steps"])]  # fmt: skip
     return command
+
+
+def dataset_image_size(root: Path) -> tuple[int, int]:
+    """(H, W) of a dataset's main view: what its takeovers are recorded and its checkpoints evaluated at."""
+    features = json.loads((root / "meta" / "info.json").read_text())["features"]
+    height, width = features["observation.images.main"]["shape"][:2]  # (H, W, 3)
+    return int(height), int(width)
 
 
 def build_aggregate(args) -> None:
@@ -87,7 +101,7 @@ def train_command(args, arm: str) -> list[str]:
     cache)."""
     dataset = args.dataset_root if arm == "control" else args.aggregate_root
     return [sys.executable, "-m", "experiments.train_budget", "--dataset-root", str(dataset),
-            "--repo-id", args.repo_id, "--work-dir", str(args.work_dir / arm), "--variants", "saivla", "--seeds",
+            "--repo-id", args.repo_id, "--work-dir", str(args.work_dir / arm), "--variants", args.variant, "--seeds",
             str(args.seed), "--budget-cpu-min", str(args.budget_cpu_min), "--save-freq", str(args.save_freq),
             "--keep-every-cpu-min", str(args.budget_cpu_min), "--max-steps", str(args.max_steps), "--batch-size",
             str(args.batch_size), "--parallel", "1", "--stages", "cache", "train",
@@ -97,13 +111,15 @@ def train_command(args, arm: str) -> list[str]:
 def checkpoint(args, arm: str) -> Path:
     if arm == "start":
         return args.policy_path
-    return args.work_dir / arm / "train" / f"saivla_seed{args.seed}" / "checkpoints" / "last" / "pretrained_model"
+    run = args.work_dir / arm / "train" / f"{args.variant}_seed{args.seed}"
+    return run / "checkpoints" / "last" / "pretrained_model"
 
 
 def eval_command(args, arm: str) -> list[str]:
     command = [str(BIN / "saivla"), "eval", "--policy-path", str(checkpoint(args, arm)), "--output-dir",
                str(args.work_dir / "eval" / arm), "--tasks", *args.tasks, "--runs", str(args.runs), "--episodes",
-               str(args.episodes), "--batch-size", str(args.eval_batch_size)]  # fmt: skip
+               str(args.episodes), "--batch-size", str(args.eval_batch_size),
+               "--image-size", *map(str, dataset_image_size(args.dataset_root))]  # fmt: skip
     return command + (["--episode-length", str(args.episode_length)] if args.episode_length else [])
 
 
@@ -213,6 +229,8 @@ def main() -> None:
     parser.add_argument("--takeover-steps", type=int, nargs=2, default=(20, 200), metavar=("LO", "HI"))
     parser.add_argument("--workers", type=int, default=1, help="Generator processes.")
     parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--variant", default="saivla",
+                        help="The train_budget variant the start checkpoint was trained as.")  # fmt: skip
     parser.add_argument("--budget-cpu-min", type=float, default=30.0, help="Fine-tuning CPU-minutes per arm.")
     parser.add_argument("--save-freq", type=int, default=50)
     parser.add_argument("--max-steps", type=int, default=100_000, help="lerobot-train --steps (the budget stops it).")

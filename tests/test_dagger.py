@@ -137,3 +137,40 @@ def test_dagger_aggregates_takeovers_fine_tunes_both_arms_and_reports(tmp_path):
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {arm: (work / arm / "state.json").read_text() for arm in ("control", "dagger")} == states
     assert len(load_saivla_meta(work / "dataset")["episodes"]) == 2
+
+
+def test_takeovers_are_recorded_as_the_base_dataset_was(tmp_path):
+    """An end-effector base with the object's pose (R1's data): the aggregate command records the takeovers in that
+    mode, with the pose and the base's storage, so `saivla generate --resume` accepts it; evaluation at its size."""
+    import argparse
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.utils.dataset import load_saivla_meta
+    from tests.tiny_models import TINY_POLICY_OVERRIDES, save_checkpoint
+
+    root = tmp_path / "base"
+    generate_dataset(GeneratorConfig(root=root, repo_id="local/saivla_ee_tiny", tasks={"put_in_pot": [0]},
+                                     episodes_per_task=1, image_size=(16, 16), video=False, environment_state=True,
+                                     action_mode="end_effector"))  # fmt: skip
+    meta = LeRobotDatasetMetadata("local/saivla_ee_tiny", root=root)
+    start = save_checkpoint(SaiVLAConfig(**TINY_POLICY_OVERRIDES), meta, tmp_path / "start", seed=3)
+    args = argparse.Namespace(dataset_root=root, aggregate_root=tmp_path / "aggregate", repo_id="local/saivla_ee_tiny",
+                              tasks=["put_in_pot:0"], takeover_episodes=2, workers=1, policy_path=start,
+                              takeover_steps=(5, 5), work_dir=tmp_path / "work", runs=1, episodes=1,
+                              eval_batch_size=1, episode_length=None, variant="saivla_fast", seed=1000)  # fmt: skip
+    command = dagger.aggregate_command(args)
+    assert command[command.index("--action-mode") + 1] == "end_effector"
+    assert "--environment-state" in command and "--no-video" in command
+    assert command[command.index("--image-size") + 1 : command.index("--image-size") + 3] == ["16", "16"]
+    evaluation = dagger.eval_command(args, "dagger")
+    assert evaluation[evaluation.index("--image-size") + 1 :][:2] == ["16", "16"]
+    assert "saivla_fast_seed1000" in evaluation[evaluation.index("--policy-path") + 1]
+
+    dagger.build_aggregate(args)  # the real generator, resuming the copy with those flags
+    episodes = load_saivla_meta(args.aggregate_root)["episodes"]
+    assert [e.get("takeover", {}).get("policy_steps") for e in episodes] == [None, 5, 5]
+    aggregate = LeRobotDataset("local/saivla_ee_tiny", root=args.aggregate_root)
+    assert aggregate.num_episodes == 3 and aggregate.meta.features["action"]["shape"] == (14,)
+    assert "observation.environment_state" in aggregate.meta.features

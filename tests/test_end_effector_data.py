@@ -119,3 +119,24 @@ def test_lerobot_record_writes_an_end_effector_dataset(tmp_path):
     state, action = np.stack(frames["observation.state"].to_numpy()), np.stack(frames["action"].to_numpy())
     assert state.shape[1] == action.shape[1] == EE_ACTION_DIM and len(frames) >= 10
     assert load_saivla_meta(root)["teleoperation"]["action_mode"] == "end_effector"
+
+
+def test_takeovers_record_the_experts_recovery_in_end_effector_mode(ee_dataset, tmp_path):
+    """DAgger's labels in this mode: a checkpoint drives 30 steps unrecorded, the expert's pose commands from the
+    state it left finish the task and are what gets recorded."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_saivla import SaiVLAConfig
+    from lerobot_saivla.recording.generate import run_demonstration
+    from tests.tiny_models import save_checkpoint
+
+    meta = LeRobotDatasetMetadata(REPO_ID, root=ee_dataset)
+    checkpoint = save_checkpoint(SaiVLAConfig(**TINY_POLICY_OVERRIDES), meta, tmp_path / "checkpoint", seed=3)
+    job = ("move_by_distance", 0, 1_000_011, (32, 32), False, 16, None, (str(checkpoint), 30, 30), False,
+           "end_effector")  # fmt: skip
+    result = run_demonstration(job)
+    assert result["takeover"] == {"policy_path": str(checkpoint), "policy_steps": 30, "policy_ended": False}
+    assert result["success"]  # the expert finishes the task from the policy's state
+    names = motor_names("end_effector")
+    assert result["actions"].shape[1] == result["states"].shape[1] == len(names)
+    assert np.isfinite(result["actions"]).all() and len(result["pixels"]) == len(result["actions"])

@@ -180,7 +180,7 @@ def test_recording_configs_check_the_action_mode(tmp_path):
     from lerobot_saivla.recording.config_saivla_sim import SaiVLASimConfig
     from lerobot_saivla.recording.generate import GeneratorConfig
 
-    with pytest.raises(ValueError, match="joint-mode remedies for now"):
+    with pytest.raises(ValueError, match="a joint-mode remedy for now"):
         GeneratorConfig(root=tmp_path / "x", action_mode="end_effector", push_deg=2.0)
     with pytest.raises(ValueError, match="action_mode must be one of"):
         GeneratorConfig(root=tmp_path / "y", action_mode="cartesian")

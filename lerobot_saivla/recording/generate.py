@@ -132,10 +132,10 @@ class GeneratorConfig:
             )
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}; got {self.action_mode!r}.")
-        if self.action_mode == "end_effector" and (self.push_deg > 0 or self.takeover_policy is not None):
+        if self.action_mode == "end_effector" and self.push_deg > 0:
             raise ValueError(
-                "Pushes (--push-deg) and takeovers (--takeover-policy) are joint-mode remedies for now; drop them "
-                "or record in --action-mode joint."
+                "Pushes (--push-deg) perturb joint targets: a joint-mode remedy for now; drop them or record in "
+                "--action-mode joint (takeovers, --takeover-policy, work in both modes)."
             )
         if self.takeover_policy is not None:
             self.takeover_policy = check_policy_path(self.takeover_policy)
