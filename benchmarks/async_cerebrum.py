@@ -45,7 +45,7 @@ from tqdm import tqdm
 from benchmarks.report import BENCHMARK_RESULTS, REPO, command_line, write_report
 
 DEFAULT_CHECKPOINT = REPO / "pretrained" / "ladder-r2-pixels-ee" / "pretrained_model"
-SUCCESS_CHECKPOINT = REPO / "pretrained" / "ladder-r1-pose-ee" / "pretrained_model"
+SUCCESS_CHECKPOINT = REPO / "pretrained" / "ladder-r1-pose-ee-swa" / "pretrained_model"
 CEREBRUM_2B = "Qwen3-VL-2B-shaped (random weights)"
 
 
