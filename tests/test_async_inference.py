@@ -186,3 +186,32 @@ def test_overlapping_requests_continue_the_executor_and_keep_the_cerebrum_cadenc
     assert not second_requests[0].resumed
     torch.testing.assert_close(second_requests[0].actions, first_requests[0].actions)
     np.testing.assert_allclose(second[0][1], first[0][1])
+
+
+def test_saivla_serve_listens_on_loopback_and_stops_on_interrupt(workdir):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    saivla = Path(sys.executable).parent / "saivla"
+    server = subprocess.Popen([str(saivla), "serve", "--host", "127.0.0.1", "--port", str(port)], cwd=workdir,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and server.poll() is None:
+            with socket.socket() as client:
+                if client.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"saivla serve did not listen on port {port}: {server.communicate(timeout=10)[0][-2000:]}")
+        server.send_signal(signal.SIGINT)
+        output, _ = server.communicate(timeout=60)
+    finally:
+        server.kill()
+    assert server.returncode == 0, output[-2000:]
+    assert f"127.0.0.1:{port}" in output and "stopping the policy server" in output
