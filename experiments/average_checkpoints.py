@@ -18,9 +18,9 @@ import shutil
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
-from lerobot_saivla.utils.io import atomic_write_json
+from lerobot_saivla.utils.io import atomic_write, atomic_write_json
 
 
 def average_checkpoints(checkpoints: list[Path], output: Path) -> dict:
@@ -43,9 +43,8 @@ def average_checkpoints(checkpoints: list[Path], output: Path) -> dict:
     for path in Path(checkpoints[-1]).iterdir():
         if path.is_file() and path.name != "model.safetensors":
             shutil.copy2(path, output / path.name)
-    temporary = output / "model.safetensors.tmp"
-    save_file(averaged, str(temporary), metadata={"format": "pt"})
-    temporary.replace(output / "model.safetensors")
+    weights = save(averaged, metadata={"format": "pt"})
+    atomic_write(output / "model.safetensors", lambda file: file.write(weights), binary=True)
     record = {"averaged": [str(folder) for folder in checkpoints], "tensors": len(averaged)}
     atomic_write_json(output / "averaged_from.json", record)
     return record

@@ -62,10 +62,10 @@ def aggregate_command(args) -> list[str]:
     from lerobot_saivla.utils.dataset import load_saivla_meta
 
     base = load_saivla_meta(args.dataset_root)
-    features = json.loads((args.dataset_root / "meta" / "info.json").read_text())["features"]
+    features = dataset_features(args.dataset_root)
     command = [str(BIN / "saivla"), "generate", "--root", str(args.aggregate_root), "--repo-id", args.repo_id,
                "--resume", "--tasks", *(f"{spec}@{args.takeover_episodes}" for spec in args.tasks),
-               "--image-size", *map(str, dataset_image_size(args.dataset_root)), "--workers", str(args.workers),
+               "--image-size", *map(str, image_size_of(features)), "--workers", str(args.workers),
                "--takeover-policy", str(args.policy_path), "--takeover-steps", *(str(n) for n in args.takeover_steps),
                "--action-mode", base.get("action_mode", "joint")]  # fmt: skip
     # The takeovers are recorded as the base was (generate --resume refuses other features).
@@ -80,9 +80,13 @@ def aggregate_command(args) -> list[str]:
     return command
 
 
-def dataset_image_size(root: Path) -> tuple[int, int]:
+def dataset_features(root: Path) -> dict:
+    """The LeRobot features of the dataset at ``root`` (meta/info.json)."""
+    return json.loads((root / "meta" / "info.json").read_text())["features"]
+
+
+def image_size_of(features: dict) -> tuple[int, int]:
     """(H, W) of a dataset's main view: what its takeovers are recorded and its checkpoints evaluated at."""
-    features = json.loads((root / "meta" / "info.json").read_text())["features"]
     height, width = features["observation.images.main"]["shape"][:2]  # (H, W, 3)
     return int(height), int(width)
 
@@ -119,7 +123,7 @@ def eval_command(args, arm: str) -> list[str]:
     command = [str(BIN / "saivla"), "eval", "--policy-path", str(checkpoint(args, arm)), "--output-dir",
                str(args.work_dir / "eval" / arm), "--tasks", *args.tasks, "--runs", str(args.runs), "--episodes",
                str(args.episodes), "--batch-size", str(args.eval_batch_size),
-               "--image-size", *map(str, dataset_image_size(args.dataset_root))]  # fmt: skip
+               "--image-size", *map(str, image_size_of(dataset_features(args.dataset_root)))]  # fmt: skip
     return command + (["--episode-length", str(args.episode_length)] if args.episode_length else [])
 
 

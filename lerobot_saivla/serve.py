@@ -157,11 +157,7 @@ class SaiVLAPolicyServer(PolicyServer):
         if self.session is None:
             return super()._time_action_chunk(t_0, action_chunk, i_0)
         start = self._chunk_start  # the chunk's first step (LeRobot's server would stamp it i_0)
-        t_start = t_0 + (start - i_0) * self.config.environment_dt
-        return [
-            TimedAction(timestamp=t_start + i * self.config.environment_dt, timestep=start + i, action=action)
-            for i, action in enumerate(action_chunk)
-        ]
+        return super()._time_action_chunk(t_0 + (start - i_0) * self.config.environment_dt, action_chunk, start)
 
 
 def start_server(config: PolicyServerConfig, max_workers: int = 4) -> tuple[grpc.Server, SaiVLAPolicyServer]:
