@@ -169,6 +169,7 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
     from lerobot_saivla.envs.expert import ScriptedExpert
     from lerobot_saivla.eval.metrics import JITTER_DEADBAND, jerk, jitter_rate
     from lerobot_saivla.executor import TernaryExecutor
+    from lerobot_saivla.modeling_saivla import executor_target_bounds
     from lerobot_saivla.robot.model import CONTROL_FPS, STATE_NAMES
     from lerobot_saivla.rollout import run_episode as run
     from lerobot_saivla.tokenizer import labels_to_classes
@@ -180,7 +181,8 @@ def run_episode(suite: str, task_id: int, seed: int, variant: str, tokenizer, po
         tokenizer = _scaled_tokenizer(tokenizer, 0.5)
     executor_settings = _executor_config(policy_config, variant)
     executor = TernaryExecutor(tokenizer.step, executor_settings, dim_kinds=tokenizer.calibration.dim_kinds,
-                               class_weights=tokenizer.class_weights)  # fmt: skip
+                               class_weights=tokenizer.class_weights,
+                               target_bounds=executor_target_bounds(policy_config, tokenizer.calibration))  # fmt: skip
     expert, path = None, []  # path: accepted joint targets, for jitter and jerk as `saivla eval`
 
     def reset(env) -> None:

@@ -152,7 +152,12 @@ class SaiVLAConfig(PreTrainedConfig):
             becomes 0 when p(0) − max(p(+1), p(−1)) exceeds this margin.
         reanchor_tolerance: at every chunk the executor clamps each arm dimension's target to within this many
             steps δ of the measured state (0: restart on it, as the labels are anchored; see executor.py).
-        gripper_reanchor_tolerance: the same for gripper dimensions (a holding hand keeps squeezing up to 5δ).
+        gripper_reanchor_tolerance: the same for gripper dimensions (0: as the labels; checkpoints saved before
+            this default keep their 5δ, which winds a holding hand's target up: executor.py).
+        clamp_gripper_targets: clamp the grippers' integrated targets to the range their actions span in the
+            training data (`tokenizer_calibration` action_min / action_max; anti-windup, executor.py): without it
+            a hand holding an object winds its target up below "closed" and the demonstrated release ends before
+            the hand opens. No effect for a calibration without the range (older checkpoints).
         restart_ema: the EMA restarts at every chunk with the targets (the new labels include what it owed).
         reanchor_steps: the re-anchoring is paid over the chunk's first M steps (target and speed continuous);
             0 re-anchors at once.
@@ -272,7 +277,8 @@ class SaiVLAConfig(PreTrainedConfig):
     ema_alpha: float | None = None  # α of the EMA on executed steps; None: by the action's kinds (0.8 / 0.7)
     return_to_zero_margin: float = 0.2  # our departure: 0 when p(0) - max(p(±1)) exceeds it
     reanchor_tolerance: float = 0.0  # arm targets restart on the measured state at every chunk (labels' anchor)
-    gripper_reanchor_tolerance: float = 5.0  # gripper targets stay within 5δ of the measured opening
+    gripper_reanchor_tolerance: float = 0.0  # gripper targets restart on the measured opening too (labels' anchor)
+    clamp_gripper_targets: bool = True  # anti-windup: gripper targets stay within the data's action range
     restart_ema: bool = True  # the EMA restarts at every chunk (the new chunk's labels include its debt)
     reanchor_steps: int = 10  # pay the re-anchoring over the chunk's first M steps (0: at once, a step back)
     entropy_cap: float = 0.9  # Hmax in nats; higher-entropy steps are uncertain (paper: 0.9)

@@ -35,13 +35,23 @@ chunk's decisions say how to move from where the robot is. At every chunk the ex
 dimension's target back to within ``reanchor_tolerance``·δ of the measured state (a clamp, not a reset), and
 integrates from there. Arm joints use 0 by default: the target restarts on the measured state, as the labels do;
 integrating on the last command instead adds the tracking lag twice (the labels already catch it up), which the
-ternary oracle measures as the largest loss of the interface (`experiments/ternary_oracle.py`). Grippers use
-``gripper_reanchor_tolerance`` (5δ): a closed hand holding an object stays open by the object's width, and a reset
-would release the squeeze at every chunk; the clamp keeps up to 5δ of it and bounds the wind-up. The EMA's debt
+ternary oracle measures as the largest loss of the interface (`experiments/ternary_oracle.py`). Grippers use 0 too
+(``gripper_reanchor_tolerance``): a closed hand holding an object stays open by the object's width, and the labels
+of every chunk of a grasp step down from that width to the "closed" command again; keeping part of the squeeze on
+top (the earlier 5δ) counted it twice and wound the target up (below). Paid over ``reanchor_steps`` steps, the
+re-anchoring and those labels cancel, so the squeeze holds; re-anchored at once (``reanchor_steps`` 0) it would
+let go for a moment at every chunk. The EMA's debt
 (the α/(1-α)·u it would still execute) is cancelled too (``restart_ema``): it is in the new chunk's labels, which
 start from the measured state; carried over, it would be executed twice. Rather than stepping the target back at
 once, both corrections are paid over the chunk's first ``reanchor_steps`` steps, so target and speed stay
 continuous.
+
+Anti-windup (our departure): R1 (docs/experiments.md) carried the object onto its target and never let go
+(`experiments/set_down.py`): with 5δ of the squeeze kept on top of the labels' steps down to "closed", a holding
+hand's target sat ~10 mm below the fully closed command, and the release it predicted (a ramp from "closed" past the
+object's width) ended below the width. Besides re-anchoring grippers as the labels do, ``target_bounds`` clamps the
+integrated targets of the bounded dimensions after every step (the policy passes the grippers' range in the
+training data), so extra "close" steps cannot wind a target beyond what the hand can do.
 
 Decision memory Δ̂, EMA state u and the commanded target persist across chunks within an episode; call
 `reset` between episodes. Class index c in {0, 1, 2} is the decision c - 1 in {-1, 0, +1}.
@@ -85,8 +95,8 @@ class ExecutorConfig:
         reanchor_tolerance: at every chunk, clamp each non-gripper dimension's target to within this many steps δ
             of the measured state (0: restart on the measured state, as the labels do; inf: never after the first
             chunk).
-        gripper_reanchor_tolerance: the same for gripper dimensions (`dim_kinds`), > 0 so that a hand holding
-            an object keeps squeezing it.
+        gripper_reanchor_tolerance: the same for gripper dimensions (`dim_kinds`); 0 as the labels are anchored
+            (with ``reanchor_steps`` > 0 a holding hand keeps squeezing; more winds the target up, above).
         restart_ema: cancel the EMA's debt at every chunk (absolute mode; the new labels include it): u restarts
             at 0, or with ``reanchor_steps`` the debt α/(1-α)·u is paid with the re-anchoring; False executes it
             on top (the double count of the executor before this one).
@@ -108,7 +118,7 @@ class ExecutorConfig:
     ema_alpha: float = 0.8
     entropy_cap: float | None = 0.9
     reanchor_tolerance: float = 0.0
-    gripper_reanchor_tolerance: float = 5.0
+    gripper_reanchor_tolerance: float = 0.0
     restart_ema: bool = True
     reanchor_steps: int = 10
     delta_actions: bool = False
@@ -162,6 +172,22 @@ class ExecutorConfig:
                 raise ValueError(f"`{name}` must be a bool; got {getattr(self, name)!r}.")
 
 
+def _checked_bounds(bounds, dim: int) -> tuple[Tensor, Tensor]:
+    """(low, high) as float64 (D,) tensors with low <= high and no NaN, or a ValueError saying what was given."""
+    if not isinstance(bounds, tuple | list) or len(bounds) != 2:
+        raise ValueError(f"`target_bounds` must be a (low, high) pair of (D={dim},) tensors; got {bounds!r}.")
+    low, high = (
+        check_shape(name, torch.as_tensor(value, dtype=torch.float64), f"(D={dim},)", (dim,), "Use ±inf to leave a "
+                    "dimension unbounded.")
+        for name, value in zip(("target_bounds[0]", "target_bounds[1]"), bounds, strict=True)
+    )  # fmt: skip
+    if bool(low.isnan().any() or high.isnan().any() or (low > high).any()):
+        raise ValueError(
+            f"`target_bounds` must have low <= high and no NaN; got low {low.tolist()}, high {high.tolist()}."
+        )
+    return low.clone(), high.clone()
+
+
 class TernaryExecutor:
     """Turn chunks of ParaCAT logits into per-step targets with hysteresis, return-to-0, entropy cap and EMA.
 
@@ -173,6 +199,8 @@ class TernaryExecutor:
             re-anchor with ``gripper_reanchor_tolerance``. None: no dimension is a gripper.
         class_weights: (D, 3) the training loss's class weights (the tokenizer's `class_weights`); sigma-delta
             decoding divides them out of the probabilities. None: the head's probabilities are taken as they are.
+        target_bounds: (low, high), each (D,) in physical units (±inf: unbounded): absolute targets are clamped to
+            them after every step (anti-windup, above). None: no bound.
     """
 
     def __init__(
@@ -182,9 +210,11 @@ class TernaryExecutor:
         conservative: ExecutorConfig | None = None,
         dim_kinds: Sequence[str] | None = None,
         class_weights: Tensor | None = None,
+        target_bounds: tuple[Tensor, Tensor] | None = None,
     ) -> None:
         step = check_shape("step", step, "(D,)", (None,), "Pass the tokenizer's per-dimension step δ.")
         check_finite("step", step)
+        self._target_bounds = None if target_bounds is None else _checked_bounds(target_bounds, step.numel())
         if class_weights is not None:
             class_weights = check_shape(
                 "class_weights", class_weights, f"(D={step.numel()}, 3)", (step.numel(), 3),
@@ -470,6 +500,9 @@ class TernaryExecutor:
         if self._correction_left > 0:
             self._target = self._target - self._correction
             self._correction_left -= 1
+        if self._target_bounds is not None:  # anti-windup
+            low, high = (bound.to(self._target) for bound in self._target_bounds)  # (D,) each
+            self._target = torch.minimum(torch.maximum(self._target, low), high)
         return self._target.clone()
 
     def rollout_chunk(self, logits: Tensor, measured_state: Tensor | None) -> Tensor:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import shlex
 import sys
 from collections.abc import Sequence
@@ -85,6 +86,20 @@ def executor_config(config: SaiVLAConfig, conservative: bool = False) -> Executo
         decoding=config.decoding,
         steps_per_chunk=config.n_action_steps,
     )
+
+
+def executor_target_bounds(config: SaiVLAConfig, calibration) -> tuple[Tensor, Tensor] | None:
+    """The executor's anti-windup bounds: (low, high) (D,) with the grippers' range in the training data and ±inf
+    elsewhere, or None (``clamp_gripper_targets`` off, delta mode, or a calibration without the range)."""
+    if not config.clamp_gripper_targets or config.delta_actions or calibration.action_min is None:
+        return None
+    gripper = torch.tensor([kind == "gripper" for kind in calibration.dim_kinds])  # (D,)
+    if not bool(gripper.any()):
+        return None
+    inf = torch.full(gripper.shape, math.inf, dtype=torch.float64)
+    low = torch.where(gripper, torch.tensor(calibration.action_min, dtype=torch.float64), -inf)  # (D,)
+    high = torch.where(gripper, torch.tensor(calibration.action_max, dtype=torch.float64), inf)  # (D,)
+    return low, high
 
 
 def _dataset_identity(dataset_meta) -> tuple[str, str, dict] | None:
@@ -192,6 +207,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             conservative=executor_config(self.config, conservative=True),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
             class_weights=self.class_weights,  # the loss's weights (buffer above)
+            target_bounds=executor_target_bounds(self.config, self.tokenizer.calibration),
         )
         self.cerebrum_calls = 0
         self._schedule: ContextSchedule | None = None
@@ -482,6 +498,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             executor_config(self.config),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
             class_weights=self.class_weights,  # already on the logits' device
+            target_bounds=executor_target_bounds(self.config, self.tokenizer.calibration),
         )
         measured = None if self.config.delta_actions else self.physical_state(batch)
         return executor.rollout_chunk(logits, measured)

@@ -239,6 +239,8 @@ class TernaryCalibration:
         label_reproduction: share of the demonstrated arm motion the labels' reconstruction reproduces over the
             calibration data's 20-step windows (`REPRODUCTION_HORIZON`), 1 − Σ|reconstruction − target| /
             Σ|target − anchor| in steps δ (`label_reproduction`; None: not measured).
+        action_min / action_max: per dimension, the range the data's absolute targets span (the executor's
+            anti-windup bounds for grippers; None: delta mode, or calibrated before the range was recorded).
     """
 
     step: list[float]
@@ -250,6 +252,8 @@ class TernaryCalibration:
     smoothing_window: int = 1
     joint_units: str = "radians"
     label_reproduction: float | None = None
+    action_min: list[float] | None = None
+    action_max: list[float] | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -289,6 +293,22 @@ class TernaryCalibration:
                 )
         if not isinstance(self.delta_actions, bool):
             raise ValueError(f"`delta_actions` must be a bool; got {self.delta_actions!r}.")
+        if (self.action_min is None) != (self.action_max is None):
+            raise ValueError("`action_min` and `action_max` go together: give both (the data's range) or neither.")
+        if self.action_min is not None and self.action_max is not None:
+            low, high = self.action_min, self.action_max
+            if len(low) != dim or len(high) != dim:
+                raise ValueError(
+                    f"`action_min` / `action_max` must have one entry per action dimension (D={dim}); got "
+                    f"{len(low)} / {len(high)}."
+                )
+            bounded = [math.isfinite(a) and math.isfinite(b) and a <= b for a, b in zip(low, high, strict=True)]
+            bad = [j for j, ok in enumerate(bounded) if not ok]
+            if bad:
+                raise ValueError(
+                    f"`action_min` must be finite and <= a finite `action_max` in every dimension; dimensions {bad} "
+                    f"are not (min {low}, max {high})."
+                )
         window = self.smoothing_window
         if isinstance(window, bool) or not isinstance(window, int) or window < 1 or window % 2 == 0:
             raise ValueError(
@@ -307,6 +327,8 @@ class TernaryCalibration:
             "smoothing_window": int(self.smoothing_window),
             "joint_units": str(self.joint_units),
             "label_reproduction": None if self.label_reproduction is None else float(self.label_reproduction),
+            "action_min": None if self.action_min is None else [float(v) for v in self.action_min],
+            "action_max": None if self.action_max is None else [float(v) for v in self.action_max],
         }
 
     @classmethod
@@ -316,9 +338,9 @@ class TernaryCalibration:
         unknown, missing = sorted(set(data) - known), sorted(required - set(data))
         if unknown or missing:
             raise ValueError(
-                f"A ternary calibration needs the keys {sorted(required)} (optional: delta_actions, "
-                f"smoothing_window, joint_units, label_reproduction); got unknown keys {unknown} and missing keys "
-                f"{missing}."
+                f"A ternary calibration needs the keys {sorted(required)} (optional: delta_actions, smoothing_window, "
+                f"joint_units, label_reproduction, action_min, action_max); got unknown keys {unknown} and missing "
+                f"keys {missing}."
             )
         return cls(
             step=[float(v) for v in data["step"]],  # type: ignore[union-attr]
@@ -330,6 +352,8 @@ class TernaryCalibration:
             smoothing_window=data.get("smoothing_window", 1),  # type: ignore[arg-type]
             joint_units=data.get("joint_units", "radians"),  # type: ignore[arg-type]
             label_reproduction=data.get("label_reproduction"),  # type: ignore[arg-type]
+            action_min=None if data.get("action_min") is None else [float(v) for v in data["action_min"]],  # type: ignore[union-attr]
+            action_max=None if data.get("action_max") is None else [float(v) for v in data["action_max"]],  # type: ignore[union-attr]
         )
 
 
@@ -643,6 +667,8 @@ def calibrate_ternary_tokenizer(
         smoothing_window=smoothing_window,
         joint_units=joint_units,
         label_reproduction=label_reproduction(missed, moved, torch.tensor(steps, dtype=torch.float64), kinds),
+        action_min=None if delta_actions else torch.cat(actions).amin(0).tolist(),
+        action_max=None if delta_actions else torch.cat(actions).amax(0).tolist(),
     )
 
 

@@ -271,7 +271,7 @@ def test_decide_is_vectorised_over_batch_and_dims():
 def test_arm_targets_restart_on_the_measured_state_and_a_holding_gripper_keeps_its_squeeze():
     step = torch.tensor([0.01, 0.01, 0.002])
     kinds = ["joint", "joint", "gripper"]
-    at_once = ExecutorConfig(ema_alpha=0.0, reanchor_steps=0)  # tolerances: the defaults (arms 0, grippers 5δ)
+    at_once = ExecutorConfig(ema_alpha=0.0, reanchor_steps=0, gripper_reanchor_tolerance=5.0)  # grippers keep 5δ
     executor = TernaryExecutor(step, at_once, dim_kinds=kinds)
     forward = perfect_logits(torch.tensor([[[1, 1, -1]]]).repeat(1, 10, 1))  # arms +δ, gripper closes
     first = executor.rollout_chunk(forward, torch.tensor([[1.0, 2.0, 0.04]]))
@@ -294,6 +294,62 @@ def test_arm_targets_restart_on_the_measured_state_and_a_holding_gripper_keeps_i
     assert executor.needs_chunk
     restarted = executor.rollout_chunk(forward, measured)[0, 0]
     assert torch.allclose(restarted, measured[0] + step * torch.tensor([1, 1, -1]))
+
+
+def _hold_then_release(config: ExecutorConfig, bounds) -> tuple[torch.Tensor, torch.Tensor]:
+    """A hand closing on an object, holding it for 3 chunks and releasing it, with the chunks a trained head
+    predicts from the measured opening (the sim's numbers: δ 2 mm, the object holds the hand at 19.7 mm, the
+    demonstrated "closed" command is 0): labels anchored on the measured opening first step down to "closed", then
+    the release ramps up past the object's width (as R1 predicted it at the target: 7 steps down, then an expected
+    ~0.6 up over the other 13, executed as 9 steps up). Returns the hold chunks' targets and the release chunk's."""
+    step, width = torch.tensor([GRIPPER_STEP]), 0.0197
+    executor = TernaryExecutor(step, config, dim_kinds=["gripper"], target_bounds=bounds)
+    executor.rollout_chunk(perfect_logits(-torch.ones(1, 20, 1, dtype=torch.long)), torch.tensor([[0.04]]))  # closes
+    hold = perfect_logits(torch.tensor([[-1] * 10 + [0] * 10]).unsqueeze(-1))  # 19.7 mm down to 0, then hold
+    holding = torch.cat([executor.rollout_chunk(hold, torch.tensor([[width]])) for _ in range(3)], dim=1)
+    release = perfect_logits(torch.tensor([[-1] * 7 + [1] * 9 + [0] * 4]).unsqueeze(-1))
+    return holding[0, :, 0], executor.rollout_chunk(release, torch.tensor([[width]]))[0, :, 0]
+
+
+def test_a_holding_hand_does_not_wind_up_and_the_demonstrated_release_opens_it():
+    """The defect `experiments/set_down.py` measured (R1 never let go on move_by_distance): keeping 5δ of the squeeze
+    on top of labels that already step down from the measured opening winds the target ~10 mm below "closed", and
+    the release then ends below the object's width. Re-anchoring the gripper on the measured opening as the labels
+    do (tolerance 0, paid over the chunk's first steps, so the squeeze holds) and the data's range as anti-windup
+    bounds open it."""
+    width = 0.0197
+    bounds = (torch.tensor([0.0]), torch.tensor([0.04]))
+    at_rest = ExecutorConfig(ema_alpha=0.0, decoding="hysteresis")
+    old_holding, old_release = _hold_then_release(replace(at_rest, gripper_reanchor_tolerance=5.0), None)
+    assert old_holding.min() < -0.008  # wound up ~10 mm below anything the hand can do
+    assert old_release[-1] < width  # the hand never opens
+    for bounded in (bounds, None):
+        holding, release = _hold_then_release(replace(at_rest, gripper_reanchor_tolerance=0.0), bounded)
+        assert holding.max() < 0.004  # still squeezing (target at most 2δ above "closed") throughout the hold
+        assert release[-1] > width + GRIPPER_STEP  # opens past the object's width by the chunk's end
+        if bounded is not None:
+            assert holding.min() >= 0.0 and release.min() >= 0.0  # never below the data's range
+    clamped_holding, _ = _hold_then_release(replace(at_rest, gripper_reanchor_tolerance=5.0), bounds)
+    assert clamped_holding.min() >= 0.0  # the bounds alone stop the wind-up of the old tolerance
+    assert ExecutorConfig().gripper_reanchor_tolerance == 0.0
+
+
+def test_target_bounds_clamp_only_the_bounded_dimensions_and_bad_bounds_are_refused():
+    step = torch.tensor([0.01, 0.002])
+    bounds = (torch.tensor([-math.inf, 0.0]), torch.tensor([math.inf, 0.04]))
+    executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.0), dim_kinds=["joint", "gripper"],
+                               target_bounds=bounds)  # fmt: skip
+    targets = executor.rollout_chunk(
+        perfect_logits(-torch.ones(1, 20, 2, dtype=torch.long)), torch.tensor([[0.0, 0.01]])
+    )
+    assert torch.allclose(targets[0, :, 0], -0.01 * torch.arange(1, 21))  # unbounded: integrates freely
+    assert targets[0, :, 1].min().item() == 0.0 and targets[0, 4, 1].item() == pytest.approx(0.0)
+    for bad, match in (((torch.tensor([0.0]), torch.tensor([1.0])), "D=2"),
+                       ((torch.tensor([0.0, 0.05]), torch.tensor([1.0, 0.04])), "low <= high"),
+                       ((torch.tensor([0.0, float("nan")]), torch.tensor([1.0, 0.04])), "NaN"),
+                       (torch.tensor([0.0, 1.0]), "pair")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            TernaryExecutor(step, ExecutorConfig(), dim_kinds=["joint", "gripper"], target_bounds=bad)
 
 
 # Delta mode.

@@ -59,6 +59,35 @@ def test_factory_resolves_policy_class_and_calibrates_from_the_dataset(policy):
     assert torch.equal(policy.executor._class_weights, policy.class_weights)
 
 
+def test_the_gripper_targets_are_bounded_by_the_data_range(policy, dataset):
+    """Anti-windup (executor.py): the calibration records the data's action range and the executor clamps the
+    gripper's integrated target to it; the arm joints stay unbounded; a checkpoint without the range, or the switch
+    off, decodes without bounds."""
+    from lerobot_saivla.modeling_saivla import executor_target_bounds
+    from lerobot_saivla.tokenizer import TernaryCalibration
+
+    actions = torch.stack([dataset.hf_dataset[i]["action"] for i in range(len(dataset.hf_dataset))])  # (N, D)
+    calibration = TernaryCalibration.from_dict(policy.config.tokenizer_calibration)
+    assert calibration.action_min == pytest.approx(actions.amin(0).tolist())
+    low, high = executor_target_bounds(policy.config, calibration)
+    assert low[3].item() == pytest.approx(actions[:, 3].min().item())
+    assert high[3].item() == pytest.approx(actions[:, 3].max().item())
+    assert torch.isinf(low[:3]).all() and torch.isinf(high[:3]).all()
+    assert policy.executor._target_bounds is not None and policy.executor.config.gripper_reanchor_tolerance == 0.0
+    # A chunk of "close" steps on the gripper stops at the data's smallest opening.
+    state = torch.tensor([[0.0, 0.0, 0.0, float(actions[:, 3].min()) + 0.001]])  # half a step above it
+    logits = torch.zeros(1, policy.config.chunk_size, 4, 3)
+    logits[..., 3, 0] = 20.0  # the gripper: class -1 at every step
+    targets = policy.executor.rollout_chunk(logits, state)  # a fresh chunk anchored on `state`
+    policy.executor.reset()
+    assert targets[0, :, 3].min().item() == pytest.approx(actions[:, 3].min().item())
+    switched_off = copy.deepcopy(policy.config)
+    switched_off.clamp_gripper_targets = False
+    assert executor_target_bounds(switched_off, calibration) is None
+    old = {k: v for k, v in policy.config.tokenizer_calibration.items() if k not in ("action_min", "action_max")}
+    assert executor_target_bounds(policy.config, TernaryCalibration.from_dict(old)) is None
+
+
 def test_forward_returns_a_finite_loss_and_leaves_the_batch_unchanged(policy, dataset):
     batch = _batch(dataset, policy)
     snapshot = {k: v.clone() if isinstance(v, torch.Tensor) else copy.deepcopy(v) for k, v in batch.items()}

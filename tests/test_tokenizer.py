@@ -236,6 +236,12 @@ def test_calibration_round_trips_through_json_and_encodes_identically():
     loaded = TernaryCalibration.from_dict(json.loads(json.dumps(calibration.to_dict())))
     assert loaded == calibration and loaded.to_dict() == calibration.to_dict()
     assert loaded.action_dim == 2
+    # The data's range of absolute targets (the executor's anti-windup bounds for grippers).
+    stacked = torch.cat(episodes)
+    assert loaded.action_min == pytest.approx(stacked.amin(0).tolist())
+    assert loaded.action_max == pytest.approx(stacked.amax(0).tolist())
+    old = {key: value for key, value in calibration.to_dict().items() if key not in ("action_min", "action_max")}
+    assert TernaryCalibration.from_dict(old).action_min is None  # a checkpoint calibrated before the range
     chunk, anchor = episodes[0][95:115][None].float(), episodes[0][94][None].float()
     before = TernaryActionTokenizer(calibration).encode(chunk, anchor)
     after = TernaryActionTokenizer(loaded).encode(chunk, anchor)
@@ -248,6 +254,7 @@ def test_delta_mode_calibration_needs_no_anchor():
     deltas = torch.diff(noisy_episode(0.005, 0.0, 0), dim=0)
     calibration = calibrate_ternary_tokenizer([deltas], None, ["cartesian", "cartesian"], delta_actions=True)
     assert calibration.delta_actions and calibration.step == [0.005, 0.005]
+    assert calibration.action_min is None and calibration.action_max is None  # per-step deltas: no target range
 
 
 @pytest.mark.parametrize(
@@ -260,6 +267,10 @@ def test_delta_mode_calibration_needs_no_anchor():
         ({"class_weights": [[1.0, 1.0]]}, "class_weights"),
         ({"dim_kinds": ["wrist"]}, "dim_kinds"),
         ({"smoothing_window": 2}, "smoothing_window"),
+        ({"action_min": [0.0]}, "go together"),
+        ({"action_min": [0.0, 0.0], "action_max": [1.0, 1.0]}, "one entry per action dimension"),
+        ({"action_min": [1.0], "action_max": [0.0]}, "action_min"),
+        ({"action_min": [float("nan")], "action_max": [0.0]}, "action_min"),
     ],
 )
 def test_invalid_calibrations_name_the_field(changes, field):
