@@ -29,6 +29,7 @@ or a trusted network only.
 
 from __future__ import annotations
 
+import signal
 import threading
 from concurrent import futures
 from dataclasses import dataclass
@@ -174,12 +175,17 @@ def start_server(config: PolicyServerConfig, max_workers: int = 4) -> tuple[grpc
 
 
 def serve(config: PolicyServerConfig) -> None:
-    """Run the server until interrupted (the `saivla serve` command)."""
-    server, servicer = start_server(config)
+    """Run the server until interrupted (the `saivla serve` command). SIGINT is taken over before the server starts,
+    so an interrupt that arrives while it starts up (once it listens) still stops it cleanly."""
+    interrupted = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.set())
     try:
-        server.wait_for_termination()
-    except KeyboardInterrupt:
-        servicer.logger.info("Interrupted: stopping the policy server")
+        server, servicer = start_server(config)
+        try:
+            interrupted.wait()
+            servicer.logger.info("Interrupted: stopping the policy server")
+        finally:
+            servicer.stop()
+            server.stop(grace=1.0)
     finally:
-        servicer.stop()
-        server.stop(grace=1.0)
+        signal.signal(signal.SIGINT, previous)
