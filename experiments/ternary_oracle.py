@@ -58,8 +58,9 @@ VARIANTS = {
     "expert": "the scripted expert's own targets (no tokenizer, no executor)",
     "ternary": "labels anchored on the measured state (as trained); this version's executor: the checkpoint's "
     "τ / hysteresis / entropy cap / EMA; at every chunk arm targets re-anchor on the measured state and the EMA's "
-    "debt is cancelled, both paid over the first 10 steps (target and speed continuous); gripper targets clamped "
-    "within 5δ of the measured opening",
+    "debt is cancelled, both paid over the first 10 steps (target and speed continuous); gripper targets re-anchor "
+    "within gripper_reanchor_tolerance·δ of the measured opening (the anchoring above) and stay within the data's "
+    "action range where the calibration records it",
     "ternary_at_once": "as `ternary`, the re-anchoring done at once: the target steps back to the measured state "
     "and the EMA restarts (reanchor_steps 0)",
     "ternary_no_ema": "as `ternary_at_once`, EMA off (ema_alpha 0)",
