@@ -1,0 +1,277 @@
+"""Question: does a policy given the privileged object pose steer by it — and by the right parts of it?
+
+R1 (docs/experiments.md) is told the object's pose and the goal (`observation.environment_state`: position,
+quaternion w x y z, goal position) and still misses move_by_distance grasps by centimetres. This experiment asks the
+policy counterfactual questions: each episode is played once with the truth and once per *lie*, a change to the
+environment state the policy is shown (the scene, the images and the robot state stay true):
+
+- ``x+4cm`` / ``y+4cm``: the object and the goal reported 4 cm further along x / y (a policy that reads the pose
+  moves its grasp by the same 4 cm);
+- ``goal_x+4cm`` / ``goal_y+4cm``: only the goal moved (a policy that carries to the goal it is told sets the object
+  down 4 cm further along that axis);
+- ``yaw_mirrored``: the object's yaw reported with the opposite sign (quaternion z negated); ``yaw_zero``: reported
+  as 0 (identity quaternion). The grasp position should not depend on the yaw at all: the scripted expert grasps at
+  the object's centre whatever its yaw.
+
+Per episode it records the grasp point — the task arm's grasp centre (its TCP site) at the first step its hand is
+``--close-mm`` narrower than at reset — and where the policy was told the object was then and where it really was,
+whether the object was lifted ≥ 2 cm, where it ended (horizontally, at the episode's end) and success. Per task and
+lie: the median horizontal distance from the grasp point to the told and to the true object, the median shift of the
+grasp point and of the object's end against the same seed's truth episode (x, y), and, for the truth, the
+least-squares slope of the grasp error (x, y) against the object's yaw (cm per 10°) with its correlation: a position
+error that follows the yaw is a confusion the policy learned, not noise.
+
+    python -m experiments.pose_probe --policy-path pretrained/ladder-r1-pose-ee-anneal/pretrained_model \\
+        --tasks move_by_distance:0,1,2 --episodes 10 --name pose_probe_r1_anneal
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.report import EXPERIMENT_RESULTS, command_line, write_report
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+LIES = ("truth", "x+4cm", "y+4cm", "yaw_mirrored", "yaw_zero", "goal_x+4cm", "goal_y+4cm")
+SHIFT_M = 0.04
+LIFT_M = 0.02  # object height above its rest that counts as lifted (as experiments/set_down.py)
+
+
+def tell(environment_state: np.ndarray, lie: str) -> np.ndarray:
+    """The environment state the policy is shown under ``lie`` ((10,): position, quaternion w x y z, goal)."""
+    told = np.array(environment_state, dtype=np.float32, copy=True)
+    if lie == "truth":
+        return told
+    if lie in ("x+4cm", "y+4cm"):
+        axis = 0 if lie == "x+4cm" else 1
+        told[axis] += SHIFT_M  # the object ...
+        told[7 + axis] += SHIFT_M  # ... and its goal: the same scene, moved
+    elif lie in ("goal_x+4cm", "goal_y+4cm"):
+        told[7 + (lie == "goal_y+4cm")] += SHIFT_M  # only the goal (move_by_distance's target, put_in_pot's pot)
+    elif lie == "yaw_mirrored":
+        told[6] = -told[6]  # (w, x, y, z) -> (w, x, y, -z): at rest (x = y = 0) the yaw's sign flips
+    elif lie == "yaw_zero":
+        told[3:7] = (1.0, 0.0, 0.0, 0.0)
+    else:
+        raise ValueError(f"Unknown lie {lie!r}; expected one of {LIES}.")
+    return told
+
+
+def yaw_of(quaternion) -> float:
+    """Yaw (rad) of a (w, x, y, z) quaternion."""
+    w, x, y, z = (float(v) for v in quaternion)
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None) -> dict:
+    """One episode for the task's horizon, ``act(env, observation, step)`` shown the environment state under
+    ``lie``. Returns the grasp point and the told / true object positions there (m; None without a grasp)."""
+    from experiments.set_down import hand_index
+    from lerobot_saivla.rollout import run_episode as rollout
+
+    hand, site = hand_index(env), env.index.tcp_sites[env.spec_task.arm]
+    record = {"seed": seed, "lie": lie, "yaw": None, "grasp_step": None, "grasp": None, "told": None, "true": None,
+              "lifted": False, "final": None}  # fmt: skip
+    opening = {}
+
+    def lying_act(env, observation, step):
+        shown = dict(observation)
+        shown["environment_state"] = tell(observation["environment_state"], lie)
+        return act(env, shown, step)
+
+    def observe(transition) -> None:
+        after = transition.next_observations[0]
+        state = after["environment_state"]
+        record["yaw"] = yaw_of(state[3:7]) if record["yaw"] is None else record["yaw"]  # at the first step
+        record["lifted"] |= transition.infos[0]["object_lift"] >= LIFT_M
+        record["final"] = [float(v) for v in state[:2]]  # the object's latest position: its end, after the last step
+        width = float(after["agent_pos"][hand])
+        opening.setdefault("open", float(transition.observations[0]["agent_pos"][hand]))
+        if record["grasp_step"] is None and width <= opening["open"] - close_m:
+            record.update(grasp_step=transition.step, grasp=[float(v) for v in env.data.site_xpos[site][:2]],
+                          told=[float(v) for v in tell(state, lie)[:2]],
+                          true=[float(v) for v in state[:2]])  # fmt: skip
+
+    episode = rollout(env, lying_act, seed, max_steps=env.spec_task.max_steps, reset=reset, observers=[observe])
+    record["success"] = bool(episode.info.get("is_success", False))
+    return record
+
+
+def yaw_slope(records: list[dict]) -> dict:
+    """Least-squares slope (m per rad) and correlation of the grasp error (grasp − true, x and y) against the object's
+    yaw over the episodes with a grasp; None with fewer than 3 or no yaw spread."""
+    pairs = [(r["yaw"], np.subtract(r["grasp"], r["true"])) for r in records if r["grasp"] is not None]
+    if len(pairs) < 3 or np.ptp([yaw for yaw, _ in pairs]) == 0:
+        return {"slope_x": None, "slope_y": None, "r_x": None, "r_y": None}
+    yaw = np.array([yaw for yaw, _ in pairs])
+    error = np.array([e for _, e in pairs])  # (n, 2)
+    out = {}
+    for axis, name in enumerate("xy"):
+        slope = float(np.polyfit(yaw, error[:, axis], 1)[0])
+        spread = np.std(error[:, axis])
+        out[f"slope_{name}"] = slope
+        out[f"r_{name}"] = float(np.corrcoef(yaw, error[:, axis])[0, 1]) if spread > 0 else None
+    return out
+
+
+def summarize(records: list[dict], truth: dict[int, dict] | None) -> dict:
+    """Medians over one (task, lie)'s episodes; shifts against the same seed's truth episode."""
+    grasped = [r for r in records if r["grasp"] is not None]
+
+    def median(values):
+        return float(np.median(values)) if values else None
+
+    shifts = [np.subtract(r["grasp"], truth[r["seed"]]["grasp"]) for r in grasped
+              if truth and truth.get(r["seed"], {}).get("grasp") is not None]  # fmt: skip
+    ends = {seed: r.get("final") for seed, r in (truth or {}).items()}
+    end_shifts = [np.subtract(r["final"], ends[r["seed"]]) for r in records
+                  if r.get("final") is not None and ends.get(r["seed"]) is not None]  # fmt: skip
+    return {
+        "episodes": len(records),
+        "grasps": len(grasped),
+        "to_told": median([float(np.linalg.norm(np.subtract(r["grasp"], r["told"]))) for r in grasped]),
+        "to_true": median([float(np.linalg.norm(np.subtract(r["grasp"], r["true"]))) for r in grasped]),
+        "shift_x": median([float(s[0]) for s in shifts]),
+        "shift_y": median([float(s[1]) for s in shifts]),
+        "shift_size": median([float(np.linalg.norm(s)) for s in shifts]),
+        "end_shift_x": median([float(s[0]) for s in end_shifts]),
+        "end_shift_y": median([float(s[1]) for s in end_shifts]),
+        "lifted": float(np.mean([r["lifted"] for r in records])),
+        "success": float(np.mean([r["success"] for r in records])),
+    }
+
+
+def summary_rows(episodes: list[dict]) -> list[dict]:
+    """One row per (task, lie) in play order, from the episode records (``suite``, ``task_id`` added)."""
+    groups: dict[tuple, list[dict]] = {}
+    for record in episodes:
+        groups.setdefault((record["suite"], record["task_id"], record["lie"]), []).append(record)
+    rows = []
+    for (suite, task_id, lie), records in groups.items():
+        truth = {r["seed"]: r for r in groups.get((suite, task_id, "truth"), [])}
+        row = {"suite": suite, "task_id": task_id, "lie": lie, **summarize(records, truth)}
+        if lie == "truth":
+            row.update(yaw_slope(records))
+        rows.append(row)
+    return rows
+
+
+def play(args, lies: list[str]) -> tuple[str, list[dict]]:
+    """Every (task, lie, seed) episode of ``args.policy_path``; returns its action mode and the records."""
+    import torch
+    from tqdm import tqdm
+
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.eval.runner import EvalConfig, PolicyDriver, checkpoint_action_mode
+    from lerobot_saivla.recording.generate import parse_task_list
+
+    torch.set_num_threads(1)
+    suites = parse_task_list(args.tasks)[0]
+    if "fold_cloth" in suites:
+        raise SystemExit(
+            "--tasks: fold_cloth has no rigid object pose to lie about; give put_in_pot or move_by_distance tasks."
+        )
+    mode = checkpoint_action_mode(EvalConfig(policy_path=args.policy_path, output_dir=Path("unused")))
+    episodes = []
+    progress = tqdm(total=sum(map(len, suites.values())) * len(lies) * args.episodes, desc="pose probe", unit="ep")
+    for suite, task_ids in suites.items():
+        driver = PolicyDriver(args.policy_path, suite, tuple(args.image_size))
+        if not driver.policy.config.use_environment_state:
+            raise SystemExit(f"{args.policy_path} was trained without the environment state: it is told no pose.")
+        act = lambda env, observation, step, driver=driver: driver.act(env, observation)  # noqa: E731
+        reset = lambda env, driver=driver: driver.reset()  # noqa: E731
+        for task_id in task_ids:
+            env = SaiVLABimanualEnv(suite, task_id, *args.image_size, environment_state=True, action_mode=mode)
+            for lie in lies:
+                for seed in range(args.episodes):
+                    record = measure_episode(env, act, seed, lie, args.close_mm / 1000, reset)
+                    episodes.append({"suite": suite, "task_id": task_id, **record})
+                    progress.update()
+            env.close()
+    progress.close()
+    return mode, episodes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy-path", help="A checkpoint trained with the environment state.")
+    parser.add_argument("--tasks", nargs="+", default=["move_by_distance:0,1,2"], help="SUITE:ID,ID,...")
+    parser.add_argument("--episodes", type=int, default=10, help="Per task and lie (seeds 0..N-1, as saivla eval).")
+    parser.add_argument("--lies", nargs="+", choices=LIES, default=list(LIES), help="'truth' is always played.")
+    parser.add_argument("--close-mm", type=float, default=5.0, help="Hand narrower than at reset by this = grasp.")
+    parser.add_argument("--image-size", type=int, nargs=2, default=[64, 64])
+    parser.add_argument("--from-results", type=Path, default=None,
+                        help="An earlier run's JSON: rebuild its tables from its episodes; plays nothing.")  # fmt: skip
+    parser.add_argument("--output-dir", type=Path, default=EXPERIMENT_RESULTS)
+    parser.add_argument("--name", default="pose_probe")
+    args = parser.parse_args()
+    lies = ["truth", *(lie for lie in args.lies if lie != "truth")]
+    if args.from_results is not None:
+        earlier = json.loads(args.from_results.read_text())
+        args.policy_path, mode, episodes = earlier["policy_path"], earlier["action_mode"], earlier["episodes"]
+        # (files written before these two fields: the values given now)
+        args.episodes = earlier.get("episodes_per_lie", args.episodes)
+        args.close_mm = earlier.get("close_mm", args.close_mm)
+        source = f" (tables rebuilt from `{args.from_results.name}`, whose command was `{earlier['command']}`)"
+    elif args.policy_path is None:
+        raise SystemExit("Give --policy-path (a checkpoint to probe) or --from-results (an earlier run's JSON).")
+    else:
+        mode, episodes = play(args, lies)
+        source = ""
+    rows = summary_rows(episodes)
+
+    def cm(value, digits=1):
+        return "–" if value is None else f"{100 * value:.{digits}f}"
+
+    lines = [
+        f"# {args.name}: does the policy steer by the object pose it is told?",
+        "",
+        f"Command: `{command_line()}`{source}  ",
+        f"Checkpoint: `{args.policy_path}` ({mode} mode). {args.episodes} episodes per task and lie (seeds 0–"
+        f"{args.episodes - 1}, as `saivla eval`'s first run); each lie changes only the environment state the policy "
+        f"is shown (x+4cm / y+4cm: object and goal {100 * SHIFT_M:g} cm further; goal_x+4cm / goal_y+4cm: only the "
+        "goal; yaw_mirrored: quaternion z negated; yaw_zero: identity quaternion). Grasp point: the task arm's grasp "
+        f"centre when its hand first closes {args.close_mm:g} mm; distances horizontal, cm, medians over the episodes "
+        "with a grasp; shift: against the same seed's truth episode (signed per axis, and its length: a shift that "
+        "changes sign with the yaw has a median near 0 and a length that is not); object end shift: where the object "
+        "ended, against the truth episode.",
+        "",
+        "| task | lie | grasps | grasp → told object | grasp → true object | grasp shift x / y | grasp shift size "
+        "| object end shift x / y | lifted % | success % |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in rows:
+        lines.append(
+            f"| {row['suite']}/{row['task_id']} | {row['lie']} | {row['grasps']}/{row['episodes']} | "
+            f"{cm(row['to_told'])} | {cm(row['to_true'])} | "
+            + (
+                "– | –"
+                if row["lie"] == "truth"
+                else f"{cm(row['shift_x'])} / {cm(row['shift_y'])} | {cm(row['shift_size'])}"
+            )
+            + f" | {100 * row['lifted']:.0f} | {100 * row['success']:.0f} |"
+        )
+    lines += ["", "The truth episodes' grasp error (grasp − true object) against the object's yaw: least-squares "
+              "slope in cm per 10° of yaw and correlation r.", "",
+              "| task | slope x | r x | slope y | r y |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
+    for row in rows:
+        if row["lie"] == "truth":
+            per_10deg = {k: None if row[k] is None else row[k] * math.radians(10) for k in ("slope_x", "slope_y")}
+            r_text = {k: "–" if row[k] is None else f"{row[k]:.2f}" for k in ("r_x", "r_y")}
+            lines.append(f"| {row['suite']}/{row['task_id']} | {cm(per_10deg['slope_x'])} | {r_text['r_x']} | "
+                         f"{cm(per_10deg['slope_y'])} | {r_text['r_y']} |")  # fmt: skip
+    payload = {"command": command_line(), "policy_path": args.policy_path, "action_mode": mode,
+               "episodes_per_lie": args.episodes, "close_mm": args.close_mm, "rows": rows,
+               "episodes": episodes}  # fmt: skip
+    write_report(args.output_dir, args.name, payload, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
