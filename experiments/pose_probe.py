@@ -252,9 +252,10 @@ def main() -> None:
             f"| {row['suite']}/{row['task_id']} | {row['lie']} | {row['grasps']}/{row['episodes']} | "
             f"{cm(row['to_told'])} | {cm(row['to_true'])} | "
             + (
-                "– | –"
+                "– | – | –"
                 if row["lie"] == "truth"
-                else f"{cm(row['shift_x'])} / {cm(row['shift_y'])} | {cm(row['shift_size'])}"
+                else f"{cm(row['shift_x'])} / {cm(row['shift_y'])} | {cm(row['shift_size'])} | "
+                f"{cm(row.get('end_shift_x'))} / {cm(row.get('end_shift_y'))}"
             )
             + f" | {100 * row['lifted']:.0f} | {100 * row['success']:.0f} |"
         )

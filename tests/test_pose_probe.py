@@ -113,3 +113,8 @@ def test_rows_group_the_episodes_and_the_report_rebuilds_from_its_json(tmp_path,
     assert rebuilt["rows"] == json.loads(json.dumps(rows)) and rebuilt["policy_path"] == "ckpt"
     table = (tmp_path / "rebuilt.md").read_text()
     assert "rebuilt from `earlier.json`" in table and "| move_by_distance/0 | yaw_mirrored | 3/3 |" in table
+    lines = table.splitlines()
+    header = next(line for line in lines if line.startswith("| task | lie"))
+    rule = lines[lines.index(header) + 1]
+    for line in (line for line in lines if line.startswith("| move_by_distance/0 | ") and line.count("|") > 6):
+        assert line.count("|") == header.count("|") == rule.count("|")  # every row fills every column
