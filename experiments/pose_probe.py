@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import EXPERIMENT_RESULTS, command_line, write_report
+from lerobot_saivla.robot.kinematics import quaternion_yaw as yaw_of
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -62,12 +63,6 @@ def tell(environment_state: np.ndarray, lie: str) -> np.ndarray:
     else:
         raise ValueError(f"Unknown lie {lie!r}; expected one of {LIES}.")
     return told
-
-
-def yaw_of(quaternion) -> float:
-    """Yaw (rad) of a (w, x, y, z) quaternion."""
-    w, x, y, z = (float(v) for v in quaternion)
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None) -> dict:
@@ -128,19 +123,20 @@ def summarize(records: list[dict], truth: dict[int, dict] | None) -> dict:
     def median(values):
         return float(np.median(values)) if values else None
 
-    shifts = [np.subtract(r["grasp"], truth[r["seed"]]["grasp"]) for r in grasped
-              if truth and truth.get(r["seed"], {}).get("grasp") is not None]  # fmt: skip
-    ends = {seed: r.get("final") for seed, r in (truth or {}).items()}
-    end_shifts = [np.subtract(r["final"], ends[r["seed"]]) for r in records
-                  if r.get("final") is not None and ends.get(r["seed"]) is not None]  # fmt: skip
+    def shifts(key):  # (x, y) of each episode's ``key`` point minus the same seed's truth episode's
+        base = {seed: r.get(key) for seed, r in (truth or {}).items()}
+        return [np.subtract(r[key], base[r["seed"]]) for r in records
+                if r.get(key) is not None and base.get(r["seed"]) is not None]  # fmt: skip
+
+    grasp_shifts, end_shifts = shifts("grasp"), shifts("final")
     return {
         "episodes": len(records),
         "grasps": len(grasped),
         "to_told": median([float(np.linalg.norm(np.subtract(r["grasp"], r["told"]))) for r in grasped]),
         "to_true": median([float(np.linalg.norm(np.subtract(r["grasp"], r["true"]))) for r in grasped]),
-        "shift_x": median([float(s[0]) for s in shifts]),
-        "shift_y": median([float(s[1]) for s in shifts]),
-        "shift_size": median([float(np.linalg.norm(s)) for s in shifts]),
+        "shift_x": median([float(s[0]) for s in grasp_shifts]),
+        "shift_y": median([float(s[1]) for s in grasp_shifts]),
+        "shift_size": median([float(np.linalg.norm(s)) for s in grasp_shifts]),
         "end_shift_x": median([float(s[0]) for s in end_shifts]),
         "end_shift_y": median([float(s[1]) for s in end_shifts]),
         "lifted": float(np.mean([r["lifted"] for r in records])),
@@ -216,9 +212,7 @@ def main() -> None:
     if args.from_results is not None:
         earlier = json.loads(args.from_results.read_text())
         args.policy_path, mode, episodes = earlier["policy_path"], earlier["action_mode"], earlier["episodes"]
-        # (files written before these two fields: the values given now)
-        args.episodes = earlier.get("episodes_per_lie", args.episodes)
-        args.close_mm = earlier.get("close_mm", args.close_mm)
+        args.episodes, args.close_mm = earlier["episodes_per_lie"], earlier["close_mm"]
         source = f" (tables rebuilt from `{args.from_results.name}`, whose command was `{earlier['command']}`)"
     elif args.policy_path is None:
         raise SystemExit("Give --policy-path (a checkpoint to probe) or --from-results (an earlier run's JSON).")

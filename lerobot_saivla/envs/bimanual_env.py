@@ -61,7 +61,13 @@ from lerobot_saivla.envs.tasks import (
 )
 from lerobot_saivla.robot.camera import camera_calibration_from_model, occlusion_free, roi_geometry
 from lerobot_saivla.robot.ik import ArmIK
-from lerobot_saivla.robot.kinematics import end_effector_rotation, end_effector_state, home_rotations, rotation_vector
+from lerobot_saivla.robot.kinematics import (
+    end_effector_rotation,
+    end_effector_state,
+    home_rotations,
+    quaternion_yaw,
+    rotation_vector,
+)
 from lerobot_saivla.robot.model import (
     ACTION_DIM,
     ACTION_HIGH,
@@ -381,8 +387,7 @@ class SaiVLABimanualEnv(gym.Env):
         return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
     def _object_yaw(self) -> float:
-        w, x, y, z = self.data.xquat[self._object_body]
-        return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return quaternion_yaw(self.data.xquat[self._object_body])
 
     def _warning_count(self) -> int:
         """MuJoCo's instability warnings (it resets the state itself when it issues one)."""

@@ -7,6 +7,7 @@ so the ROI projection can pick the matching kinematics.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -91,6 +92,12 @@ def rotation_matrix(vector: np.ndarray) -> np.ndarray:
     a = np.where(small, 1.0, np.sin(safe) / safe)
     b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
     return np.eye(3) + a * skew + b * skew @ skew
+
+
+def quaternion_yaw(quaternion) -> float:
+    """Yaw (rad, about the world z axis) of a (w, x, y, z) quaternion."""
+    w, x, y, z = (float(v) for v in quaternion)
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def rotation_vector(matrix: np.ndarray) -> np.ndarray:
