@@ -79,6 +79,9 @@ EXTRA = {
         "saivla",
         [*PER_STEP, *SMALL, *LOW_RES, "--policy.dim_model=96", "--policy.dim_feedforward=384"],
     ),
+    # The fast preset's vision levers (pixels only), screened on progress in docs/experiments.md (R2).
+    "saivla_fast_pixels_patch8": ("saivla_fast_pixels", ["--policy.patch_size=8"]),
+    "saivla_fast_pixels_vit256": ("saivla_fast_pixels", ["--policy.vision_dim=256", "--policy.vision_heads=4"]),
 }
 
 
@@ -100,6 +103,9 @@ DESCRIPTIONS = {
     "saivla_per_step_small": "per-step queries, d 128, 2 Cerebellum + 2 ViT layers, ViT width 128, no dropout",
     "saivla_per_step_small_64": "as saivla_per_step_small with a 64² main view and 32² wrist ROIs",
     "saivla_per_step_small_64_d96": "as saivla_per_step_small_64 at width d 96 (feed-forward 384)",
+    "saivla_fast_pixels_patch8": "saivla_fast_pixels with 8-pixel ViT patches: 64 main-view tokens (was 16), 16 per "
+    "wrist ROI (was 4)",
+    "saivla_fast_pixels_vit256": "saivla_fast_pixels with ViT width 256 (was 128), 4 heads",
 }
 
 
