@@ -79,7 +79,7 @@ EXTRA = {
         "saivla",
         [*PER_STEP, *SMALL, *LOW_RES, "--policy.dim_model=96", "--policy.dim_feedforward=384"],
     ),
-    # The fast preset's vision levers (pixels only), screened on progress in docs/experiments.md (R2).
+    # The fast preset's vision levers, pixels only (their cost; the patch lever's progress: docs/experiments.md).
     "saivla_fast_pixels_patch8": ("saivla_fast_pixels", ["--policy.patch_size=8"]),
     "saivla_fast_pixels_vit256": ("saivla_fast_pixels", ["--policy.vision_dim=256", "--policy.vision_heads=4"]),
 }
