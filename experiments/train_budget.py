@@ -376,16 +376,26 @@ def evaluate(args, state: dict) -> None:
     run_all(args, jobs)
 
 
-def curve_points(output: Path, record: dict, every_s: float) -> list[dict]:
+def curve_points(output: Path, record: dict, every_s: float, steps: list[int] | None = None) -> list[dict]:
     """The learning curve's checkpoints of one run: the first one at or after every multiple of ``every_s`` CPU
-    seconds, and the last one. Their CPU time is the recorded one; for checkpoints saved before it was recorded it is
-    estimated as step × (the run's CPU seconds / its last step) (``estimated``: true)."""
+    seconds, and the last one; or, with ``steps``, exactly those steps (equal-sample points of a screening). Their
+    CPU time is the recorded one; for checkpoints saved before it was recorded it is estimated as step × (the run's
+    CPU seconds / its last step) (``estimated``: true)."""
     recorded = {int(step): cpu for step, cpu in record.get("checkpoint_cpu_s", {}).items()}
     available = sorted(step for step, folder in _checkpoints(output).items()
                        if (folder / "pretrained_model" / "config.json").is_file())  # fmt: skip
     last = record.get("checkpoint_step") or max(available, default=None)  # a stopped run: its latest checkpoint
     cpu = {step: recorded[step] if step in recorded else step * record["cpu_s"] / last for step in available}
-    chosen = set(first_after_each_mark(list(cpu.items()), every_s or math.inf)) | ({last} & set(available))
+    if steps:
+        missing = sorted(set(steps) - set(available))
+        if missing:
+            raise ValueError(
+                f"--curve-steps {missing} have no checkpoint (with pretrained_model) in {output}; it has "
+                f"{available}. Pass steps the run saved (multiples of --save-freq that were kept)."
+            )
+        chosen = set(steps)
+    else:
+        chosen = set(first_after_each_mark(list(cpu.items()), every_s or math.inf)) | ({last} & set(available))
     return [{"step": step, "cpu_s": round(cpu[step], 1), "estimated": step not in recorded}
             for step in available if step in chosen]  # fmt: skip
 
@@ -401,7 +411,7 @@ def curve(args, state: dict) -> None:
     points, jobs = {}, []
     for name, *_ in _runs(args):
         folders = _checkpoints(args.work_dir / "train" / name)
-        points[name] = curve_points(args.work_dir / "train" / name, state["runs"][name], every_s)
+        points[name] = curve_points(args.work_dir / "train" / name, state["runs"][name], every_s, args.curve_steps)
         for point in points[name]:
             checkpoint = folders[point["step"]] / "pretrained_model"
             output = _eval_root(args, "eval_curve") / name / str(point["step"])
@@ -625,6 +635,9 @@ def main() -> None:
                         "last).")  # fmt: skip
     parser.add_argument("--curve-every-cpu-min", type=float, default=None,
                         help="Learning-curve spacing (default: --keep-every-cpu-min).")  # fmt: skip
+    parser.add_argument("--curve-steps", type=int, nargs="+", default=None, metavar="STEP",
+                        help="Evaluate exactly these checkpoint steps of every run instead of the CPU spacing (e.g. "
+                        "the equal-sample points of a screening: 4000 6250 at batch 32).")  # fmt: skip
     parser.add_argument("--curve-include", type=Path, nargs="+", default=[], metavar="CURVE_JSON",
                         help="Earlier <name>_curve.json reports whose rows join this curve's table and plot, labelled "
                         "with their report's name (e.g. a baseline's curve at the same CPU-minutes).")  # fmt: skip

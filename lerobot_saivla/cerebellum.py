@@ -268,6 +268,25 @@ class ParaCATStepHead(nn.Module):
         return self.proj(z).unflatten(-1, (self.action_dim, 3)).float()
 
 
+class AttentionReadout(nn.Module):
+    """Reads a vector from a token set by attention pooling: one learned query attends over the (masked) tokens,
+    a two-layer MLP maps the pooled token to ``out_dim`` values. The auxiliary object-position probe of the visual
+    tokens (`SaiVLAConfig.aux_object_position_weight`; our addition, not in the paper)."""
+
+    def __init__(self, dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.query = nn.Parameter(torch.randn(dim) * 0.02)
+        self.key = nn.Linear(dim, dim)
+        self.mlp = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, out_dim))
+
+    def forward(self, tokens: Tensor, mask: Tensor) -> Tensor:
+        """tokens: (B, T, d), mask: (B, T) bool, True on tokens to read → (B, out_dim) float32."""
+        scores = (self.key(tokens) @ self.query) / math.sqrt(tokens.shape[-1])  # (B, T)
+        weights = scores.float().masked_fill(~mask, float("-inf")).softmax(dim=-1)  # (B, T)
+        pooled = (weights[..., None].to(tokens.dtype) * tokens).sum(dim=1)  # (B, d)
+        return self.mlp(pooled).float()
+
+
 class Cerebellum(nn.Module):
     """Fuses Pons context, views, instruction, state and the action queries; returns ParaCAT logits.
 
@@ -280,6 +299,7 @@ class Cerebellum(nn.Module):
         env_state_dim: width of `observation.environment_state` (privileged object state; 0: no such token).
         query_layout: "per_dimension" (paper): K·D queries q_kj read out by the shared 3-way `ParaCATHead`;
             "per_step": K queries q_k read out by a D×3 `ParaCATStepHead`.
+        probe_dim: width of the auxiliary probe of the visual tokens (`AttentionReadout`, training only; 0: none).
     """
 
     def __init__(
@@ -304,6 +324,7 @@ class Cerebellum(nn.Module):
         attention_dropout: float = 0.0,
         env_state_dim: int = 0,
         query_layout: str = "per_dimension",
+        probe_dim: int = 0,
     ) -> None:
         super().__init__()
         if query_layout not in ("per_dimension", "per_step"):
@@ -330,6 +351,7 @@ class Cerebellum(nn.Module):
         self.roi_fusion = None
         if num_rois:  # wrist ROIs (paper §ROI): shared ViT, own modality, main-view tokens cross-attend to them
             self.roi_fusion = ROIFusion(dim_model, n_heads, num_rois, attention_dropout)
+        self.visual_probe = AttentionReadout(dim_model, probe_dim) if probe_dim else None
 
     def _modality(self, name: str) -> Tensor:
         return self.modality_embeddings[MODALITIES.index(name)]
@@ -343,7 +365,8 @@ class Cerebellum(nn.Module):
         rois: Tensor | None = None,
         roi_confidence: Tensor | None = None,
         env_state: Tensor | None = None,
-    ) -> Tensor:
+        probe: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """Args:
             context: C (B, Nc, d) from the Pons.
             views: (B, V, 3, H, W) images in [0, 1] (main view first, then extra cameras).
@@ -352,21 +375,29 @@ class Cerebellum(nn.Module):
             rois: (B, R, 3, h, w) wrist-ROI crops (h, w multiples of the patch size) and roi_confidence (B, R),
                 when the Cerebellum has ROIs.
             env_state: (B, E) normalized environment state, when the Cerebellum has an environment-state token.
+            probe: also return the visual probe's reading (needs ``probe_dim``).
 
         Returns:
-            logits (B, K, D, 3).
+            logits (B, K, D, 3); with ``probe``, also the probe's output (B, probe_dim) read from the visual tokens.
         """
         batch = context.shape[0]
-        prefix = self.observation_prefix(context, views, text, state, rois, roi_confidence, env_state)
+        if probe and self.visual_probe is None:
+            raise ValueError("probe=True needs a Cerebellum built with probe_dim > 0.")
+        *prefix, visual = self._prefix(context, views, text, state, rois, roi_confidence, env_state)
         steps = torch.arange(self.chunk_size, device=context.device)
         if self.per_step:  # one query per step: its rotary position is the step k
             queries = self.action_queries + self._modality("action")  # (K, d)
             z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), steps)  # (B, K, d)
-            return self.head(z)  # (B, K, D, 3)
-        queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
-        query_steps = steps.repeat_interleave(self.action_dim)  # q_kj at the rotary position of its step k
-        z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), query_steps)  # (B, K * D, d)
-        return self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
+            logits = self.head(z)  # (B, K, D, 3)
+        else:
+            queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
+            query_steps = steps.repeat_interleave(self.action_dim)  # q_kj at the rotary position of its step k
+            z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), query_steps)  # (B, K * D, d)
+            logits = self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
+        if not probe:
+            return logits
+        tokens, _, mask = prefix
+        return logits, self.visual_probe(tokens[:, visual], mask[:, visual])
 
     def decode_queries(self, prefix: tuple[Tensor, Tensor, Tensor], queries: Tensor, query_positions: Tensor) -> Tensor:
         """Run the blocks over the observation prefix (`observation_prefix`) followed by ``queries`` (B, Q, d) at
@@ -395,6 +426,19 @@ class Cerebellum(nn.Module):
         """The observation tokens every head sees before its action tokens: Pons context, ViT patches of every
         view (the main view fused with the wrist ROIs by cross-attention, then the ROI tokens), instruction,
         state, environment state — (B, T_p, d) tokens, (B, T_p) rotary positions, (B, T_p) bool mask."""
+        return self._prefix(context, views, text, state, rois, roi_confidence, env_state)[:3]
+
+    def _prefix(
+        self,
+        context: Tensor,
+        views: Tensor,
+        text: tuple[Tensor, Tensor] | None,
+        state: Tensor | None,
+        rois: Tensor | None,
+        roi_confidence: Tensor | None,
+        env_state: Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor, slice]:
+        """`observation_prefix` and the slice of its visual tokens (views and ROIs) along T_p."""
         batch, device = context.shape[0], context.device
         if views.shape[1] != self.num_views:
             raise ValueError(f"The Cerebellum was built for {self.num_views} views, got {views.shape[1]}.")
@@ -428,6 +472,7 @@ class Cerebellum(nn.Module):
         if roi_tokens is not None:  # among the visual tokens; an unusable ROI is masked out
             usable = (roi_confidence > 0).repeat_interleave(roi_vision.shape[2], dim=1)
             add(roi_tokens, torch.arange(roi_vision.shape[2], device=device)[None].repeat(1, rois.shape[1]), usable)
+        visual = slice(n_context, sum(segment.shape[1] for segment in segments))
 
         if text is not None and self.text_projection is not None:
             text_tokens, text_mask = text
@@ -443,4 +488,4 @@ class Cerebellum(nn.Module):
             add(
                 self.env_state_projection(env_state)[:, None] + self._modality("state"), torch.ones(1, 1, device=device)
             )
-        return torch.cat(segments, dim=1), torch.cat(positions, dim=1), torch.cat(masks, dim=1)
+        return torch.cat(segments, dim=1), torch.cat(positions, dim=1), torch.cat(masks, dim=1), visual

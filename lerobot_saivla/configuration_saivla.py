@@ -122,6 +122,12 @@ class SaiVLAConfig(PreTrainedConfig):
         class_weight_min / class_weight_max: clip range of the inverse-frequency class weights (paper: [0.5, 2]).
         entropy_weight: λ_H of the entropy regulariser (paper range 1e-3..5e-3).
         temporal_kl_weight: λ_T of the temporal KL between step k and stop-grad(step k-1) (paper range 1e-3..5e-3).
+        aux_object_position_weight: weight of an auxiliary loss (our addition, not in the paper; 0: off): an
+            attention-pooling probe of the Cerebellum's visual tokens regresses the object's position, read from
+            the dataset's ``observation.environment_state`` as a training target only (in decimetres, MSE), so a
+            pixel policy is taught where the object is without being told at inference. Needs a dataset recorded
+            with ``--environment-state`` and ``use_environment_state=false`` (a policy told the pose needs no
+            probe); the probe does not run at inference.
 
         temperature_start / temperature_end: τ annealed over training (paper: 1.5 → 0.7).
         temperature_anneal_steps: optimizer steps over which τ is annealed.
@@ -267,6 +273,7 @@ class SaiVLAConfig(PreTrainedConfig):
     class_weight_max: float = 2.0  # upper clip of inverse-frequency class weights (paper: 2.0)
     entropy_weight: float = 1e-3  # λ_H entropy regulariser (paper: 1e-3..5e-3)
     temporal_kl_weight: float = 1e-3  # λ_T temporal KL step k vs sg(step k-1) (paper: 1e-3..5e-3)
+    aux_object_position_weight: float = 0.0  # visual probe regressing the object position (training only; 0: off)
 
     # Execution (inference stability).
     temperature_start: float = 1.5  # τ at the start of training (paper: 1.5)
@@ -333,6 +340,17 @@ class SaiVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"`action_query_layout` must be one of {ACTION_QUERY_LAYOUTS} (K·D queries as in the paper, or K "
                 f"queries with a D×3 head). Got {self.action_query_layout=}"
+            )
+        if self.aux_object_position_weight < 0:
+            raise ValueError(
+                "`aux_object_position_weight` weighs an auxiliary loss: 0 (off) or positive. "
+                f"Got {self.aux_object_position_weight=}"
+            )
+        if self.aux_object_position_weight > 0 and self.use_environment_state:
+            raise ValueError(
+                "`aux_object_position_weight` teaches a pixel policy the object's position from the dataset's "
+                "environment state; with `use_environment_state=true` the policy reads that state as an input "
+                "already. Set --policy.use_environment_state=false (or the weight to 0)."
             )
         if self.dim_model % self.n_heads != 0:
             raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
@@ -57,6 +58,8 @@ logger = logging.getLogger(__name__)
 TASK = "task"
 INDEX = "index"  # global frame index: LeRobot's preprocessor keeps it (it drops frame_index)
 ACTION_IS_PAD = "action_is_pad"
+OBJECT_POSITION_DIMS = 3  # the object's (x, y, z) leads `observation.environment_state` (ENVIRONMENT_STATE_NAMES)
+OBJECT_POSITION_UNIT_M = 0.1  # the auxiliary probe regresses it in decimetres (targets of order 1)
 
 
 def _stored_trust_remote_code(folder: Path) -> bool:
@@ -194,6 +197,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             num_rois=2 if self.use_roi else 0,
             env_state_dim=self.env_state_dim,
             query_layout=config.action_query_layout,
+            probe_dim=OBJECT_POSITION_DIMS if config.aux_object_position_weight > 0 else 0,
         )
         # Frozen helpers live outside the module tree (not in state_dict); see `_apply` and `train`.
         self._frozen: dict[str, nn.Module] = {}
@@ -464,7 +468,10 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
         anchor = None if self.config.delta_actions else self.physical_state(batch)
         targets = self.tokenizer.encode(actions, anchor, action_is_pad)
-        logits = self.chunk_logits(batch, self.context_tokens(batch))
+        probe = self.config.aux_object_position_weight > 0
+        logits = self.chunk_logits(batch, self.context_tokens(batch), probe=probe)
+        if probe:
+            logits, object_position = logits  # (B, K, D, 3), (B, 3) in decimetres
         output = paracat_loss(
             logits,
             targets.labels,
@@ -484,7 +491,28 @@ class SaiVLAPolicy(PreTrainedPolicy):
             "temperature": self.training_temperature,
             **output.stats,
         }
-        return output.loss, info
+        loss = output.loss
+        if probe:
+            target = self._object_position_target(batch)  # (B, 3) dm
+            probe_loss = F.mse_loss(object_position, target)
+            loss = loss + self.config.aux_object_position_weight * probe_loss
+            info["object_position_loss"] = probe_loss.item()
+            info["object_position_error_cm"] = (object_position - target).norm(dim=-1).mean().item() * 10.0
+        return loss, info
+
+    def _object_position_target(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, 3) the object's position in decimetres, the auxiliary probe's target (`aux_object_position_weight`),
+        from the batch's un-normalized ``observation.environment_state`` (not a policy input)."""
+        env_state = batch.get(OBS_ENV_STATE)
+        if env_state is None or env_state.ndim != 2 or env_state.shape[1] < OBJECT_POSITION_DIMS:
+            got = None if env_state is None else tuple(env_state.shape)
+            raise ValueError(
+                f"aux_object_position_weight > 0 needs '{OBS_ENV_STATE}' (B, >= {OBJECT_POSITION_DIMS}; the object's "
+                f"position first) in the training batch, got {got}. Train on a dataset recorded with "
+                "--environment-state (saivla generate / saivla_sim), or set --policy.aux_object_position_weight=0."
+            )
+        check_finite(OBS_ENV_STATE, env_state)
+        return env_state[:, :OBJECT_POSITION_DIMS].float() / OBJECT_POSITION_UNIT_M
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -555,9 +583,11 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.cerebrum_calls += 1
         return self.pons(features.hidden_states, features.attention_mask.to(views.device))
 
-    def chunk_logits(self, batch: dict[str, Tensor], context: Tensor, cerebellum: nn.Module | None = None) -> Tensor:
+    def chunk_logits(
+        self, batch: dict[str, Tensor], context: Tensor, cerebellum: nn.Module | None = None, probe: bool = False
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """(B, K, D, 3) logits of this policy's Cerebellum, or of another one with the same architecture (the frozen
-        behaviour-cloning reference of Cerebellum-only RL)."""
+        behaviour-cloning reference of Cerebellum-only RL); with ``probe``, also the visual probe's (B, 3) reading."""
         size = tuple(self.config.image_size)
         views = torch.stack(
             [
@@ -572,7 +602,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         state = batch[OBS_STATE] if self.state_dim else None
         env_state = batch[OBS_ENV_STATE] if self.env_state_dim else None
         rois, confidence = self._rois(batch)
-        return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence, env_state)  # (B,K,D,3)
+        return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence, env_state, probe=probe)
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
         """(B, 2, 3, h, w) wrist-ROI crops at `roi_size` (the ViT tokenizes them on their own patch grid) and

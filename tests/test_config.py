@@ -61,6 +61,8 @@ def test_optimizer_and_scheduler_presets_follow_the_paper():
         ({"n_obs_steps": 2}, "n_obs_steps"),
         ({"decoding": "argmax"}, "sigma_delta"),
         ({"label_window": 4}, "label_window"),
+        ({"aux_object_position_weight": -1.0, "use_environment_state": False}, "aux_object_position_weight"),
+        ({"aux_object_position_weight": 1.0}, "use_environment_state=false"),
     ],
 )
 def test_bad_values_name_the_field_and_the_value(overrides, message):

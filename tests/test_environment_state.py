@@ -113,18 +113,24 @@ def _policy(root, **overrides):
     return make_policy(SaiVLAConfig(**{**TINY_POLICY_OVERRIDES, **overrides}), ds_meta=dataset.meta), dataset
 
 
-def test_saivla_reads_the_environment_state_as_its_own_token(generated):
+def _preprocessed_batch(policy, dataset, indices):
+    """The frames at ``indices`` through the policy's own preprocessor, and their raw environment state (B, 10)."""
     from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    frames = [dataset[i] for i in indices]
+    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
+    batch["task"] = [f["task"] for f in frames]
+    return preprocessor(batch), torch.stack([f[OBS_ENV_STATE] for f in frames])
+
+
+def test_saivla_reads_the_environment_state_as_its_own_token(generated):
     from lerobot.utils.constants import OBS_ENV_STATE
 
     policy, dataset = _policy(generated[0])
     assert policy.env_state_dim == 10 and policy.cerebellum.env_state_projection is not None
-    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
-    frames = [dataset[i] for i in (0, 40, 120)]
-    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
-    batch["task"] = [f["task"] for f in frames]
-    batch = preprocessor(batch)
-    raw = torch.stack([f[OBS_ENV_STATE] for f in frames])
+    batch, raw = _preprocessed_batch(policy, dataset, (0, 40, 120))
     stats = dataset.meta.stats[OBS_ENV_STATE]
     mean, std = (torch.as_tensor(stats[k], dtype=torch.float32) for k in ("mean", "std"))
     torch.testing.assert_close(batch[OBS_ENV_STATE], (raw - mean) / (std + 1e-8))  # normalized as a state (MEAN_STD)
@@ -145,7 +151,6 @@ def test_saivla_reads_the_environment_state_as_its_own_token(generated):
 
 def test_use_environment_state_false_trains_a_vision_only_policy_on_the_same_dataset(generated, tmp_path):
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.constants import OBS_ENV_STATE
 
     from lerobot_saivla.eval.runner import needs_environment_state
@@ -153,11 +158,7 @@ def test_use_environment_state_false_trains_a_vision_only_policy_on_the_same_dat
     policy, dataset = _policy(generated[0], use_environment_state=False)
     assert policy.env_state_dim == 0 and policy.cerebellum.env_state_projection is None
     assert OBS_ENV_STATE not in policy.config.input_features and OBS_ENV_STATE in dataset.meta.features
-    preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
-    frames = [dataset[i] for i in (0, 40)]
-    batch = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if isinstance(frames[0][k], torch.Tensor)}
-    batch["task"] = [f["task"] for f in frames]
-    batch = preprocessor(batch)
+    batch, _ = _preprocessed_batch(policy, dataset, (0, 40))
     policy.eval()
     with torch.no_grad():
         context = policy.context_tokens(batch)
@@ -197,3 +198,48 @@ def test_saivla_eval_gives_the_env_state_to_checkpoints_that_read_it(generated, 
         assert driver.act(env, observation).shape == (16,)
     with pytest.raises(FileNotFoundError, match="pretrained_model"):  # a wrong path: said before its config is read
         PolicyDriver(tmp_path / "no_such_checkpoint", "move_by_distance", (32, 32))
+
+
+def test_the_object_position_probe_teaches_a_pixel_policy_where_the_object_is(generated, tmp_path):
+    """`aux_object_position_weight`: the dataset's environment state is a training target only — the probe of the
+    visual tokens regresses the object's position in decimetres, the policy never reads it, inference needs none."""
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+
+    policy, dataset = _policy(generated[0], use_environment_state=False, aux_object_position_weight=1.0)
+    assert policy.env_state_dim == 0 and OBS_ENV_STATE not in policy.config.input_features
+    assert policy.cerebellum.visual_probe is not None
+    batch, raw = _preprocessed_batch(policy, dataset, (0, 40, 120))
+    # Not an input, so not normalized: the target is the recorded position in decimetres.
+    torch.testing.assert_close(policy._object_position_target(batch), raw[:, :3] / 0.1)
+
+    policy.train()
+    with_probe, info = policy.forward(batch)
+    assert {"object_position_loss", "object_position_error_cm"} <= set(info)
+    policy.config.aux_object_position_weight = 0.0
+    without, info_without = policy.forward(batch)
+    policy.config.aux_object_position_weight = 1.0
+    assert "object_position_loss" not in info_without  # the loss adds the weighted probe loss, nothing else
+    assert (with_probe - without).item() == pytest.approx(info["object_position_loss"], rel=1e-2)
+    # It learns: a few Adam steps on these three frames bring the probe's error down.
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    errors = []
+    for _ in range(40):
+        optimizer.zero_grad()
+        loss, info = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        errors.append(info["object_position_error_cm"])
+    assert errors[-1] < errors[0] / 3, errors
+
+    # Inference neither runs the probe nor needs the environment state; the probe round-trips with the checkpoint.
+    policy.eval()
+    del batch[OBS_ENV_STATE]
+    assert policy.predict_action_chunk(batch).shape == (3, 4, 16)
+    policy.save_pretrained(tmp_path / "probe")
+    loaded = SaiVLAPolicy.from_pretrained(tmp_path / "probe")
+    torch.testing.assert_close(loaded.cerebellum.visual_probe.state_dict(), policy.cerebellum.visual_probe.state_dict())
+    policy.train()
+    with pytest.raises(ValueError, match="--environment-state"):
+        policy.forward(batch)

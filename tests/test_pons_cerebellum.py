@@ -202,3 +202,44 @@ def test_wrist_rois_are_tokenized_on_their_own_patch_grid():
     assert cerebellum(context, views, rois=rois, roi_confidence=confidence).shape == (1, 2, 2, 3)
     with pytest.raises(ValueError, match="multiples of the patch size"):
         vit(torch.rand(1, 3, 12, 12), resize=False)
+
+
+def test_the_visual_probe_reads_only_the_visual_tokens_and_leaves_the_logits_alone():
+    """`probe_dim`: an attention-pooling readout of the views' and ROIs' tokens (the auxiliary object-position
+    loss); the action logits are the same with and without it, and only the visual tokens move its reading."""
+    torch.manual_seed(0)
+    kwargs = dict(
+        action_dim=3, chunk_size=2, state_dim=4, num_views=1, dim_model=16, n_heads=2, n_layers=1,
+        dim_feedforward=32, dropout=0.0, image_size=(32, 32), patch_size=8, vision_dim=8, vision_layers=1,
+        vision_heads=2, text_dim=8, num_rois=2,
+    )  # fmt: skip
+    cerebellum = Cerebellum(**kwargs, probe_dim=3).eval()
+    context, views, state = torch.randn(2, 3, 16), torch.rand(2, 1, 3, 32, 32), torch.randn(2, 4)
+    text = (torch.randn(2, 5, 8), torch.ones(2, 5, dtype=torch.bool))
+    rois, confidence = torch.rand(2, 2, 3, 16, 16), torch.ones(2, 2)
+    with torch.no_grad():
+        logits, reading = cerebellum(context, views, text, state, rois, confidence, probe=True)
+        assert reading.shape == (2, 3) and reading.dtype == torch.float32
+        torch.testing.assert_close(logits, cerebellum(context, views, text, state, rois, confidence))
+        # Context, instruction and state are not visual tokens: the probe's reading ignores them.
+        other = cerebellum(context.flip(0), views, (text[0].flip(0), text[1]), -state, rois, confidence, probe=True)
+        torch.testing.assert_close(other[1], reading)
+        assert not torch.allclose(other[0], logits)
+        # Views and ROIs are: each moves it, and an unusable ROI (confidence 0) is masked out of it.
+        assert not torch.allclose(cerebellum(context, views.flip(-1), text, state, rois, confidence, probe=True)[1],
+                                  reading)  # fmt: skip
+        assert not torch.allclose(cerebellum(context, views, text, state, rois.flip(-1), confidence, probe=True)[1],
+                                  reading)  # fmt: skip
+        off = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+        masked = cerebellum(context, views, text, state, rois, off, probe=True)[1]
+        scrambled = rois.clone()
+        scrambled[:, 1] = torch.rand_like(scrambled[:, 1])
+        torch.testing.assert_close(cerebellum(context, views, text, state, scrambled, off, probe=True)[1], masked)
+    # Its gradient reaches the ViT: the probe teaches the visual tokens.
+    cerebellum.train()
+    _, reading = cerebellum(context, views, text, state, rois, confidence, probe=True)
+    reading.square().sum().backward()
+    assert cerebellum.vit.patch_embedding.weight.grad.abs().sum() > 0
+    assert cerebellum.action_queries.grad is None or cerebellum.action_queries.grad.abs().sum() == 0
+    with pytest.raises(ValueError, match="probe_dim"):
+        Cerebellum(**kwargs)(context, views, text, state, rois, confidence, probe=True)

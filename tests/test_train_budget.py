@@ -48,6 +48,19 @@ def test_learning_curve_points_use_recorded_cpu_and_estimate_older_checkpoints(t
     ]
 
 
+def test_curve_steps_pick_exactly_the_equal_sample_checkpoints(tmp_path):
+    checkpoint_tree(tmp_path, [50, 100, 150, 200], last=200)
+    record = {"cpu_s": 400.0, "checkpoint_step": 200, "checkpoint_cpu_s": {"150": 330.0, "200": 400.0}}
+    points = train_budget.curve_points(tmp_path, record, every_s=150.0, steps=[100, 150])
+    # neither the first checkpoint after CPU 0 nor the last one: the screening's steps only
+    assert points == [
+        {"step": 100, "cpu_s": 200.0, "estimated": True},
+        {"step": 150, "cpu_s": 330.0, "estimated": False},
+    ]
+    with pytest.raises(ValueError, match=r"--curve-steps \[120\] have no checkpoint"):
+        train_budget.curve_points(tmp_path, record, every_s=150.0, steps=[100, 120])
+
+
 def test_a_raised_budget_continues_a_trained_run_and_keeps_its_earlier_evaluation(tmp_path):
     record = {"variant": "act", "seed": 1000, "cpu_s": 600.0, "trained": True, "checkpoint_step": 300}
     (tmp_path / "eval" / "act_seed1000").mkdir(parents=True)
