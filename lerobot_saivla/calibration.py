@@ -214,14 +214,17 @@ def check_label_reproduction(config: SaiVLAConfig, calibration: TernaryCalibrati
     logger.warning(message)
 
 
-def state_denormalization(config: SaiVLAConfig, dataset_stats: dict | None, state_dim: int) -> tuple[Tensor, Tensor]:
+def state_denormalization(
+    config: SaiVLAConfig, dataset_stats: dict | None, state_dim: int, key: str = OBS_STATE, feature_type: str = "STATE"
+) -> tuple[Tensor, Tensor]:
     """(shift, scale), each (max(state_dim, 1),), such that ``physical = normalized * scale + shift`` undoes the
     preprocessor's normalization of ``observation.state`` (MEAN_STD, MIN_MAX or IDENTITY): the tokenizer and the
-    executor anchor on the measured state in physical units."""
+    executor anchor on the measured state in physical units. ``key`` / ``feature_type``: another vector feature's
+    (``observation.environment_state``, "ENV")."""
     width = max(state_dim, 1)
     shift, scale = torch.zeros(width), torch.ones(width)
-    mode = config.normalization_mapping.get("STATE", NormalizationMode.IDENTITY)
-    stats = (dataset_stats or {}).get(OBS_STATE)
+    mode = config.normalization_mapping.get(feature_type, NormalizationMode.IDENTITY)
+    stats = (dataset_stats or {}).get(key)
     if not state_dim or stats is None or mode is NormalizationMode.IDENTITY:
         return shift, scale
     as_tensor = {k: torch.as_tensor(v, dtype=torch.float32).flatten() for k, v in stats.items()}

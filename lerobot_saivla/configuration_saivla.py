@@ -93,6 +93,11 @@ class SaiVLAConfig(PreTrainedConfig):
         use_environment_state: read `observation.environment_state` (privileged object state) as a second state
             token when the dataset has it; false drops it from the input features (a vision-only policy trained on
             a dataset recorded with ``--environment-state``).
+        env_state_goal_offset: also give the environment-state token the goal relative to the object, (goal −
+            object position) in decimetres from the sim's layout (`ENVIRONMENT_STATE_NAMES`; our addition): the
+            carry's direction as one input instead of a difference of two normalized ones. A checkpoint trained
+            without it warm-starts with it (`--policy.path`): the token's projection grows by zero columns, so the
+            loaded policy acts as before its first step.
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
         roi_calibration: the main camera's calibration (K, R, t, width, height) the wrist ROIs are projected
             with; filled from the dataset's ``meta/saivla.json`` when ``use_roi`` and saved. Without it (datasets
@@ -244,6 +249,7 @@ class SaiVLAConfig(PreTrainedConfig):
     text_max_length: int = 32  # instruction tokens fed to the Cerebellum
     use_roi: bool = True  # two geometry-tied wrist ROIs when calibration exists (ablation A2: off)
     use_environment_state: bool = True  # read observation.environment_state when the dataset has it
+    env_state_goal_offset: bool = False  # the env-state token also reads goal − object (dm)
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
     roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved
     roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
@@ -351,6 +357,11 @@ class SaiVLAConfig(PreTrainedConfig):
                 "`aux_object_position_weight` teaches a pixel policy the object's position from the dataset's "
                 "environment state; with `use_environment_state=true` the policy reads that state as an input "
                 "already. Set --policy.use_environment_state=false (or the weight to 0)."
+            )
+        if self.env_state_goal_offset and not self.use_environment_state:
+            raise ValueError(
+                "`env_state_goal_offset` adds the goal relative to the object to the environment-state token, which "
+                "`use_environment_state=false` removes. Set --policy.use_environment_state=true or the offset off."
             )
         if self.dim_model % self.n_heads != 0:
             raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")

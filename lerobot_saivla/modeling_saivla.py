@@ -46,7 +46,7 @@ from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.model_card import render_model_card, train_command_from_config
 from lerobot_saivla.pons import PonsAdapter
-from lerobot_saivla.robot.model import ACTION_DIM, EE_ACTION_DIM
+from lerobot_saivla.robot.model import ACTION_DIM, EE_ACTION_DIM, ENVIRONMENT_STATE_NAMES
 from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
 from lerobot_saivla.schedule import ContextSchedule
 from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
@@ -59,7 +59,8 @@ TASK = "task"
 INDEX = "index"  # global frame index: LeRobot's preprocessor keeps it (it drops frame_index)
 ACTION_IS_PAD = "action_is_pad"
 OBJECT_POSITION_DIMS = 3  # the object's (x, y, z) leads `observation.environment_state` (ENVIRONMENT_STATE_NAMES)
-OBJECT_POSITION_UNIT_M = 0.1  # the auxiliary probe regresses it in decimetres (targets of order 1)
+OBJECT_POSITION_UNIT_M = 0.1  # the auxiliary probe's target and the goal offset are in decimetres (order 1)
+GOAL_OFFSET_DIMS = 3  # `env_state_goal_offset`: goal − object (x, y, z)
 
 
 def _stored_trust_remote_code(folder: Path) -> bool:
@@ -138,6 +139,12 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.state_dim = int(state.shape[0]) if state is not None else 0
         env_state = config.env_state_feature  # privileged object state (e.g. the sim's object pose), optional
         self.env_state_dim = int(env_state.shape[0]) if env_state is not None else 0
+        if config.env_state_goal_offset and self.env_state_dim < len(ENVIRONMENT_STATE_NAMES):
+            raise ValueError(
+                f"env_state_goal_offset reads the object and goal positions of '{OBS_ENV_STATE}' in the sim's layout "
+                f"{ENVIRONMENT_STATE_NAMES} ({len(ENVIRONMENT_STATE_NAMES)} values); this dataset's has "
+                f"{self.env_state_dim}. Record it with `saivla generate --environment-state`, or turn the offset off."
+            )
         if not config.delta_actions and self.state_dim != self.action_dim:
             raise ValueError(
                 f"Absolute actions are tokenized relative to the measured state, so '{OBS_STATE}' must have the "
@@ -158,6 +165,12 @@ class SaiVLAPolicy(PreTrainedPolicy):
         state_shift, state_scale = state_denormalization(config, dataset_stats, self.state_dim)
         self.register_buffer("state_shift", state_shift)
         self.register_buffer("state_scale", state_scale)
+        if config.env_state_goal_offset:  # the offset is taken in metres: undo the env state's normalization too
+            env_shift, env_scale = state_denormalization(
+                config, dataset_stats, self.env_state_dim, OBS_ENV_STATE, "ENV"
+            )
+            self.register_buffer("env_state_shift", env_shift)
+            self.register_buffer("env_state_scale", env_scale)
         self.use_roi = self._roi_usable()
         # The Stage-A cache is opened on the first batch that carries dataset frame indices (`use_cache`), and
         # refused if it was built on another version of the training dataset than `dataset_meta`'s.
@@ -195,7 +208,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             text_dim=text_encoder.hidden_size,
             attention_dropout=config.attention_dropout,
             num_rois=2 if self.use_roi else 0,
-            env_state_dim=self.env_state_dim,
+            env_state_dim=self.env_state_dim + (GOAL_OFFSET_DIMS if config.env_state_goal_offset else 0),
             query_layout=config.action_query_layout,
             probe_dim=OBJECT_POSITION_DIMS if config.aux_object_position_weight > 0 else 0,
         )
@@ -369,10 +382,20 @@ class SaiVLAPolicy(PreTrainedPolicy):
             shift, scale = state_denormalization(self.config, dataset_stats, self.state_dim)
             self.state_shift.copy_(shift)
             self.state_scale.copy_(scale)
+            if self.config.env_state_goal_offset:
+                shift, scale = state_denormalization(
+                    self.config, dataset_stats, self.env_state_dim, OBS_ENV_STATE, "ENV"
+                )
+                self.env_state_shift.copy_(shift)
+                self.env_state_scale.copy_(scale)
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         try:
+            grown = model._grown_state_dict(model_file, map_location)
+            if grown is not None:  # a warm start that turns on an additive option: load the grown tensors
+                model.load_state_dict(grown, strict=strict)
+                return model
             return super()._load_as_safetensor(model, model_file, map_location, strict)
         except RuntimeError as error:  # size mismatch / missing or unexpected keys
             problems = [line.strip() for line in str(error).splitlines()[1:] if line.strip()] or [str(error)]
@@ -381,6 +404,40 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 f"The weights in {model_file} do not fit the architecture its config.json describes (edited config, "
                 f"or config and weights from different checkpoints): {'; '.join(problems[:3])}{more}."
             ) from error
+
+    def _grown_state_dict(self, model_file: str, map_location: str) -> dict[str, Tensor] | None:
+        """The stored tensors grown, function-preserving, to this policy's options when it turns on one the checkpoint
+        was trained without (a warm start through `--policy.path`): `env_state_goal_offset` appends zero columns to
+        the environment-state projection (the new input starts unread), `aux_object_position_weight` keeps the new
+        probe's initialisation (it never acts). None when the checkpoint already fits (the plain strict load)."""
+        from safetensors import safe_open
+
+        own = self.state_dict()
+        device = "cpu" if str(map_location) in ("cpu", "mps") else str(map_location)
+        with safe_open(model_file, framework="pt", device=device) as stored_file:
+            names = set(stored_file.keys())
+            projection = "cerebellum.env_state_projection.weight"
+            widen = (
+                self.config.env_state_goal_offset
+                and projection in names
+                and stored_file.get_slice(projection).get_shape()[1] + GOAL_OFFSET_DIMS == own[projection].shape[1]
+            )
+            new_probe = [name for name in own if name.startswith("cerebellum.visual_probe.") and name not in names]
+            if not widen and not new_probe:
+                return None
+            stored = {name: stored_file.get_tensor(name) for name in names}
+        if widen:
+            weight = stored[projection]
+            stored[projection] = torch.cat([weight, weight.new_zeros(weight.shape[0], GOAL_OFFSET_DIMS)], dim=1)
+            for name in ("env_state_shift", "env_state_scale"):
+                stored.setdefault(name, own[name])  # the dataset's; `_buffers_follow_the_data` sets them
+        for name in new_probe:
+            stored[name] = own[name]
+        logger.info(
+            "Warm start: grew %s to this config's options (function-preserving).",
+            ", ".join(([projection] if widen else []) + (["cerebellum.visual_probe"] if new_probe else [])),
+        )
+        return stored
 
     def generate_model_card(
         self,
@@ -600,9 +657,21 @@ class SaiVLAPolicy(PreTrainedPolicy):
         )  # (B, V, 3, H, W): cameras of any size, resized to the ViT input
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
-        env_state = batch[OBS_ENV_STATE] if self.env_state_dim else None
+        env_state = self._env_state_input(batch) if self.env_state_dim else None
         rois, confidence = self._rois(batch)
         return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence, env_state, probe=probe)
+
+    def _env_state_input(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, E) the normalized environment state; with `env_state_goal_offset` (B, E + 3): and the goal relative to
+        the object in decimetres, from the state in physical units."""
+        env_state = batch[OBS_ENV_STATE]
+        if not self.config.env_state_goal_offset:
+            return env_state
+        physical = env_state * self.env_state_scale + self.env_state_shift  # (B, E) m
+        names = ENVIRONMENT_STATE_NAMES
+        goal = physical[:, names.index("goal_x") : names.index("goal_z") + 1]
+        position = physical[:, names.index("object_x") : names.index("object_z") + 1]
+        return torch.cat([env_state, (goal - position) / OBJECT_POSITION_UNIT_M], dim=-1)
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
         """(B, 2, 3, h, w) wrist-ROI crops at `roi_size` (the ViT tokenizes them on their own patch grid) and

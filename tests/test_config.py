@@ -63,6 +63,7 @@ def test_optimizer_and_scheduler_presets_follow_the_paper():
         ({"label_window": 4}, "label_window"),
         ({"aux_object_position_weight": -1.0, "use_environment_state": False}, "aux_object_position_weight"),
         ({"aux_object_position_weight": 1.0}, "use_environment_state=false"),
+        ({"env_state_goal_offset": True, "use_environment_state": False}, "env_state_goal_offset"),
     ],
 )
 def test_bad_values_name_the_field_and_the_value(overrides, message):

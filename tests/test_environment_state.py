@@ -243,3 +243,45 @@ def test_the_object_position_probe_teaches_a_pixel_policy_where_the_object_is(ge
     policy.train()
     with pytest.raises(ValueError, match="--environment-state"):
         policy.forward(batch)
+
+
+def test_the_goal_offset_input_and_function_preserving_warm_starts(generated, tmp_path):
+    """`env_state_goal_offset`: the env-state token also reads goal − object (dm, from the state in metres). Turning
+    it (or the auxiliary probe) on over a checkpoint trained without it grows the weights so the loaded policy acts
+    exactly as the checkpoint did."""
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+
+    policy, dataset = _policy(generated[0], env_state_goal_offset=True)
+    assert policy.cerebellum.env_state_projection.in_features == 10 + 3
+    batch, raw = _preprocessed_batch(policy, dataset, (0, 40, 120))
+    given = policy._env_state_input(batch)
+    torch.testing.assert_close(given[:, :10], batch[OBS_ENV_STATE])
+    torch.testing.assert_close(given[:, 10:], (raw[:, 7:10] - raw[:, :3]) / 0.1, atol=1e-4, rtol=1e-4)
+
+    stats = dataset.meta.stats
+    for name, overrides, grown in (
+        ("pose", {}, {"env_state_goal_offset": True}),
+        ("pixels", {"use_environment_state": False}, {"aux_object_position_weight": 1.0}),
+    ):
+        base, _ = _policy(generated[0], **overrides)
+        base.save_pretrained(tmp_path / name)
+        config = base.config.__class__.from_pretrained(tmp_path / name)
+        for key, value in grown.items():
+            setattr(config, key, value)
+        warm = SaiVLAPolicy.from_pretrained(tmp_path / name, config=config, dataset_stats=stats).eval()
+        base.eval()
+        if name == "pose":
+            weight = warm.cerebellum.env_state_projection.weight
+            torch.testing.assert_close(weight[:, :10], base.cerebellum.env_state_projection.weight)
+            assert torch.count_nonzero(weight[:, 10:]) == 0
+            assert torch.count_nonzero(warm._env_state_input(batch)[:, 10:]) > 0  # the new input is there, unread
+        else:
+            assert warm.cerebellum.visual_probe is not None and base.cerebellum.visual_probe is None
+        with torch.no_grad():
+            context = base.context_tokens(batch)
+            torch.testing.assert_close(warm.chunk_logits(batch, context), base.chunk_logits(batch, context))
+        # The grown checkpoint reloads plainly (its tensors fit its config now).
+        warm.save_pretrained(tmp_path / f"{name}_grown")
+        SaiVLAPolicy.from_pretrained(tmp_path / f"{name}_grown")
