@@ -444,7 +444,12 @@ def curve(args, state: dict) -> None:
         f"# {args.name} learning curve: {' vs '.join(labels)} against training CPU-minutes",
         "",
         f"Command: `{command_line()}`  ",
-        f"Checkpoints: the first one after every {every_s / 60:g} CPU-minutes and the last one; each evaluated with "
+        (
+            f"Checkpoints: steps {', '.join(map(str, args.curve_steps))} (--curve-steps)"
+            if args.curve_steps
+            else f"Checkpoints: the first one after every {every_s / 60:g} CPU-minutes and the last one"
+        )
+        + f"; each evaluated with "
         f"{args.curve_runs} run(s) × {args.curve_episodes} episodes per task of {' '.join(args.tasks)} "
         f"({_view(args)} main view); mean ± std over the suite's (task, run) pairs. CPU-minutes marked * are "
         "estimated from the step (saved before the driver recorded them)."
