@@ -58,9 +58,10 @@ logger = logging.getLogger(__name__)
 TASK = "task"
 INDEX = "index"  # global frame index: LeRobot's preprocessor keeps it (it drops frame_index)
 ACTION_IS_PAD = "action_is_pad"
-OBJECT_POSITION_DIMS = 3  # the object's (x, y, z) leads `observation.environment_state` (ENVIRONMENT_STATE_NAMES)
+OBJECT_POSITION = slice(ENVIRONMENT_STATE_NAMES.index("object_x"), ENVIRONMENT_STATE_NAMES.index("object_z") + 1)
+GOAL_POSITION = slice(ENVIRONMENT_STATE_NAMES.index("goal_x"), ENVIRONMENT_STATE_NAMES.index("goal_z") + 1)
+OBJECT_POSITION_DIMS = GOAL_OFFSET_DIMS = 3  # (x, y, z): the probe's target, and goal − object
 OBJECT_POSITION_UNIT_M = 0.1  # the auxiliary probe's target and the goal offset are in decimetres (order 1)
-GOAL_OFFSET_DIMS = 3  # `env_state_goal_offset`: goal − object (x, y, z)
 
 
 def _stored_trust_remote_code(folder: Path) -> bool:
@@ -162,15 +163,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.register_buffer("class_weights", torch.tensor(calibration.class_weights, dtype=torch.float32))
         self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))  # τ schedule, survives resume
         # Undo the preprocessor's state normalization: the tokenizer and the executor work in physical units.
-        state_shift, state_scale = state_denormalization(config, dataset_stats, self.state_dim)
-        self.register_buffer("state_shift", state_shift)
-        self.register_buffer("state_scale", state_scale)
-        if config.env_state_goal_offset:  # the offset is taken in metres: undo the env state's normalization too
-            env_shift, env_scale = state_denormalization(
-                config, dataset_stats, self.env_state_dim, OBS_ENV_STATE, "ENV"
-            )
-            self.register_buffer("env_state_shift", env_shift)
-            self.register_buffer("env_state_scale", env_scale)
+        for name, tensor in self._denormalization_buffers(dataset_stats).items():
+            self.register_buffer(name, tensor)
         self.use_roi = self._roi_usable()
         # The Stage-A cache is opened on the first batch that carries dataset frame indices (`use_cache`), and
         # refused if it was built on another version of the training dataset than `dataset_meta`'s.
@@ -379,15 +373,18 @@ class SaiVLAPolicy(PreTrainedPolicy):
         dataset's, so the state the tokenizer anchors on is the measured one."""
         self.class_weights.copy_(torch.tensor(self.tokenizer.calibration.class_weights, dtype=torch.float32))
         if dataset_stats is not None:
-            shift, scale = state_denormalization(self.config, dataset_stats, self.state_dim)
-            self.state_shift.copy_(shift)
-            self.state_scale.copy_(scale)
-            if self.config.env_state_goal_offset:
-                shift, scale = state_denormalization(
-                    self.config, dataset_stats, self.env_state_dim, OBS_ENV_STATE, "ENV"
-                )
-                self.env_state_shift.copy_(shift)
-                self.env_state_scale.copy_(scale)
+            for name, tensor in self._denormalization_buffers(dataset_stats).items():
+                getattr(self, name).copy_(tensor)
+
+    def _denormalization_buffers(self, dataset_stats: dict | None) -> dict[str, Tensor]:
+        """The buffers that undo the preprocessor's normalization (`calibration.state_denormalization`): the robot
+        state's, and with `env_state_goal_offset` the environment state's (the offset is taken in metres)."""
+        shift, scale = state_denormalization(self.config, dataset_stats, self.state_dim)
+        buffers = {"state_shift": shift, "state_scale": scale}
+        if self.config.env_state_goal_offset:
+            shift, scale = state_denormalization(self.config, dataset_stats, self.env_state_dim, OBS_ENV_STATE, "ENV")
+            buffers |= {"env_state_shift": shift, "env_state_scale": scale}
+        return buffers
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
@@ -561,7 +558,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         """(B, 3) the object's position in decimetres, the auxiliary probe's target (`aux_object_position_weight`),
         from the batch's un-normalized ``observation.environment_state`` (not a policy input)."""
         env_state = batch.get(OBS_ENV_STATE)
-        if env_state is None or env_state.ndim != 2 or env_state.shape[1] < OBJECT_POSITION_DIMS:
+        if env_state is None or env_state.ndim != 2 or env_state.shape[1] < OBJECT_POSITION.stop:
             got = None if env_state is None else tuple(env_state.shape)
             raise ValueError(
                 f"aux_object_position_weight > 0 needs '{OBS_ENV_STATE}' (B, >= {OBJECT_POSITION_DIMS}; the object's "
@@ -569,7 +566,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 "--environment-state (saivla generate / saivla_sim), or set --policy.aux_object_position_weight=0."
             )
         check_finite(OBS_ENV_STATE, env_state)
-        return env_state[:, :OBJECT_POSITION_DIMS].float() / OBJECT_POSITION_UNIT_M
+        return env_state[:, OBJECT_POSITION].float() / OBJECT_POSITION_UNIT_M
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -668,10 +665,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
         if not self.config.env_state_goal_offset:
             return env_state
         physical = env_state * self.env_state_scale + self.env_state_shift  # (B, E) m
-        names = ENVIRONMENT_STATE_NAMES
-        goal = physical[:, names.index("goal_x") : names.index("goal_z") + 1]
-        position = physical[:, names.index("object_x") : names.index("object_z") + 1]
-        return torch.cat([env_state, (goal - position) / OBJECT_POSITION_UNIT_M], dim=-1)
+        offset = (physical[:, GOAL_POSITION] - physical[:, OBJECT_POSITION]) / OBJECT_POSITION_UNIT_M  # (B, 3) dm
+        return torch.cat([env_state, offset], dim=-1)
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
         """(B, 2, 3, h, w) wrist-ROI crops at `roi_size` (the ViT tokenizes them on their own patch grid) and
