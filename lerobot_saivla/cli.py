@@ -331,6 +331,11 @@ def _add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
         "deltas, chunk boundaries, Cerebrum calls, saivla's per-dimension probabilities).",
     )  # fmt: skip
     parser.add_argument(
+        "--first-success-dir", type=Path, default=None, help="Keep the first successful episode here: an image "
+        "strip of the main view (first_success.png), a Rerun recording (first_success.rrd) and which episode it was "
+        "(first_success.json).",
+    )  # fmt: skip
+    parser.add_argument(
         "--policy-override", nargs="+", default=[], metavar="NAME=VALUE", help="Change fields of the checkpoint's "
         "config before the policy is built, e.g. inference settings: reanchor_tolerance=0 ema_alpha=0.5 (values are "
         "JSON; recorded in results.json). Like lerobot-eval's --policy.<name>=<value>.",
@@ -434,10 +439,15 @@ def _run_eval(args: argparse.Namespace) -> int:
         revision=args.revision,
         device=args.device,
         rerun_path=args.rerun,
+        first_success_dir=args.first_success_dir,
         policy_overrides=parse_overrides(args.policy_override),
     )
     results = evaluate(config)
     print((Path(args.output_dir) / "results.md").read_text())
+    if args.first_success_dir is not None:
+        first = results["first_success"]
+        print(f"First success: {first['task']} seed {first['seed']} ({first['steps']} steps): {first['strip']}, "
+              f"{first['rerun']}" if first else "First success: none of the episodes run succeeded.")  # fmt: skip
     print(f"Reports in {args.output_dir}: results.json, results.md, success.png, jitter_hist.png, latency.png")
     return 0 if results["tasks"] else 1
 
@@ -564,8 +574,10 @@ def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
         help="End-to-end demo: expert data → Stage-A cache → lerobot-train → evaluation → report (offline).",
         description=(
             "Generate expert demonstrations in the bimanual sim, cache the embedded Cerebrum's features (Stage A), "
-            "train the CPU preset on them with lerobot-train (Stage B), evaluate it with `saivla eval` and write "
-            "report.md / report.json / PNG plots / a Rerun recording of one episode. About 20-30 min on a 2-core CPU "
+            "train the CPU preset on them with lerobot-train (Stage B), evaluate it with `saivla eval`, evaluate the "
+            "shipped pretrained checkpoint on a few unseen seeds (an image strip and a Rerun recording of its first "
+            "success) and write report.md / report.json / PNG plots / a Rerun recording of one episode. About 20-30 "
+            "min on a 2-core CPU "
             "(--quick: a few minutes). Resumable: rerun the same command after an interruption."
         ),
     )
@@ -576,6 +588,13 @@ def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--episodes-per-task", type=int, default=None, help="Expert episodes per task.")
     parser.add_argument("--tasks", nargs="+", default=None, help="Suites and task ids (default put_in_pot:0 "
                         "move_by_distance:0; quick: put_in_pot:0).")  # fmt: skip
+    parser.add_argument(
+        "--pretrained",
+        default=None,
+        help="Checkpoint folder or Hub id the pretrained stage "
+        "evaluates (default: the shipped pretrained/saivla-bimanual-sim of a source checkout).",
+    )
+    parser.add_argument("--no-pretrained", action="store_true", help="Skip the pretrained checkpoint's evaluation.")
     parser.set_defaults(handler=_run_demo)
 
 
@@ -584,11 +603,17 @@ def _run_demo(args: argparse.Namespace) -> int:
     import shutil
 
     from lerobot_saivla.demo import DemoConfig, run_demo
+    from lerobot_saivla.eval.runner import check_policy_path
 
     config = DemoConfig.quick_profile() if args.quick else DemoConfig()
     changes = {"steps": args.steps, "episodes_per_task": args.episodes_per_task, "tasks": args.tasks,
                "output_dir": args.output_dir}  # fmt: skip
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+    if args.pretrained is not None or args.no_pretrained:
+        if args.pretrained is not None and args.no_pretrained:
+            raise ValueError("Pass --pretrained <checkpoint> or --no-pretrained, not both.")
+        pretrained = None if args.no_pretrained else check_policy_path(args.pretrained)
+        config = dataclasses.replace(config, pretrained=pretrained)
     if args.fresh and config.output_dir.exists():
         shutil.rmtree(config.output_dir)
     run_demo(config, command=" ".join(["saivla", *sys.argv[1:]]))

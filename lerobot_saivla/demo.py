@@ -6,7 +6,10 @@ Stages, each resumable (a rerun skips finished stages and continues an interrupt
 2. **cache**: Stage A, the frozen embedded Cerebrum's features at its cadence (`saivla cache build`);
 3. **train**: Stage B, the CPU preset trained on the cache with the real `lerobot-train` (`--resume` after a kill);
 4. **eval**: the compute-aware evaluation (`saivla eval`) with a Rerun recording of one episode;
-5. **report**: ``report.md`` + ``report.json`` + PNG plots (training loss, success, jitter, latency).
+5. **pretrained**: the shipped checkpoint (``pretrained/saivla-bimanual-sim``, trained from pixels on this
+   machine) on a few fixed evaluation seeds no training episode used: its success count, and an image strip and a
+   Rerun recording of its first successful episode (or the statement that none succeeded);
+6. **report**: ``report.md`` + ``report.json`` + PNG plots (training loss, success, jitter, latency).
 
 Profiles: the default fits ≤ 30 min on a 2-core CPU; ``--quick`` (tiny policy, 32² views, a few steps) runs in a
 few minutes and is what CI runs. The embedded Cerebrum has random weights, so the demo shows that the pipeline
@@ -36,7 +39,16 @@ REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 LOSS_PNG = "train_loss.png"
 RERUN_FILE = "episode.rrd"
-STAGES = ("data", "cache", "train", "eval", "report")
+STAGES = ("data", "cache", "train", "eval", "pretrained", "report")
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "pretrained" / "saivla-bimanual-sim"
+"""Where a source checkout keeps the shipped checkpoint (Hub layout, as `saivla publish --stage-dir` stages it)."""
+SHIPPED_REPO_ID = "lerobot-saivla/saivla-bimanual-sim"
+
+
+def shipped_checkpoint() -> str | None:
+    """The shipped checkpoint's folder when this is a source checkout that has it, else None."""
+    return str(SHIPPED_CHECKPOINT) if (SHIPPED_CHECKPOINT / "config.json").is_file() else None
+
 
 QUICK_POLICY = {
     "cerebrum_image_size": [64, 64],
@@ -77,6 +89,10 @@ class DemoConfig:
     eval_batch_size: int = 3
     episode_length: int | None = None  # evaluation horizon override (steps)
     seed: int = 1000
+    pretrained: str | None = field(default_factory=shipped_checkpoint)  # folder or Hub id; None: stage skipped
+    pretrained_tasks: list[str] = field(default_factory=lambda: ["put_in_pot:0,1,2", "move_by_distance:0,1,2"])
+    pretrained_episodes: int = 3  # per task, seeds 0 … n-1 (run 0 of `saivla eval`'s evaluation seeds)
+    pretrained_batch_size: int = 3
 
     @classmethod
     def quick_profile(cls, output_dir: Path = Path("outputs/demo_quick")) -> DemoConfig:
@@ -95,6 +111,9 @@ class DemoConfig:
             eval_episodes=2,
             eval_batch_size=2,
             episode_length=40,
+            pretrained_tasks=["put_in_pot:0"],
+            pretrained_episodes=1,
+            pretrained_batch_size=1,
         )
 
     def __post_init__(self) -> None:
@@ -103,6 +122,9 @@ class DemoConfig:
         if self.steps < 1 or self.batch_size < 1 or self.episodes_per_task < 1:
             raise ValueError(f"steps, batch_size and episodes_per_task must be ≥ 1; got {self.steps}, "
                              f"{self.batch_size}, {self.episodes_per_task}.")  # fmt: skip
+        if self.pretrained_episodes < 1 or self.pretrained_batch_size < 1:
+            raise ValueError(f"pretrained_episodes and pretrained_batch_size must be ≥ 1; got "
+                             f"{self.pretrained_episodes}, {self.pretrained_batch_size}.")  # fmt: skip
         if self.steps % self.log_freq:
             raise ValueError(f"steps ({self.steps}) must be a multiple of log_freq ({self.log_freq}).")
 
@@ -121,6 +143,10 @@ class DemoConfig:
     @property
     def eval_dir(self) -> Path:
         return self.output_dir / "eval"
+
+    @property
+    def pretrained_dir(self) -> Path:
+        return self.output_dir / "pretrained"
 
     @property
     def checkpoint(self) -> Path:
@@ -172,6 +198,7 @@ _STAGE_TITLES = {
     "cache": "Stage A: frozen Cerebrum features at its cadence → feature cache",
     "train": "Stage B: lerobot-train on the cache",
     "eval": "compute-aware evaluation in the sim (+ a Rerun recording)",
+    "pretrained": "the shipped pretrained checkpoint on fixed unseen seeds (+ its first success)",
     "report": "report: Markdown, JSON and plots",
 }
 
@@ -308,6 +335,83 @@ def _run_eval(config: DemoConfig) -> dict:
             "rerun": str(config.output_dir / RERUN_FILE)}  # fmt: skip
 
 
+def _run_pretrained(config: DemoConfig) -> dict:
+    """The shipped checkpoint through `saivla eval` (1 run × ``pretrained_episodes`` per task, at the view size it was
+    trained at), keeping its first successful episode; the success count per task."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_saivla.eval.runner import EPISODES_FILE, read_episodes
+
+    if config.pretrained is None:
+        print("  no shipped checkpoint in this install (a source checkout has pretrained/saivla-bimanual-sim); skipped")
+        return {"skipped": True}
+    suites, _ = parse_task_list(config.pretrained_tasks)
+    image_size = tuple(PreTrainedConfig.from_pretrained(config.pretrained).image_size)
+    eval_config = EvalConfig(
+        policy_path=config.pretrained,
+        output_dir=config.pretrained_dir,
+        suites=suites,
+        runs=1,
+        episodes=config.pretrained_episodes,
+        batch_size=config.pretrained_batch_size,
+        image_size=image_size,
+        first_success_dir=config.pretrained_dir,
+    )
+    results = evaluate(eval_config)
+    records = read_episodes(config.pretrained_dir / EPISODES_FILE)
+    per_task = Counter(f"{r['suite']}/{r['task_id']}" for r in records)
+    successes = Counter(f"{r['suite']}/{r['task_id']}" for r in records if r["success"])
+    first = results["first_success"]
+    print(f"  {sum(successes.values())} of {len(records)} episodes succeeded"
+          + (f"; the first: {first['task']}, seed {first['seed']}" if first else ""))  # fmt: skip
+    return {
+        "checkpoint": config.pretrained,
+        "dir": str(config.pretrained_dir),
+        "results": str(config.pretrained_dir / "results.json"),
+        "image_size": list(image_size),
+        "seeds": [eval_config.episode_seed(0, e) for e in range(config.pretrained_episodes)],
+        "episodes": len(records),
+        "successes": sum(successes.values()),
+        "tasks": {task: {"episodes": n, "successes": successes[task]} for task, n in per_task.items()},
+        "first_success": first,
+    }
+
+
+def _pretrained_lines(config: DemoConfig, pretrained: dict) -> list[str]:
+    """The report's section on the shipped checkpoint."""
+    if pretrained.get("skipped"):
+        return [
+            "## The shipped pretrained checkpoint",
+            "",
+            "Not evaluated: this install has no `pretrained/saivla-bimanual-sim` (a source checkout has it).",
+        ]
+    seeds = ", ".join(map(str, pretrained["seeds"]))
+    shipped = pretrained["checkpoint"] == shipped_checkpoint()
+    name = f"`{SHIPPED_REPO_ID}` (trained from pixels alone, see its model card)" if shipped else (
+        f"`{pretrained['checkpoint']}`")  # fmt: skip
+    lines = [
+        "## The shipped pretrained checkpoint" if shipped else "## The pretrained checkpoint",
+        "",
+        f"{name} on evaluation seeds "
+        f"{seeds} of each task (no training episode used them), {pretrained['image_size'][0]}² main view: "
+        f"**{pretrained['successes']} of {pretrained['episodes']} episodes succeeded**.",
+        "",
+        "| task | successes |",
+        "| --- | --- |",
+        *(f"| {task} | {row['successes']} / {row['episodes']} |" for task, row in pretrained["tasks"].items()),
+        "",
+    ]
+    first = pretrained["first_success"]
+    if first is None:
+        lines.append("None of these episodes succeeded, so there is no success to show.")
+    else:
+        strip = Path(first["strip"]).relative_to(config.output_dir)
+        rerun = Path(first["rerun"]).relative_to(config.output_dir)
+        lines += [f"The first success, {first['task']} seed {first['seed']} ({first['steps']} control steps); the "
+                  f"whole episode in Rerun: `rerun {rerun}`.", "", f"![first success]({strip})"]  # fmt: skip
+    return [*lines, "", "Full evaluation: [pretrained/results.md](pretrained/results.md)."]
+
+
 def _run_report(config: DemoConfig, state: dict, command: str) -> dict:
 
     stages = state["stages"]
@@ -332,6 +436,8 @@ def _run_report(config: DemoConfig, state: dict, command: str) -> dict:
         "train_loss_png": str(config.output_dir / LOSS_PNG),
         "eval_pngs": [str(config.eval_dir / name) for name in ("success.png", "jitter_hist.png", "latency.png")],
         "rerun": stages["eval"]["rerun"],
+        "pretrained": stages["pretrained"].get("results"),
+        "first_success": (stages["pretrained"].get("first_success") or {}).get("strip"),
     }
     report = {
         "command": command,
@@ -380,6 +486,8 @@ def _run_report(config: DemoConfig, state: dict, command: str) -> dict:
         f"![training loss]({LOSS_PNG})  ![success](eval/success.png)  ![latency](eval/latency.png)",
         "",
         f"Full evaluation: [eval/results.md](eval/results.md). One episode in Rerun: `rerun {RERUN_FILE}`.",
+        "",
+        *_pretrained_lines(config, stages["pretrained"]),
     ]
     atomic_write(config.output_dir / REPORT_MD, lambda file: file.write("\n".join(lines) + "\n"))
     return {"report": str(config.output_dir / REPORT_MD), "json": str(config.output_dir / REPORT_JSON)}
@@ -409,7 +517,8 @@ def run_demo(config: DemoConfig, command: str = "saivla demo") -> dict:
     config.output_dir.mkdir(parents=True, exist_ok=True)
     state = _load_state(config)
     _save_state(config, state)
-    runners = {"data": _run_data, "cache": _run_cache, "train": _run_train, "eval": _run_eval}
+    runners = {"data": _run_data, "cache": _run_cache, "train": _run_train, "eval": _run_eval,
+               "pretrained": _run_pretrained}  # fmt: skip
     for name, run in runners.items():
         _stage(config, state, name, run)
     state["stages"].pop("report", None)  # always rewritten from the finished stages

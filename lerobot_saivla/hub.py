@@ -54,6 +54,16 @@ def evaluation_rows(results: dict) -> list[dict[str, str]]:
     ]
 
 
+def evaluation_protocol(results: dict) -> str | None:
+    """How a `saivla eval` results dict was produced, in words for the card (None when it does not say)."""
+    config = results.get("config") or {}
+    if not {"runs", "episodes", "seed", "image_size"} <= set(config):
+        return None
+    height, width = config["image_size"]
+    return (f"{config['runs']} run(s) × {config['episodes']} episodes per task, seeds from {config['seed']} "
+            f"(run r, episode e: {config['seed']} + 1000 r + e), {height}×{width} main view")  # fmt: skip
+
+
 def stage_checkpoint(
     checkpoint: str | Path,
     stage_dir: str | Path,
@@ -98,6 +108,7 @@ def stage_checkpoint(
         tags=tags or getattr(config, "tags", None),
         training_command=train_command_from_config(train) if train else None,
         evaluation=evaluation_rows(evaluation) if evaluation is not None else None,
+        evaluation_protocol=evaluation_protocol(evaluation) if evaluation is not None else None,
     )
     card.save(str(stage_dir / CARD_FILE))
     return sorted(p.name for p in stage_dir.iterdir() if p.is_file())

@@ -12,8 +12,11 @@ from __future__ import annotations
 from importlib.resources import files
 from pathlib import Path
 
+from lerobot.utils.constants import OBS_ENV_STATE
+
 from lerobot_saivla.cache.store import MANIFEST, CacheError, read_manifest
 from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID
+from lerobot_saivla.robot.model import EE_ACTION_DIM
 
 TEMPLATE = "saivla_model_card.md"
 CARD_TAGS = ("lerobot", "saivla", "robotics", "vision-language-action")
@@ -27,6 +30,7 @@ def render_model_card(
     tags: list[str] | None = None,
     training_command: str | None = None,
     evaluation: list[dict[str, str]] | None = None,
+    evaluation_protocol: str | None = None,
     cache_hash: str | None = None,
 ):
     """A `huggingface_hub.ModelCard` for a `SaiVLAConfig`. ``evaluation`` is a `saivla eval` results dict
@@ -71,12 +75,28 @@ def render_model_card(
         "dataset_repo_id": dataset_repo_id or "unknown",
         "training_command": training_command,
         "evaluation": evaluation,
+        "evaluation_protocol": evaluation_protocol,
         "repo_id": config.repo_id,
         "license": license or "apache-2.0",
         "embedded_cerebrum": config.cerebrum_model_id == EMBEDDED_CEREBRUM_ID,
+        "env_flags": sim_env_flags(config),
     }
     template = files("lerobot_saivla.hub_cards").joinpath(TEMPLATE).read_text(encoding="utf-8")
     return ModelCard.from_template(card_data, template_str=template, **context)
+
+
+def sim_env_flags(config) -> str:
+    """The `lerobot-eval` env flags the checkpoint needs in the bimanual sim beyond the task: the main view rendered
+    at the policy's own view size (as its training data was recorded), its action mode (an end-effector checkpoint's
+    14-D action) and, when it reads the privileged pose, the environment state."""
+    height, width = config.image_size
+    flags = [f"--env.observation_height={height}", f"--env.observation_width={width}"]
+    action = config.action_feature
+    if action is not None and action.shape[0] == EE_ACTION_DIM:
+        flags.append("--env.action_mode=end_effector")
+    if OBS_ENV_STATE in (config.input_features or {}):
+        flags.append("--env.environment_state=true")
+    return "".join(f" {flag}" for flag in flags)
 
 
 def cache_summary(config) -> dict:
@@ -90,9 +110,44 @@ def cache_summary(config) -> dict:
     return {key: manifest.get(key) for key in ("version_hash", "dataset_id")}
 
 
+# Policy fields a training run derives from its data and environment (features, calibrations, prompts) or its
+# machine (paths, device, Hub options): not settings a reproduction passes.
+DERIVED_POLICY_FIELDS = frozenset({
+    "type", "input_features", "output_features", "device", "use_amp", "push_to_hub", "repo_id", "private", "tags",
+    "license", "pretrained_path", "pretrained_revision", "cerebrum_cache", "cerebrum_hidden_size", "prompt_fields",
+    "roi_calibration", "calibration_dataset", "action_feature_names", "tokenizer_calibration", "normalization_mapping",
+})  # fmt: skip
+
+
 def train_command_from_config(train: dict) -> str:
-    """A `lerobot-train` command line that reproduces the main settings of a saved `train_config.json`."""
-    dataset = train.get("dataset") or {}
-    parts = ["lerobot-train", "--policy.type=saivla", f"--dataset.repo_id={dataset.get('repo_id')}"]
+    """A `lerobot-train` command line that reproduces a saved `train_config.json`: the shipped policy preset its
+    policy settings are closest to (``--config_path``), then every setting that differs from that preset
+    (``--policy.<name>=<value>``; derived fields such as features and calibrations left out), the dataset, steps,
+    batch size and seed."""
+    import json
+
+    from lerobot_saivla.configuration_saivla import SaiVLAConfig, load_policy_preset, preset_path
+
+    dataset, policy = train.get("dataset") or {}, train.get("policy") or {}
+    settings = {k: v for k, v in policy.items() if k in SaiVLAConfig.__dataclass_fields__ and
+                k not in DERIVED_POLICY_FIELDS}  # fmt: skip
+
+    def differences(preset: str | None) -> dict:
+        config = load_policy_preset(preset_path(preset) if preset else None)
+        reference = {k: getattr(config, k) for k in settings}
+        encoded = json.loads(json.dumps(reference, default=lambda value: getattr(value, "value", str(value))))
+        return {k: v for k, v in settings.items() if encoded[k] != json.loads(json.dumps(v))}
+
+    presets = sorted(path.stem for path in preset_path("saivla_cpu").parent.glob("*.json"))
+    preset, changed = min(((name, differences(name)) for name in presets), key=lambda item: len(item[1]))
+    parts = ["lerobot-train"]
+    if len(changed) < len(differences(None)):
+        parts.append(f"--config_path=configs/policy/{preset}.json")
+    else:
+        parts.append("--policy.type=saivla")
+        changed = differences(None)
+    parts.append(f"--dataset.repo_id={dataset.get('repo_id')}")
+    parts += [f"--policy.{k}={json.dumps(v) if isinstance(v, list | dict | bool) or v is None else v}".replace(" ", "")
+              for k, v in sorted(changed.items())]  # fmt: skip
     parts += [f"--{key}={train[key]}" for key in ("steps", "batch_size", "seed") if train.get(key) is not None]
     return " ".join(parts)

@@ -38,7 +38,7 @@ def test_quick_demo_writes_every_artifact_and_resumes(tmp_path):
     assert (
         report["command"].startswith("saivla demo --quick")
         and report["profile"] == "quick"
-        and set(report["stages"]) == {"data", "cache", "train", "eval"}
+        and set(report["stages"]) == {"data", "cache", "train", "eval", "pretrained"}
     )
     assert report["stages"]["data"]["episodes"] == 2 and report["stages"]["cache"]["calls"] > 0
     assert [step for step, _ in report["train_loss"]] == [5, 10, 15, 20]
@@ -46,7 +46,17 @@ def test_quick_demo_writes_every_artifact_and_resumes(tmp_path):
     task = report["tasks"]["put_in_pot/0"]
     assert task["success"]["n"] == 1 and 0.0 <= task["success"]["mean"] <= 1.0
     assert report["compute"]["flops_cere_per_fwd"] > 0 and report["compute"]["latency"]["cerebrum"]["calls"] > 0
+    pretrained = report["stages"]["pretrained"]  # the shipped checkpoint on one unseen seed of put_in_pot 0
+    assert pretrained["episodes"] == 1 and pretrained["seeds"] == [0] and pretrained["image_size"] == [64, 64]
+    assert pretrained["tasks"] == {"put_in_pot/0": {"episodes": 1, "successes": pretrained["successes"]}}
+    assert json.loads(Path(report["artifacts"]["pretrained"]).read_text())["tasks"]["put_in_pot/0"]
+    if pretrained["successes"]:
+        assert matplotlib.image.imread(report["artifacts"]["first_success"]).ndim == 3
+    else:
+        assert pretrained["first_success"] is None and report["artifacts"]["first_success"] is None
     markdown = (output / "report.md").read_text()
+    assert "## The shipped pretrained checkpoint" in markdown
+    assert f"**{pretrained['successes']} of 1 episodes succeeded**" in markdown
     assert (
         "| put_in_pot/0 |" in markdown and "lerobot-train --config_path=" in markdown and "random weights" in markdown
     )
@@ -64,7 +74,7 @@ def test_quick_demo_writes_every_artifact_and_resumes(tmp_path):
 
     again = subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert all(f"[{stage}] done earlier" in again.stdout for stage in ("data", "cache", "train", "eval"))
+    assert all(f"[{stage}] done earlier" in again.stdout for stage in ("data", "cache", "train", "eval", "pretrained"))
     other = subprocess.run([*command, "--steps", "40"], capture_output=True, text=True, timeout=600, env=ENV)
     assert other.returncode == 2 and "other settings" in other.stderr  # never mixes two runs in one folder
 

@@ -36,3 +36,38 @@ def test_card_includes_an_evaluation_table_when_given(config):
              "sr_cn": "0.3"}]  # fmt: skip
     card = render_model_card(config, "local/x", evaluation=rows)
     assert "| put_in_pot/0 | 0.80 ± 0.05 | 0.01 | 0.2 | 40 / 12 | 0.3 |" in card.text
+
+
+def test_the_training_command_names_the_closest_preset_and_only_what_differs_from_it():
+    import json
+
+    from lerobot_saivla.configuration_saivla import preset_path
+    from lerobot_saivla.model_card import train_command_from_config
+
+    policy = json.loads(preset_path("saivla_cpu_fast").read_text())["policy"]
+    policy.update(
+        use_environment_state=False,
+        aux_object_position_weight=1.0,
+        cerebrum_cache="/somewhere/cache",
+        device="cpu",
+        tokenizer_calibration={"step": [0.005]},
+    )  # the last three: derived, left out
+    train = {"dataset": {"repo_id": "local/x"}, "policy": policy, "steps": 4000, "batch_size": 32, "seed": 1000}
+    assert train_command_from_config(train) == (
+        "lerobot-train --config_path=configs/policy/saivla_cpu_fast.json --dataset.repo_id=local/x "
+        "--policy.aux_object_position_weight=1.0 --policy.use_environment_state=false --steps=4000 --batch_size=32 "
+        "--seed=1000"
+    )
+    defaults = train_command_from_config({"dataset": {"repo_id": "local/x"}, "policy": {"dim_model": 1024}})
+    assert defaults == "lerobot-train --policy.type=saivla --dataset.repo_id=local/x"  # the defaults: no preset
+
+
+def test_the_eval_line_carries_the_env_flags_the_checkpoint_needs(config):
+    from lerobot_saivla.model_card import sim_env_flags
+
+    assert sim_env_flags(config) == " --env.observation_height=256 --env.observation_width=256"  # joint mode
+    config.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(14,))}
+    config.input_features["observation.environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(10,))
+    config.image_size = (64, 64)
+    assert sim_env_flags(config) == (" --env.observation_height=64 --env.observation_width=64 "
+                                     "--env.action_mode=end_effector --env.environment_state=true")  # fmt: skip

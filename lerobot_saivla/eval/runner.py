@@ -33,6 +33,7 @@ from lerobot_saivla.eval.metrics import (
 )
 from lerobot_saivla.eval.probe import PolicyProbe
 from lerobot_saivla.eval.rerun_log import RolloutLogger
+from lerobot_saivla.eval.showcase import FIRST_SUCCESS_FILE, EpisodeRecorder, save_first_success
 from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS, STATE_NAMES, action_mode_of
 from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
 from lerobot_saivla.rollout import run_episodes, stack_observations
@@ -64,6 +65,7 @@ class EvalConfig:
     policy_overrides: dict = field(default_factory=dict)  # config fields changed before the policy is built
     rerun_path: Path | None = None  # save a Rerun recording of the first ``rerun_episodes`` episodes (env 0)
     rerun_episodes: int = 1
+    first_success_dir: Path | None = None  # keep the first successful episode run here (strip PNG + Rerun, `showcase`)
     roi_occlusion: bool = True  # saivla with ROIs: the sim's depth + segmentation buffers give the occlusion term
 
     def __post_init__(self) -> None:
@@ -333,17 +335,18 @@ def rollout_batch(
     fps: int,
     rerun=None,
     roi_visibility: bool = False,
+    observers=(),
 ) -> list[dict]:
     """Run one batch of episodes of a vector env (its ``envs``, stepped by `rollout.run_episodes`) to the end;
     per-episode metrics (`EpisodeMetrics`). ``rerun`` (a `RolloutLogger`) logs env 0; ``roi_visibility``: see
-    `PolicyController`."""
+    `PolicyController`; ``observers`` also see every step (e.g. `showcase.EpisodeRecorder`)."""
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
     envs = list(env.envs)
     controller = PolicyController(policy, processors, probe, rerun, roi_visibility)
     metrics = EpisodeMetrics(len(envs), joint_dims, fps)
     episodes = run_episodes(envs, controller, seeds, max_steps=env.call("_max_episode_steps")[0],
-                            options={NEW_ROLLOUT_OPTION: True}, observers=[metrics])  # fmt: skip
+                            options={NEW_ROLLOUT_OPTION: True}, observers=[metrics, *observers])  # fmt: skip
     return metrics.records(episodes)
 
 
@@ -387,6 +390,7 @@ def _evaluate(config: EvalConfig, progress: bool) -> dict:
     rerun = None
     if config.rerun_path is not None:
         rerun = RolloutLogger(config.rerun_path, config.rerun_episodes)
+    first_success = _first_success(config)
     for suite, task_id, run, episodes in jobs:
         key = (suite, task_id, len(episodes))
         if key not in envs_cache:
@@ -399,13 +403,19 @@ def _evaluate(config: EvalConfig, progress: bool) -> dict:
         start = time.perf_counter()
         if rerun is not None:
             rerun.start_episode(f"{suite}_{task_id}_run{run}_seed{seeds[0]}")
+        recorder = EpisodeRecorder(len(episodes)) if config.first_success_dir and first_success is None else None
         records = rollout_batch(
-            env, policy, processors, seeds, probe, ARM_JOINT_DIMS, CONTROL_FPS, rerun, roi_visibility
-        )
+            env, policy, processors, seeds, probe, ARM_JOINT_DIMS, CONTROL_FPS, rerun, roi_visibility,
+            observers=[recorder] if recorder else (),
+        )  # fmt: skip
         timing["wall_s"] += time.perf_counter() - start
         timing["env_steps"] += sum(r["steps"] for r in records)
-        for record, episode in zip(records, episodes, strict=True):
+        for b, (record, episode) in enumerate(zip(records, episodes, strict=True)):
             record.update(suite=suite, task_id=task_id, run=run, episode=episode)
+            if recorder is not None and first_success is None and record["success"]:
+                first_success = save_first_success(
+                    config.first_success_dir, record, recorder.episode(b), recorder.calibrations[b]
+                )
         _append(episodes_path, records)
         bar.update(len(records))
     bar.close()
@@ -417,8 +427,20 @@ def _evaluate(config: EvalConfig, progress: bool) -> dict:
     previous_compute = json.loads(previous.read_text())["compute"] if previous.is_file() else None
     results = aggregate(config, policy, probe, CONTROL_FPS, previous_compute)
     results["probe_wall"] = timing
+    if config.first_success_dir is not None:
+        results["first_success"] = first_success  # None: no episode run with the recorder on succeeded
     write_reports(config.output_dir, results)
     return results
+
+
+def _first_success(config: EvalConfig) -> dict | None:
+    """The first successful episode already kept in ``config.first_success_dir`` (by an interrupted run of this
+    evaluation), else None. Only episodes run with the recorder on are kept: a resumed evaluation does not replay
+    the successes it skips."""
+    if config.first_success_dir is None:
+        return None
+    path = Path(config.first_success_dir) / FIRST_SUCCESS_FILE
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def aggregate(config: EvalConfig, policy, probe: PolicyProbe, fps: int, previous_compute: dict | None = None) -> dict:
