@@ -90,3 +90,25 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint(tmp_path):
     checkpoint_tree(config.train_dir, [150], last=None)  # killed between LeRobot's unlink and symlink of `last`
     resumed = config.train_dir / "checkpoints" / "000150" / "pretrained_model" / "train_config.json"
     assert train_command(config)[1:] == [f"--config_path={resumed}", "--resume=true"]
+
+
+def test_the_report_shows_the_pretrained_checkpoints_first_success_or_says_none(tmp_path):
+    from lerobot_saivla.demo import _pretrained_lines, shipped_checkpoint
+
+    config = DemoConfig(output_dir=tmp_path)
+    stage = {"checkpoint": shipped_checkpoint(), "seeds": [0, 1, 2], "image_size": [64, 64], "episodes": 6,
+             "successes": 1, "tasks": {"put_in_pot/0": {"episodes": 3, "successes": 1},
+                                       "put_in_pot/1": {"episodes": 3, "successes": 0}},
+             "first_success": {"task": "put_in_pot/0", "seed": 2, "steps": 301,
+                               "strip": str(tmp_path / "pretrained" / "first_success.png"),
+                               "rerun": str(tmp_path / "pretrained" / "first_success.rrd")}}  # fmt: skip
+    text = "\n".join(_pretrained_lines(config, stage))
+    assert "## The shipped pretrained checkpoint" in text and "**1 of 6 episodes succeeded**" in text
+    assert "| put_in_pot/0 | 1 / 3 |" in text and "| put_in_pot/1 | 0 / 3 |" in text
+    assert "![first success](pretrained/first_success.png)" in text and "`rerun pretrained/first_success.rrd`" in text
+    none = "\n".join(_pretrained_lines(config, {**stage, "successes": 0, "first_success": None}))
+    assert "None of these episodes succeeded" in none and "![first success]" not in none
+    other = "\n".join(_pretrained_lines(config, {**stage, "checkpoint": "someone/other"}))
+    assert "## The pretrained checkpoint" in other and "`someone/other`" in other
+    skipped = "\n".join(_pretrained_lines(config, {"skipped": True}))
+    assert "Not evaluated" in skipped
