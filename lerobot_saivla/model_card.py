@@ -140,12 +140,13 @@ def train_command_from_config(train: dict) -> str:
 
     presets = sorted(path.stem for path in preset_path("saivla_cpu").parent.glob("*.json"))
     preset, changed = min(((name, differences(name)) for name in presets), key=lambda item: len(item[1]))
+    from_defaults = differences(None)
     parts = ["lerobot-train"]
-    if len(changed) < len(differences(None)):
+    if len(changed) < len(from_defaults):
         parts.append(f"--config_path=configs/policy/{preset}.json")
     else:
         parts.append("--policy.type=saivla")
-        changed = differences(None)
+        changed = from_defaults
     parts.append(f"--dataset.repo_id={dataset.get('repo_id')}")
     parts += [f"--policy.{k}={json.dumps(v) if isinstance(v, list | dict | bool) or v is None else v}".replace(" ", "")
               for k, v in sorted(changed.items())]  # fmt: skip

@@ -17,9 +17,10 @@ import yaml
 
 from lerobot_saivla.demo import SHIPPED_CHECKPOINT, SHIPPED_REPO_ID
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
-from lerobot_saivla.eval.runner import EvalConfig, load_policy, policy_inputs
+from lerobot_saivla.eval.runner import EvalConfig, PolicyController, load_policy
 from lerobot_saivla.modeling_saivla import SaiVLAPolicy
 from lerobot_saivla.robot.model import EE_ACTION_DIM
+from lerobot_saivla.rollout import run_episodes
 from tests.offline_hub import place_in_hf_cache
 
 BIN = Path(sys.executable).parent
@@ -78,22 +79,15 @@ def test_it_loads_by_repo_id_from_a_hub_cache_snapshot_and_decodes_finite_action
     env_config = SaiVLABimanualEnvConfig(task="put_in_pot", task_ids=[0], observation_height=64,
                                          observation_width=64, action_mode="end_effector")  # fmt: skip
     eval_config = EvalConfig(policy_path=SHIPPED_REPO_ID, output_dir=Path("unused"))
-    policy, preprocessor, postprocessor, env_pre, env_post = load_policy(eval_config, env_config)  # as lerobot-eval
-    env = env_config.create_envs(1)["put_in_pot"][0].envs[0]
-    observation, _ = env.reset(seed=0)
-    from lerobot_saivla.rollout import stack_observations
-
-    policy.reset()
-    for _ in range(3):
-        batch = policy_inputs(stack_observations([observation]), [env.get_wrapper_attr("task_description")], {},
-                              preprocessor, env_pre)  # fmt: skip
-        with torch.inference_mode():
-            action = env_post({"action": postprocessor(policy.select_action(batch))})["action"]
-        action = action.to("cpu", torch.float32).numpy()
-        assert action.shape == (1, EE_ACTION_DIM) and np.isfinite(action).all()
-        observation, _, _, _, info = env.step(action[0])
-        assert not info["action_rejected"]
-    env.close()
+    policy, *processors = load_policy(eval_config, env_config)  # as lerobot-eval loads it
+    envs = env_config.create_envs(1)["put_in_pot"][0].envs
+    steps = []
+    run_episodes(envs, PolicyController(policy, processors), [0], max_steps=3, observers=[steps.append])
+    for transition in steps:  # `saivla eval`'s controller: processors, select_action, the env's postprocessor
+        assert transition.actions.shape == (1, EE_ACTION_DIM) and np.isfinite(transition.actions).all()
+        assert not transition.infos[0]["action_rejected"]
+    assert len(steps) == 3
+    envs[0].close()
 
 
 @pytest.mark.integration
