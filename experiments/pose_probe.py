@@ -9,6 +9,9 @@ environment state the policy is shown (the scene, the images and the robot state
   moves its grasp by the same 4 cm);
 - ``goal_x+4cm`` / ``goal_y+4cm``: only the goal moved (a policy that carries to the goal it is told sets the object
   down 4 cm further along that axis);
+- ``error1cm`` / ``error2cm``: what a pose estimator from pixels would tell: the object and the goal each reported
+  1 / 2 cm off horizontally, in their own direction drawn per episode (`estimator_offsets`), for the whole episode
+  (does the policy still succeed with an estimated pose instead of the true one?);
 - ``yaw_mirrored``: the object's yaw reported with the opposite sign (quaternion z negated); ``yaw_zero``: reported
   as 0 (identity quaternion). The grasp position should not depend on the yaw at all: the scripted expert grasps at
   the object's centre whatever its yaw.
@@ -40,17 +43,31 @@ from lerobot_saivla.robot.kinematics import quaternion_yaw as yaw_of
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-LIES = ("truth", "x+4cm", "y+4cm", "yaw_mirrored", "yaw_zero", "goal_x+4cm", "goal_y+4cm")
+LIES = ("truth", "x+4cm", "y+4cm", "yaw_mirrored", "yaw_zero", "goal_x+4cm", "goal_y+4cm", "error1cm", "error2cm")
 SHIFT_M = 0.04
 LIFT_M = 0.02  # object height above its rest that counts as lifted (as experiments/set_down.py)
+ERROR_M = {"error1cm": 0.01, "error2cm": 0.02}  # a pose estimator's error: see `estimator_offsets`
 
 
-def tell(environment_state: np.ndarray, lie: str) -> np.ndarray:
-    """The environment state the policy is shown under ``lie`` ((10,): position, quaternion w x y z, goal)."""
+def estimator_offsets(seed: int, size_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The horizontal (x, y) errors of an imperfect object / goal estimator in episode ``seed``: each ``size_m`` long,
+    in its own direction drawn from the seed (the same for every checkpoint), constant over the episode (a bias,
+    the harder case for a closed loop: per-step noise would average out)."""
+    angles = np.random.default_rng(10_000 + seed).uniform(0.0, 2 * math.pi, size=2)
+    return tuple(size_m * np.array([math.cos(a), math.sin(a)], dtype=np.float32) for a in angles)
+
+
+def tell(environment_state: np.ndarray, lie: str, seed: int = 0) -> np.ndarray:
+    """The environment state the policy is shown under ``lie`` ((10,): position, quaternion w x y z, goal) in
+    episode ``seed`` (the error lies' directions, `estimator_offsets`)."""
     told = np.array(environment_state, dtype=np.float32, copy=True)
     if lie == "truth":
         return told
-    if lie in ("x+4cm", "y+4cm"):
+    if lie in ERROR_M:
+        object_error, goal_error = estimator_offsets(seed, ERROR_M[lie])
+        told[0:2] += object_error
+        told[7:9] += goal_error
+    elif lie in ("x+4cm", "y+4cm"):
         axis = 0 if lie == "x+4cm" else 1
         told[axis] += SHIFT_M  # the object ...
         told[7 + axis] += SHIFT_M  # ... and its goal: the same scene, moved
@@ -78,7 +95,7 @@ def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None) -
 
     def lying_act(env, observation, step):
         shown = dict(observation)
-        shown["environment_state"] = tell(observation["environment_state"], lie)
+        shown["environment_state"] = tell(observation["environment_state"], lie, seed)
         return act(env, shown, step)
 
     def observe(transition) -> None:
@@ -91,7 +108,7 @@ def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None) -
         opening.setdefault("open", float(transition.observations[0]["agent_pos"][hand]))
         if record["grasp_step"] is None and width <= opening["open"] - close_m:
             record.update(grasp_step=transition.step, grasp=[float(v) for v in env.data.site_xpos[site][:2]],
-                          told=[float(v) for v in tell(state, lie)[:2]],
+                          told=[float(v) for v in tell(state, lie, seed)[:2]],
                           true=[float(v) for v in state[:2]])  # fmt: skip
 
     episode = rollout(env, lying_act, seed, max_steps=env.spec_task.max_steps, reset=reset, observers=[observe])
@@ -231,7 +248,8 @@ def main() -> None:
         f"Checkpoint: `{args.policy_path}` ({mode} mode). {args.episodes} episodes per task and lie (seeds 0–"
         f"{args.episodes - 1}, as `saivla eval`'s first run); each lie changes only the environment state the policy "
         f"is shown (x+4cm / y+4cm: object and goal {100 * SHIFT_M:g} cm further; goal_x+4cm / goal_y+4cm: only the "
-        "goal; yaw_mirrored: quaternion z negated; yaw_zero: identity quaternion). Grasp point: the task arm's grasp "
+        "goal; error1cm / error2cm: object and goal each 1 / 2 cm off in a direction drawn per episode; "
+        "yaw_mirrored: quaternion z negated; yaw_zero: identity quaternion). Grasp point: the task arm's grasp "
         f"centre when its hand first closes {args.close_mm:g} mm; distances horizontal, cm, medians over the episodes "
         "with a grasp; shift: against the same seed's truth episode (signed per axis, and its length: a shift that "
         "changes sign with the yaw has a median near 0 and a length that is not); object end shift: where the object "

@@ -37,6 +37,19 @@ def test_each_lie_changes_only_what_it_names():
         pose_probe.tell(state, "x+1m")
 
 
+def test_the_estimator_error_lies_move_object_and_goal_horizontally_by_their_size_per_episode():
+    state = _state(math.radians(10))
+    for lie, size in (("error1cm", 0.01), ("error2cm", 0.02)):
+        told = pose_probe.tell(state, lie, seed=3) - state
+        assert np.linalg.norm(told[0:2]) == pytest.approx(size, abs=1e-6)  # the object, horizontally
+        assert np.linalg.norm(told[7:9]) == pytest.approx(size, abs=1e-6)  # the goal, in its own direction
+        np.testing.assert_array_equal(told[[2, 3, 4, 5, 6, 9]], 0.0)  # heights and the orientation stay true
+        assert not np.allclose(told[0:2], told[7:9])
+        np.testing.assert_array_equal(pose_probe.tell(state, lie, seed=3), told + state)  # fixed for the episode
+    directions = {tuple(np.round(pose_probe.tell(state, "error1cm", seed=s)[0:2] - state[0:2], 6)) for s in range(5)}
+    assert len(directions) == 5  # each episode its own direction
+
+
 def test_a_controller_blind_to_the_lie_grasps_the_true_object_four_cm_from_the_told_one():
     """The scripted expert reads the sim, not the observation: told the object is 4 cm further along x, it still
     grasps the real object, so the grasp point is ~0 cm from the true object and ~4 cm from the told one."""
