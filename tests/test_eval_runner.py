@@ -245,6 +245,22 @@ def test_evaluation_logs_a_rerun_recording(tiny_checkpoint, tmp_path):
     assert {f"{prefix}/main/rois", f"{prefix}/roi_confidence/left", f"{prefix}/executor/conservative"} <= entities
 
 
+def test_an_end_effector_checkpoints_rerun_recording_names_its_end_effector_dims(tmp_path):
+    from rerun.experimental import RrdReader
+
+    from lerobot_saivla.demo import SHIPPED_CHECKPOINT  # trained in the end-effector mode (14-D actions)
+
+    config = EvalConfig(policy_path=str(SHIPPED_CHECKPOINT), output_dir=tmp_path / "eval", suites={"put_in_pot": [0]},
+                        runs=1, episodes=1, batch_size=1, image_size=(64, 64), episode_length=6,
+                        rerun_path=tmp_path / "rollout.rrd")  # fmt: skip
+    evaluate(config, progress=False)
+    entities = set(RrdReader(str(config.rerun_path)).store().schema().entity_paths())
+    prefix = "/episodes/put_in_pot_0_run0_seed0"
+    assert {f"{prefix}/executed_delta/left_x", f"{prefix}/executed_delta/right_rz"} <= entities
+    assert f"{prefix}/probabilities/right_gripper/plus" in entities
+    assert not any("_joint_" in entity for entity in entities)  # no joint names on end-effector dims
+
+
 def test_every_inference_ablation_point_is_a_valid_executor_setting():
     from lerobot_saivla.eval.ablation import FACTORS
     from lerobot_saivla.modeling_saivla import executor_config

@@ -54,9 +54,11 @@ def test_the_actions_lerobot_rollout_records_are_the_policys_own(checkpoint, tmp
     root = tmp_path / "recorded"
     _rollout(checkpoint, "--strategy.type=episodic", "--dataset.repo_id=local/rollout_saivla", f"--dataset.root={root}",
              f"--robot.dataset_root={root}", f"--dataset.single_task={TASK}", "--dataset.num_episodes=1",
-             "--dataset.episode_time_s=2", "--dataset.reset_time_s=0", "--dataset.fps=10", "--dataset.video=false",
+             "--dataset.episode_time_s=4", "--dataset.reset_time_s=0", "--dataset.fps=10", "--dataset.video=false",
              "--dataset.push_to_hub=false")  # fmt: skip
     recorded = LeRobotDataset("local/rollout_saivla", root=root)
+    # 4 s at 10 fps: 40 frames when the policy keeps up; under a loaded CPU the first decode (model warm-up) can take
+    # seconds of it, so only a few frames are required
     assert recorded.meta.total_episodes == 1 and len(recorded) >= 3
     assert (root / "meta" / "saivla.json").is_file()  # the sim's calibration, as lerobot-record writes it
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_saivla.robot.camera import hand_positions, project_points, roi_confidence, roi_geometry
-from lerobot_saivla.robot.model import ARMS, EE_ACTION_DIM, EE_STATE_NAMES, STATE_NAMES
+from lerobot_saivla.robot.model import ARMS, action_names
 
 EE_COLORS = {"left": (255, 64, 64), "right": (64, 160, 255)}
 
@@ -52,7 +52,7 @@ def save_episode_recording(path: str | Path, episode: dict, calibrations: dict, 
             rr.Boxes2D(centers=boxes[:, :2], half_sizes=boxes[:, 2:], colors=[EE_COLORS[arm] for arm in ARMS],
                        labels=[f"{arm} ROI {c:.2f}" for arm, c in zip(ARMS, confidence[t], strict=True)]),
         )  # fmt: skip
-        for index, name in enumerate(EE_STATE_NAMES if states.shape[-1] == EE_ACTION_DIM else STATE_NAMES):
+        for index, name in enumerate(action_names(states.shape[-1])):
             recording.log(f"state/{name}", rr.Scalars(float(states[t, index])))
             recording.log(f"action/{name}", rr.Scalars(float(actions[t, index])))
     recording.flush()

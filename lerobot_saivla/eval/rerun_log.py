@@ -1,6 +1,7 @@
-"""Rerun logging of evaluation rollouts (behind ``--rerun``): the main view, executed deltas per joint, chunk
-boundaries, Cerebrum calls and, for saivla, the per-dimension ternary probabilities of the executed step, the wrist
-ROI boxes on the main view with their confidences, and whether the executor decodes conservatively."""
+"""Rerun logging of evaluation rollouts (behind ``--rerun``): the main view, executed deltas per action dim (joint or
+end-effector layout), chunk boundaries, Cerebrum calls and, for saivla, the per-dimension ternary probabilities of
+the executed step, the wrist ROI boxes on the main view with their confidences, and whether the executor decodes
+conservatively."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_saivla.envs.rerun_view import EE_COLORS
-from lerobot_saivla.robot.model import ARMS, STATE_NAMES
+from lerobot_saivla.robot.model import ARMS, action_names
 
 
 class RolloutLogger:
@@ -60,7 +61,8 @@ class RolloutLogger:
             conservative = getattr(getattr(policy, "executor", None), "conservative", None)
             if conservative is not None:
                 rec.log(f"{prefix}/executor/conservative", rr.Scalars(float(conservative[0])))
-        for index, name in enumerate(STATE_NAMES):
+        names = action_names(len(delta))  # joint or end-effector layout
+        for index, name in enumerate(names):
             rec.log(f"{prefix}/executed_delta/{name}", rr.Scalars(float(delta[index])))
         for role in ("cerebrum", "cerebellum"):
             if probe.calls[role] != self._calls[role]:
@@ -71,7 +73,7 @@ class RolloutLogger:
         probs = getattr(executor, "_probs", None)
         if probs is not None and executor._index > 0:
             current = probs[0, executor._index - 1].float().cpu().numpy()  # (D, 3): p(-1), p(0), p(+1)
-            for index, name in enumerate(STATE_NAMES[: current.shape[0]]):
+            for index, name in enumerate(names[: current.shape[0]]):
                 for value, label in zip(current[index], ("minus", "zero", "plus"), strict=True):
                     rec.log(f"{prefix}/probabilities/{name}/{label}", rr.Scalars(float(value)))
 

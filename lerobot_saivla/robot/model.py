@@ -236,6 +236,11 @@ def action_mode_of(action_dim: int) -> str:
     return "end_effector" if action_dim == EE_ACTION_DIM else "joint"
 
 
+def action_names(action_dim: int) -> tuple[str, ...]:
+    """Names of the dims of a state / action of this width: `EE_STATE_NAMES` (14) or `STATE_NAMES` (joint mode)."""
+    return EE_STATE_NAMES if action_mode_of(action_dim) == "end_effector" else STATE_NAMES
+
+
 EE_POSITION_SLICES = {arm: slice(EE_STATE_NAMES.index(f"{arm}_x"), EE_STATE_NAMES.index(f"{arm}_rx")) for arm in ARMS}
 EE_ROTATION_SLICES = {arm: slice(EE_STATE_NAMES.index(f"{arm}_rx"), EE_STATE_NAMES.index(f"{arm}_gripper"))
                       for arm in ARMS}  # fmt: skip
