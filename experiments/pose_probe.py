@@ -12,6 +12,8 @@ environment state the policy is shown (the scene, the images and the robot state
 - ``error1cm`` / ``error2cm``: what a pose estimator from pixels would tell: the object and the goal each reported
   1 / 2 cm off horizontally, in their own direction drawn per episode (`estimator_offsets`), for the whole episode
   (does the policy still succeed with an estimated pose instead of the true one?);
+- ``estimated``: what a trained visual estimator (`experiments/pose_estimator.py`, ``--estimator``) reads from the
+  episode's main view at each step, the whole environment state;
 - ``yaw_mirrored``: the object's yaw reported with the opposite sign (quaternion z negated); ``yaw_zero``: reported
   as 0 (identity quaternion). The grasp position should not depend on the yaw at all: the scripted expert grasps at
   the object's centre whatever its yaw.
@@ -43,7 +45,8 @@ from lerobot_saivla.robot.kinematics import quaternion_yaw as yaw_of
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-LIES = ("truth", "x+4cm", "y+4cm", "yaw_mirrored", "yaw_zero", "goal_x+4cm", "goal_y+4cm", "error1cm", "error2cm")
+LIES = ("truth", "x+4cm", "y+4cm", "yaw_mirrored", "yaw_zero", "goal_x+4cm", "goal_y+4cm", "error1cm", "error2cm",
+        "estimated")  # fmt: skip
 SHIFT_M = 0.04
 LIFT_M = 0.02  # object height above its rest that counts as lifted (as experiments/set_down.py)
 ERROR_M = {"error1cm": 0.01, "error2cm": 0.02}  # a pose estimator's error: see `estimator_offsets`
@@ -57,12 +60,43 @@ def estimator_offsets(seed: int, size_m: float) -> tuple[np.ndarray, np.ndarray]
     return tuple(size_m * np.array([math.cos(a), math.sin(a)], dtype=np.float32) for a in angles)
 
 
-def tell(environment_state: np.ndarray, lie: str, seed: int = 0) -> np.ndarray:
+class PoseEstimate:
+    """The ``estimated`` lie: `experiments.pose_estimator`'s saved `StateEstimator` reads the environment state from
+    the episode's main view (uint8 (H, W, 3)) — what a policy would be told by a visual estimator, not the sim."""
+
+    def __init__(self, path: Path) -> None:
+        import torch
+        from safetensors.torch import load_file
+
+        from lerobot_saivla.estimator import StateEstimator
+
+        weights = load_file(str(path))
+        self.mean, self.std = weights.pop("target_mean"), weights.pop("target_std")
+        height, width = (int(v) for v in weights.pop("image_size"))
+        self.model = StateEstimator((height, width), len(self.mean))
+        self.model.load_state_dict(weights)
+        self.model.eval()
+        self._torch = torch
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        with torch.inference_mode():
+            view = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+            state = (self.model(view)[0] * self.std + self.mean).numpy().astype(np.float32)
+        state[3:7] /= max(float(np.linalg.norm(state[3:7])), 1e-6)  # a unit quaternion
+        return state
+
+
+def tell(environment_state: np.ndarray, lie: str, seed: int = 0, image=None, estimator=None) -> np.ndarray:
     """The environment state the policy is shown under ``lie`` ((10,): position, quaternion w x y z, goal) in
     episode ``seed`` (the error lies' directions, `estimator_offsets`)."""
     told = np.array(environment_state, dtype=np.float32, copy=True)
     if lie == "truth":
         return told
+    if lie == "estimated":
+        if estimator is None or image is None:
+            raise ValueError("The 'estimated' lie needs the main view and an estimator (--estimator).")
+        return estimator(image)
     if lie in ERROR_M:
         object_error, goal_error = estimator_offsets(seed, ERROR_M[lie])
         told[0:2] += object_error
@@ -82,20 +116,24 @@ def tell(environment_state: np.ndarray, lie: str, seed: int = 0) -> np.ndarray:
     return told
 
 
-def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None) -> dict:
+def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None, estimator=None) -> dict:
     """One episode for the task's horizon, ``act(env, observation, step)`` shown the environment state under
-    ``lie``. Returns the grasp point and the told / true object positions there (m; None without a grasp)."""
+    ``lie`` (``estimator``: a `PoseEstimate`, for the ``estimated`` lie). Returns the grasp point and the told / true
+    object positions there (m; None without a grasp)."""
     from experiments.set_down import hand_index
     from lerobot_saivla.rollout import run_episode as rollout
 
     hand, site = hand_index(env), env.index.tcp_sites[env.spec_task.arm]
     record = {"seed": seed, "lie": lie, "yaw": None, "grasp_step": None, "grasp": None, "told": None, "true": None,
               "lifted": False, "final": None}  # fmt: skip
-    opening = {}
+    opening, last_told = {}, {}
 
     def lying_act(env, observation, step):
         shown = dict(observation)
-        shown["environment_state"] = tell(observation["environment_state"], lie, seed)
+        image = observation["pixels"]["main"] if lie == "estimated" else None
+        shown["environment_state"] = last_told["state"] = tell(
+            observation["environment_state"], lie, seed, image, estimator
+        )
         return act(env, shown, step)
 
     def observe(transition) -> None:
@@ -108,7 +146,8 @@ def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None) -
         opening.setdefault("open", float(transition.observations[0]["agent_pos"][hand]))
         if record["grasp_step"] is None and width <= opening["open"] - close_m:
             record.update(grasp_step=transition.step, grasp=[float(v) for v in env.data.site_xpos[site][:2]],
-                          told=[float(v) for v in tell(state, lie, seed)[:2]],
+                          told=[float(v) for v in (last_told["state"] if lie == "estimated"
+                                                           else tell(state, lie, seed))[:2]],
                           true=[float(v) for v in state[:2]])  # fmt: skip
 
     episode = rollout(env, lying_act, seed, max_steps=env.spec_task.max_steps, reset=reset, observers=[observe])
@@ -192,6 +231,7 @@ def play(args, lies: list[str]) -> tuple[str, list[dict]]:
             "--tasks: fold_cloth has no rigid object pose to lie about; give put_in_pot or move_by_distance tasks."
         )
     mode = checkpoint_action_mode(EvalConfig(policy_path=args.policy_path, output_dir=Path("unused")))
+    estimator = PoseEstimate(args.estimator) if "estimated" in lies else None
     episodes = []
     progress = tqdm(total=sum(map(len, suites.values())) * len(lies) * args.episodes, desc="pose probe", unit="ep")
     for suite, task_ids in suites.items():
@@ -204,7 +244,7 @@ def play(args, lies: list[str]) -> tuple[str, list[dict]]:
             env = SaiVLABimanualEnv(suite, task_id, *args.image_size, environment_state=True, action_mode=mode)
             for lie in lies:
                 for seed in range(args.episodes):
-                    record = measure_episode(env, act, seed, lie, args.close_mm / 1000, reset)
+                    record = measure_episode(env, act, seed, lie, args.close_mm / 1000, reset, estimator)
                     episodes.append({"suite": suite, "task_id": task_id, **record})
                     progress.update()
             env.close()
@@ -217,7 +257,19 @@ def main() -> None:
     parser.add_argument("--policy-path", help="A checkpoint trained with the environment state.")
     parser.add_argument("--tasks", nargs="+", default=["move_by_distance:0,1,2"], help="SUITE:ID,ID,...")
     parser.add_argument("--episodes", type=int, default=10, help="Per task and lie (seeds 0..N-1, as saivla eval).")
-    parser.add_argument("--lies", nargs="+", choices=LIES, default=list(LIES), help="'truth' is always played.")
+    parser.add_argument(
+        "--lies",
+        nargs="+",
+        choices=LIES,
+        default=list(LIES[:7]),
+        help="'truth' is always played (default: the first seven, the counterfactual lies).",
+    )
+    parser.add_argument(
+        "--estimator",
+        type=Path,
+        default=None,
+        help="`experiments.pose_estimator --save-dir`'s estimator.safetensors, for 'estimated'.",
+    )
     parser.add_argument("--close-mm", type=float, default=5.0, help="Hand narrower than at reset by this = grasp.")
     parser.add_argument("--image-size", type=int, nargs=2, default=[64, 64])
     parser.add_argument("--from-results", type=Path, default=None,
@@ -226,6 +278,8 @@ def main() -> None:
     parser.add_argument("--name", default="pose_probe")
     args = parser.parse_args()
     lies = ["truth", *(lie for lie in args.lies if lie != "truth")]
+    if "estimated" in lies and args.estimator is None and args.from_results is None:
+        raise SystemExit("--lies estimated reads the pose with a saved estimator: pass --estimator <file>.")
     if args.from_results is not None:
         earlier = json.loads(args.from_results.read_text())
         args.policy_path, mode, episodes = earlier["policy_path"], earlier["action_mode"], earlier["episodes"]
@@ -248,7 +302,8 @@ def main() -> None:
         f"Checkpoint: `{args.policy_path}` ({mode} mode). {args.episodes} episodes per task and lie (seeds 0–"
         f"{args.episodes - 1}, as `saivla eval`'s first run); each lie changes only the environment state the policy "
         f"is shown (x+4cm / y+4cm: object and goal {100 * SHIFT_M:g} cm further; goal_x+4cm / goal_y+4cm: only the "
-        "goal; error1cm / error2cm: object and goal each 1 / 2 cm off in a direction drawn per episode; "
+        "goal; error1cm / error2cm: object and goal each 1 / 2 cm off in a direction drawn per episode; estimated: "
+        "read from the main view by a trained estimator; "
         "yaw_mirrored: quaternion z negated; yaw_zero: identity quaternion). Grasp point: the task arm's grasp "
         f"centre when its hand first closes {args.close_mm:g} mm; distances horizontal, cm, medians over the episodes "
         "with a grasp; shift: against the same seed's truth episode (signed per axis, and its length: a shift that "

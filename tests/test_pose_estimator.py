@@ -1,0 +1,106 @@
+"""lerobot_saivla/estimator.py and experiments/pose_estimator.py: the visual environment-state estimator, its
+training on a recorded dataset's own video frames, and pose_probe's ``estimated`` lie that tells a policy its
+reading."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_saivla.estimator import SpatialSoftArgmax, StateEstimator
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def test_the_soft_argmax_reads_each_channels_peak_position():
+    maps = torch.zeros(1, 2, 8, 16)
+    maps[0, 0, 2, 12] = 50.0  # row 2, column 12
+    maps[0, 1, 7, 0] = 50.0  # the bottom-left corner
+    points = SpatialSoftArgmax(8, 16)(maps).detach()  # (1, 2, 2): x, y in [-1, 1]
+    np.testing.assert_allclose(points[0, 0], [-1 + 2 * 12 / 15, -1 + 2 * 2 / 7], atol=1e-3)
+    np.testing.assert_allclose(points[0, 1], [-1.0, 1.0], atol=1e-3)
+
+
+def test_the_estimator_learns_where_a_square_is_and_refuses_other_views():
+    """A bright 4-pixel square at a random place on a 32² view: 300 steps take the position error (pixels) well
+    below what predicting the mean gives."""
+    torch.manual_seed(0)
+    model = StateEstimator((32, 32), 2, channels=16, keypoints=8, hidden=32)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def batch(n):
+        positions = torch.randint(2, 28, (n, 2))
+        images = torch.zeros(n, 3, 32, 32)
+        for image, (row, column) in zip(images, positions, strict=True):
+            image[:, row : row + 4, column : column + 4] = 1.0
+        return images, (positions.float() - 15.0) / 8.0
+
+    test_images, test_targets = batch(128)
+    mean_error = (test_targets - test_targets.mean(0)).norm(dim=-1).mean() * 8.0
+    for _ in range(300):
+        images, targets = batch(32)
+        loss = torch.nn.functional.mse_loss(model(images), targets)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        error = (model(test_images) - test_targets).norm(dim=-1).mean() * 8.0
+    assert error < 0.25 * mean_error, (float(error), float(mean_error))
+
+    with pytest.raises(ValueError, match=r"expects images \(B, 3, 32, 32\), got \(1, 3, 64, 64\)"):
+        model(torch.zeros(1, 3, 64, 64))
+    with pytest.raises(ValueError, match="multiples of 4"):
+        StateEstimator((30, 32), 2)
+
+
+@pytest.mark.integration
+def test_the_experiment_trains_on_the_video_frames_and_the_probe_tells_its_estimate(tmp_path):
+    """experiments.pose_estimator on a recorded dataset: the frames it decodes from the videos are the ones
+    LeRobotDataset returns, it reports held-out errors and saves an estimator that pose_probe's ``estimated`` lie
+    loads; the lie shows the policy the estimator's reading of each step's view, not the sim's state."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from experiments import pose_estimator, pose_probe
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
+
+    root = tmp_path / "data"
+    generate_dataset(GeneratorConfig(root=root, repo_id="local/estimator_tiny", image_size=(32, 32), workers=1,
+                                     tasks={"put_in_pot": [0], "move_by_distance": [0]}, episodes_per_task=1,
+                                     environment_state=True, action_mode="end_effector"))  # fmt: skip
+    views = pose_estimator.decode_views(root)
+    dataset = LeRobotDataset("local/estimator_tiny", root=root)
+    assert len(views) == len(dataset) and views.dtype == np.uint8
+    for index in (0, len(dataset) // 2, len(dataset) - 1):
+        frame = (dataset[index]["observation.images.main"].permute(1, 2, 0).numpy() * 255).round()
+        np.testing.assert_array_equal(views[index], frame.astype(np.uint8))  # the same frame, in index order
+
+    report = pose_estimator.main(["--dataset-root", str(root), "--steps", "4", "--batch-size", "8",
+                                  "--eval-every", "2", "--save-dir", str(tmp_path / "estimator"),
+                                  "--output-dir", str(tmp_path), "--name", "tiny"])  # fmt: skip
+    assert report["held_out_episodes"] == [0] and [p["step"] for p in report["curve"]] == [2, 4]
+    assert {row["suite"] for row in report["rows"]} <= {"put_in_pot", "move_by_distance"} and report["rows"]
+    assert all(np.isfinite(row["object_xy_cm_median"]) for row in report["rows"])
+    assert json.loads((tmp_path / "tiny.json").read_text())["steps"] == 4
+    assert "| step | samples | CPU-min |" in (tmp_path / "tiny.md").read_text()
+
+    estimate = pose_probe.PoseEstimate(tmp_path / "estimator" / "estimator.safetensors")
+    env = SaiVLABimanualEnv("put_in_pot", 0, 32, 32, environment_state=True, action_mode="end_effector")
+    expert = ScriptedExpert(env)
+    shown = []
+
+    def act(env, observation, step):
+        shown.append((observation["environment_state"].copy(), estimate(observation["pixels"]["main"])))
+        return expert.act()
+
+    record = pose_probe.measure_episode(env, act, 0, "estimated", 0.005, lambda env: expert.reset(), estimate)
+    env.close()
+    assert record["lie"] == "estimated" and shown
+    for told, estimated in shown:
+        np.testing.assert_allclose(told, estimated, atol=1e-5)  # what the policy was told is the estimate
+        assert np.linalg.norm(told[3:7]) == pytest.approx(1.0, abs=1e-5)  # a unit quaternion
+    with pytest.raises(ValueError, match="needs the main view and an estimator"):
+        pose_probe.tell(shown[0][0], "estimated")
