@@ -104,3 +104,24 @@ def test_the_experiment_trains_on_the_video_frames_and_the_probe_tells_its_estim
         assert np.linalg.norm(told[3:7]) == pytest.approx(1.0, abs=1e-5)  # a unit quaternion
     with pytest.raises(ValueError, match="needs the main view and an estimator"):
         pose_probe.tell(shown[0][0], "estimated")
+
+
+@pytest.mark.integration
+def test_the_trace_follows_an_episode_told_the_estimate_and_one_told_the_truth(tmp_path):
+    """experiments.estimator_trace with the committed R1 checkpoint and estimator: rows every N steps with finite
+    distances; both episodes start from the same scene, so their first rows agree; bad episode specs are refused."""
+    import argparse
+
+    from experiments import estimator_trace
+
+    report = estimator_trace.main(["--policy-path", "pretrained/ladder-r1-pose-ee-anneal/pretrained_model",
+                                   "--estimator", "pretrained/pose-estimator-ee-64v/estimator.safetensors",
+                                   "--episodes", "put_in_pot:0:0:estimated", "put_in_pot:0:0:truth", "--every", "5",
+                                   "--max-steps", "12", "--output-dir", str(tmp_path), "--name", "trace"])  # fmt: skip
+    estimated, truth = report["episodes"]
+    assert [row["step"] for row in estimated["rows"]] == [0, 5, 10] and truth["told"] == "truth"
+    assert estimated["rows"][0] == truth["rows"][0]  # the same seed: the same first frame and estimate
+    assert all(np.isfinite(list(row.values())).all() for row in estimated["rows"] + truth["rows"])
+    assert "## put_in_pot/0 seed 0, told the estimated" in (tmp_path / "trace.md").read_text()
+    with pytest.raises(argparse.ArgumentTypeError, match=r"SUITE:TASK:SEED:truth\|estimated, got"):
+        estimator_trace.parse_episode("put_in_pot:0:told")
