@@ -80,6 +80,56 @@ def load_frames(dataset_root: Path) -> dict:
             "lifted": lifted}  # fmt: skip
 
 
+def reach_frames(dataset_root: Path, episodes: int, seed: int, targets: int = 3, steps_per_target: int = 30,
+                 every: int = 3) -> dict:  # fmt: skip
+    """Frames that separate the hands from the object: in each episode (the dataset's tasks in turn, fresh seeds) both
+    arms reach ``targets`` random end-effector poses in turn (positions and hand openings uniform within the
+    dataset's recorded state range, the wrist's yaw within its range, the home tilt), ``steps_per_target`` control
+    steps each under the env's own speed bounds and safety, a frame every ``every`` steps with the sim's environment
+    state as its label. No expert: the object stays where it was placed unless a hand knocks it."""
+    from tqdm import tqdm
+
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.robot.model import EE_HAND_INDEX, EE_POSITION_SLICES, EE_ROTATION_SLICES
+    from lerobot_saivla.utils.dataset import dataset_metadata, load_saivla_meta
+
+    meta = dataset_metadata(dataset_root)
+    low = np.asarray(meta.stats["observation.state"]["min"], dtype=np.float64)
+    high = np.asarray(meta.stats["observation.state"]["max"], dtype=np.float64)
+    if len(low) != 14:
+        raise SystemExit(f"--reach-episodes needs an end-effector dataset (14-D state), {dataset_root} has {len(low)}.")
+    tasks = sorted({(e["suite"], int(e["task_id"])) for e in load_saivla_meta(dataset_root)["episodes"]})
+    height, width = meta.features[CAMERA]["shape"][:2]
+    rng = np.random.default_rng(seed)
+    envs = {}
+    views, states, episode_of = [], [], []
+    for episode in tqdm(range(episodes), desc="reach frames", unit="ep"):
+        suite, task_id = tasks[episode % len(tasks)]
+        if (suite, task_id) not in envs:
+            envs[suite, task_id] = SaiVLABimanualEnv(suite, task_id, height, width, environment_state=True,
+                                                     action_mode="end_effector")  # fmt: skip
+        env = envs[suite, task_id]
+        observation, _ = env.reset(seed=20_000_000 + seed * 100_000 + episode)
+        for _ in range(targets):
+            target = np.asarray(observation["agent_pos"], dtype=np.float64).copy()
+            for arm, position in EE_POSITION_SLICES.items():
+                target[position] = rng.uniform(low[position], high[position])
+                rotation = EE_ROTATION_SLICES[arm]
+                target[rotation] = [0.0, 0.0, rng.uniform(low[rotation][2], high[rotation][2])]
+                target[EE_HAND_INDEX[arm]] = rng.uniform(0.0, high[EE_HAND_INDEX[arm]])
+            for step in range(steps_per_target):
+                observation, _, terminated, truncated, _ = env.step(target.astype(np.float32))
+                if step % every == 0:
+                    views.append(np.asarray(observation["pixels"]["main"]))
+                    states.append(np.asarray(observation["environment_state"], dtype=np.float32))
+                    episode_of.append(-1 - episode)  # negative: not a dataset episode
+                if terminated or truncated:
+                    break
+    for env in envs.values():
+        env.close()
+    return {"views": np.stack(views), "state": np.stack(states), "episode": np.asarray(episode_of)}
+
+
 def to_batch(views: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, H, W) in [0, 1]
 
@@ -114,6 +164,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batch-size", type=int, default=128)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--eval-every", type=int, default=500)
+    parser.add_argument(
+        "--reach-episodes",
+        type=int,
+        default=0,
+        help="Add frames of this many random-reaching episodes (`reach_frames`) to the training set.",
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save-dir", type=Path, default=None, help="Write the estimator's weights and stats here.")
@@ -128,7 +184,15 @@ def main(argv: list[str] | None = None) -> dict:
     decode_cpu_s = time.process_time() - start
     episodes = np.unique(frames["episode"])
     held_out = set(episodes[::10].tolist())
-    val = np.isin(frames["episode"], list(held_out))
+    reach_cpu_s = 0.0
+    if args.reach_episodes:
+        start = time.process_time()
+        reach = reach_frames(args.dataset_root, args.reach_episodes, args.seed)
+        reach_cpu_s = time.process_time() - start
+        frames["lifted"] = np.concatenate([frames["lifted"], np.zeros(len(reach["state"]), dtype=bool)])
+        for key in ("views", "state", "episode"):
+            frames[key] = np.concatenate([frames[key], reach[key]])
+    val = np.isin(frames["episode"], list(held_out))  # demonstration episodes only: the reach frames all train
     train_index = np.flatnonzero(~val)
     state = torch.from_numpy(frames["state"])
     mean = state[train_index].mean(0)
@@ -181,7 +245,14 @@ def main(argv: list[str] | None = None) -> dict:
         f"Command: `{command_line()}`  ",
         f"`StateEstimator` ({n_params / 1e3:.0f} k parameters), {args.steps} steps × batch {args.batch_size} "
         f"({args.steps * args.batch_size:.2e} samples), {train_cpu_s / 60:.1f} CPU-min on {args.threads} thread(s) "
-        f"(decoding the views: {decode_cpu_s:.0f} CPU-s). Held out: every tenth episode ({len(held_out)} of "
+        f"(decoding the views: {decode_cpu_s:.0f} CPU-s)"
+        + (
+            f"; training set plus {int((frames['episode'] < 0).sum())} frames of {args.reach_episodes} random-reaching "
+            f"episodes ({reach_cpu_s / 60:.1f} CPU-min)"
+            if args.reach_episodes
+            else ""
+        )
+        + f". Held out: every tenth episode ({len(held_out)} of "
         f"{len(episodes)}, {len(val_index)} frames); errors on all their frames, median / 90th percentile; "
         f"lifted: the object {100 * LIFT_M:g} cm or more above its first height.",
         "",
@@ -199,7 +270,8 @@ def main(argv: list[str] | None = None) -> dict:
                      f"{point['object_xy_cm']:.2f} | {point['goal_xy_cm']:.2f} | {point['yaw_deg']:.1f} |")  # fmt: skip
     report = {"command": command_line(), "dataset_root": str(args.dataset_root), "steps": args.steps,
               "batch_size": args.batch_size, "parameters": n_params, "train_cpu_s": train_cpu_s,
-              "decode_cpu_s": decode_cpu_s, "held_out_episodes": sorted(int(e) for e in held_out), "rows": rows,
+              "decode_cpu_s": decode_cpu_s, "reach_episodes": args.reach_episodes, "reach_cpu_s": reach_cpu_s,
+              "held_out_episodes": sorted(int(e) for e in held_out), "rows": rows,
               "curve": curve}  # fmt: skip
     write_report(args.output_dir, args.name, report, "\n".join(lines) + "\n")
     return report

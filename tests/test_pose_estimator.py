@@ -78,10 +78,17 @@ def test_the_experiment_trains_on_the_video_frames_and_the_probe_tells_its_estim
         frame = (dataset[index]["observation.images.main"].permute(1, 2, 0).numpy() * 255).round()
         np.testing.assert_array_equal(views[index], frame.astype(np.uint8))  # the same frame, in index order
 
+    reach = pose_estimator.reach_frames(root, episodes=2, seed=0, targets=2, steps_per_target=6, every=3)
+    assert reach["views"].shape == (8, 32, 32, 3) and reach["state"].shape == (8, 10)
+    assert (reach["episode"] < 0).all()  # never mistaken for a dataset episode (the held-out split)
+    moved = [np.abs(np.diff(reach["views"][i : i + 4].astype(int), axis=0)).sum() for i in (0, 4)]
+    assert all(m > 0 for m in moved)  # the arms move between the frames of an episode
+
     report = pose_estimator.main(["--dataset-root", str(root), "--steps", "4", "--batch-size", "8",
-                                  "--eval-every", "2", "--save-dir", str(tmp_path / "estimator"),
-                                  "--output-dir", str(tmp_path), "--name", "tiny"])  # fmt: skip
+                                  "--eval-every", "2", "--save-dir", str(tmp_path / "estimator"), "--reach-episodes",
+                                  "1", "--output-dir", str(tmp_path), "--name", "tiny"])  # fmt: skip
     assert report["held_out_episodes"] == [0] and [p["step"] for p in report["curve"]] == [2, 4]
+    assert report["reach_episodes"] == 1 and "random-reaching episodes" in (tmp_path / "tiny.md").read_text()
     assert {row["suite"] for row in report["rows"]} <= {"put_in_pot", "move_by_distance"} and report["rows"]
     assert all(np.isfinite(row["object_xy_cm_median"]) for row in report["rows"])
     assert json.loads((tmp_path / "tiny.json").read_text())["steps"] == 4
