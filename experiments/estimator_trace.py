@@ -39,13 +39,13 @@ def trace_episode(driver, estimate, suite: str, task_id: int, seed: int, told: s
     """One episode of ``driver``'s policy shown the true or the estimated environment state (its task's horizon, or
     ``max_steps``); the trace rows (m)."""
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.rollout import run_episode
 
     env = SaiVLABimanualEnv(suite, task_id, *image_size, environment_state=True, action_mode="end_effector")
-    observation, _ = env.reset(seed=seed)
-    driver.reset()
     site = env.index.tcp_sites[env.spec_task.arm]
-    rows, info = [], {}
-    for step in range(min(env.spec_task.max_steps, max_steps or env.spec_task.max_steps)):
+    rows = []
+
+    def act(env, observation, step):
         truth = observation["environment_state"]
         estimated = estimate(observation["pixels"]["main"])
         if step % every == 0:
@@ -54,13 +54,13 @@ def trace_episode(driver, estimate, suite: str, task_id: int, seed: int, told: s
                          "goal_error": float(np.linalg.norm(estimated[7:9] - truth[7:9])),
                          "hand_to_object": float(np.linalg.norm(hand - truth[:2])),
                          "hand_to_estimate": float(np.linalg.norm(hand - estimated[:2]))})  # fmt: skip
-        shown = {**observation, "environment_state": estimated if told == "estimated" else truth}
-        observation, _, terminated, truncated, info = env.step(driver.act(env, shown))
-        if terminated or truncated:
-            break
+        return driver.act(env, {**observation, "environment_state": estimated if told == "estimated" else truth})
+
+    horizon = min(env.spec_task.max_steps, max_steps or env.spec_task.max_steps)
+    episode = run_episode(env, act, seed, max_steps=horizon, reset=lambda env: driver.reset())
     env.close()
     return {"suite": suite, "task_id": task_id, "seed": seed, "told": told,
-            "success": bool(info.get("is_success", False)), "rows": rows}  # fmt: skip
+            "success": bool(episode.info.get("is_success", False)), "rows": rows}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -91,6 +91,7 @@ def reach_frames(dataset_root: Path, episodes: int, seed: int, targets: int = 3,
 
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.robot.model import EE_HAND_INDEX, EE_POSITION_SLICES, EE_ROTATION_SLICES
+    from lerobot_saivla.rollout import run_episode
     from lerobot_saivla.utils.dataset import dataset_metadata, load_saivla_meta
 
     meta = dataset_metadata(dataset_root)
@@ -103,28 +104,37 @@ def reach_frames(dataset_root: Path, episodes: int, seed: int, targets: int = 3,
     rng = np.random.default_rng(seed)
     envs = {}
     views, states, episode_of = [], [], []
+
+    def random_target(current: np.ndarray) -> np.ndarray:
+        target = np.asarray(current, dtype=np.float64).copy()
+        for arm, position in EE_POSITION_SLICES.items():
+            target[position] = rng.uniform(low[position], high[position])
+            rotation = EE_ROTATION_SLICES[arm]
+            target[rotation] = [0.0, 0.0, rng.uniform(low[rotation][2], high[rotation][2])]
+            target[EE_HAND_INDEX[arm]] = rng.uniform(0.0, high[EE_HAND_INDEX[arm]])
+        return target.astype(np.float32)
+
     for episode in tqdm(range(episodes), desc="reach frames", unit="ep"):
         suite, task_id = tasks[episode % len(tasks)]
         if (suite, task_id) not in envs:
             envs[suite, task_id] = SaiVLABimanualEnv(suite, task_id, height, width, environment_state=True,
                                                      action_mode="end_effector")  # fmt: skip
-        env = envs[suite, task_id]
-        observation, _ = env.reset(seed=20_000_000 + seed * 100_000 + episode)
-        for _ in range(targets):
-            target = np.asarray(observation["agent_pos"], dtype=np.float64).copy()
-            for arm, position in EE_POSITION_SLICES.items():
-                target[position] = rng.uniform(low[position], high[position])
-                rotation = EE_ROTATION_SLICES[arm]
-                target[rotation] = [0.0, 0.0, rng.uniform(low[rotation][2], high[rotation][2])]
-                target[EE_HAND_INDEX[arm]] = rng.uniform(0.0, high[EE_HAND_INDEX[arm]])
-            for step in range(steps_per_target):
-                observation, _, terminated, truncated, _ = env.step(target.astype(np.float32))
-                if step % every == 0:
-                    views.append(np.asarray(observation["pixels"]["main"]))
-                    states.append(np.asarray(observation["environment_state"], dtype=np.float32))
-                    episode_of.append(-1 - episode)  # negative: not a dataset episode
-                if terminated or truncated:
-                    break
+        target = {}
+
+        def act(env, observation, step, target=target):
+            if step % steps_per_target == 0:  # the next pose to reach, from where the arms are
+                target["pose"] = random_target(observation["agent_pos"])
+            return target["pose"]
+
+        def record(transition, episode=episode):
+            if transition.step % every == 0:
+                after = transition.next_observations[0]
+                views.append(np.asarray(after["pixels"]["main"]))
+                states.append(np.asarray(after["environment_state"], dtype=np.float32))
+                episode_of.append(-1 - episode)  # negative: not a dataset episode
+
+        run_episode(envs[suite, task_id], act, 20_000_000 + seed * 100_000 + episode,
+                    max_steps=targets * steps_per_target, observers=[record])  # fmt: skip
     for env in envs.values():
         env.close()
     return {"views": np.stack(views), "state": np.stack(states), "episode": np.asarray(episode_of)}
