@@ -574,10 +574,10 @@ def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
         help="End-to-end demo: expert data → Stage-A cache → lerobot-train → evaluation → report (offline).",
         description=(
             "Generate expert demonstrations in the bimanual sim, cache the embedded Cerebrum's features (Stage A), "
-            "train the CPU preset on them with lerobot-train (Stage B), evaluate it with `saivla eval`, evaluate the "
-            "shipped pretrained checkpoint on a few unseen seeds (an image strip and a Rerun recording of its first "
-            "success) and write report.md / report.json / PNG plots / a Rerun recording of one episode. About 20-30 "
-            "min on a 2-core CPU "
+            "train the fast CPU preset on them with lerobot-train (Stage B), evaluate it with `saivla eval`, "
+            "evaluate the shipped pretrained checkpoint on a few unseen seeds (an image strip and a Rerun recording "
+            "of its first success) and write report.md / report.json / PNG plots / a Rerun recording of one "
+            "episode. About 10 min on a 2-core CPU "
             "(--quick: a few minutes). Resumable: rerun the same command after an interruption."
         ),
     )

@@ -4,16 +4,17 @@ Stages, each resumable (a rerun skips finished stages and continues an interrupt
 
 1. **data**: expert demonstrations from the bimanual sim (`saivla generate`) as a LeRobotDataset v3;
 2. **cache**: Stage A, the frozen embedded Cerebrum's features at its cadence (`saivla cache build`);
-3. **train**: Stage B, the CPU preset trained on the cache with the real `lerobot-train` (`--resume` after a kill);
+3. **train**: Stage B, the fast CPU preset (end-effector actions, 64² views: the shipped checkpoint's setting)
+   trained on the cache with the real `lerobot-train` (`--resume` after a kill);
 4. **eval**: the compute-aware evaluation (`saivla eval`) with a Rerun recording of one episode;
 5. **pretrained**: the shipped checkpoint (``pretrained/saivla-bimanual-sim``, trained from pixels on this
    machine) on a few fixed evaluation seeds no training episode used: its success count, and an image strip and a
    Rerun recording of its first successful episode (or the statement that none succeeded);
 6. **report**: ``report.md`` + ``report.json`` + PNG plots (training loss, success, jitter, latency).
 
-Profiles: the default fits ≤ 30 min on a 2-core CPU; ``--quick`` (tiny policy, 32² views, a few steps) runs in a
-few minutes and is what CI runs. The embedded Cerebrum has random weights, so the demo shows that the pipeline
-works and learns from data, not language grounding; trained results are in the README.
+Profiles: the default fits ≤ 15 min on a 2-core CPU and is what CI runs; ``--quick`` (tiny policy, 32² views, a few
+steps) runs in about a minute and is what the test suite runs. The embedded Cerebrum has random weights, so the demo
+shows that the pipeline works and learns from data, not language grounding; trained results are in the README.
 """
 
 from __future__ import annotations
@@ -77,11 +78,12 @@ class DemoConfig:
     quick: bool = False
     tasks: list[str] = field(default_factory=lambda: ["put_in_pot:0", "move_by_distance:0"])
     episodes_per_task: int = 20
-    image_size: tuple[int, int] = (128, 128)  # main view of the recorded data and of the evaluation
-    preset: str = "saivla_cpu"
+    image_size: tuple[int, int] = (64, 64)  # main view of the recorded data and of the evaluation
+    preset: str = "saivla_cpu_fast"  # the preset the shipped checkpoint was trained with (docs/training.md)
+    action_mode: str = "end_effector"  # of the recorded data, hence of the trained policy (`saivla generate`)
     policy_overrides: dict = field(default_factory=dict)
     steps: int = 300
-    batch_size: int = 8
+    batch_size: int = 16
     log_freq: int = 25
     num_workers: int = 2
     eval_runs: int = 2
@@ -219,6 +221,7 @@ def _run_data(config: DemoConfig) -> dict:
         episodes_per_task=config.episodes_per_task,
         episodes_per_suite=per_suite,
         image_size=config.image_size,
+        action_mode=config.action_mode,
         resume=config.dataset_root.exists(),
     )
     meta = generate_dataset(generator, command="saivla demo")

@@ -65,7 +65,9 @@ def test_quick_demo_writes_every_artifact_and_resumes(tmp_path):
     for png in [artifacts["train_loss_png"], *artifacts["eval_pngs"]]:
         assert matplotlib.image.imread(png).ndim == 3, png
     dataset = LeRobotDataset("local/saivla_demo", root=artifacts["dataset"])
-    assert dataset.meta.total_episodes == 2 and dataset.meta.features["observation.state"]["shape"] == (16,)
+    assert dataset.meta.total_episodes == 2 and dataset.meta.features["observation.state"]["shape"] == (14,)
+    saivla_meta = json.loads((Path(artifacts["dataset"]) / "meta" / "saivla.json").read_text())
+    assert saivla_meta["action_mode"] == "end_effector"  # the shipped checkpoint's mode
     assert validate_cache(artifacts["cache"]) == []
     policy = SaiVLAPolicy.from_pretrained(artifacts["checkpoint"])
     assert policy.config.cerebrum_cache == artifacts["cache"] and int(policy.optimizer_step) == 20
@@ -82,7 +84,7 @@ def test_quick_demo_writes_every_artifact_and_resumes(tmp_path):
 def test_an_interrupted_training_resumes_from_its_last_checkpoint(tmp_path):
     config = DemoConfig.quick_profile(tmp_path)
     fresh = train_command(config)
-    assert fresh[1].startswith("--config_path=") and fresh[1].endswith("policy/saivla_cpu.json")  # the CPU preset
+    assert fresh[1].startswith("--config_path=") and fresh[1].endswith("policy/saivla_cpu_fast.json")  # fast preset
     assert "--policy.cerebrum_cache=" + str(config.cache_dir) in fresh
     checkpoint_tree(config.train_dir, [75], last=None)
     (config.train_dir / "checkpoints" / "000075" / "training_state" / "training_step.json").unlink()
