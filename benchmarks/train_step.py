@@ -82,6 +82,7 @@ EXTRA = {
     # The fast preset's vision levers, pixels only (their cost; the patch lever's progress: docs/experiments.md).
     "saivla_fast_pixels_patch8": ("saivla_fast_pixels", ["--policy.patch_size=8"]),
     "saivla_fast_pixels_vit256": ("saivla_fast_pixels", ["--policy.vision_dim=256", "--policy.vision_heads=4"]),
+    "saivla_fast_pixels_view96": ("saivla_fast_pixels", ["--policy.image_size=[96,96]"]),
     # The auxiliary object-position probe (needs a dataset recorded with --environment-state, e.g. data/ee_64v).
     "saivla_fast_pixels_aux": ("saivla_fast_pixels", ["--policy.aux_object_position_weight=1.0"]),
 }
@@ -108,6 +109,7 @@ DESCRIPTIONS = {
     "saivla_fast_pixels_patch8": "saivla_fast_pixels with 8-pixel ViT patches: 64 main-view tokens (was 16), 16 per "
     "wrist ROI (was 4)",
     "saivla_fast_pixels_vit256": "saivla_fast_pixels with ViT width 256 (was 128), 4 heads",
+    "saivla_fast_pixels_view96": "saivla_fast_pixels with a 96² main view (36 main-view tokens, was 16)",
     "saivla_fast_pixels_aux": "saivla_fast_pixels with the auxiliary object-position probe of its visual tokens "
     "(`--policy.aux_object_position_weight=1`; training only)",
 }
