@@ -47,8 +47,9 @@ def trace_episode(driver, estimate, suite: str, task_id: int, seed: int, told: s
 
     def act(env, observation, step):
         truth = observation["environment_state"]
-        estimated = estimate(observation["pixels"]["main"])
-        if step % every == 0:
+        traced = step % every == 0
+        estimated = estimate(observation["pixels"]["main"]) if traced or told == "estimated" else None
+        if traced:
             hand = env.data.site_xpos[site][:2]
             rows.append({"step": step, "object_error": float(np.linalg.norm(estimated[:2] - truth[:2])),
                          "goal_error": float(np.linalg.norm(estimated[7:9] - truth[7:9])),

@@ -141,7 +141,27 @@ def reach_frames(dataset_root: Path, episodes: int, seed: int, targets: int = 3,
 
 
 def to_batch(views: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, H, W) in [0, 1]
+    """(B, H, W, 3) uint8 views → (B, 3, H, W) float in [0, 1], the estimator's input."""
+    return torch.from_numpy(np.ascontiguousarray(views)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def save_estimator(path: Path, model: StateEstimator, mean: torch.Tensor, std: torch.Tensor) -> None:
+    """One file: the network's tensors, the output's normalization (physical units) and the view size."""
+    from safetensors.torch import save_file
+
+    size = torch.tensor(model.image_size)
+    save_file({**model.state_dict(), "target_mean": mean, "target_std": std, "image_size": size}, str(path))
+
+
+def load_estimator(path: Path) -> tuple[StateEstimator, torch.Tensor, torch.Tensor]:
+    """`save_estimator`'s file → (the estimator in eval mode, target mean, target std)."""
+    from safetensors.torch import load_file
+
+    weights = load_file(str(path))
+    mean, std = weights.pop("target_mean"), weights.pop("target_std")
+    model = StateEstimator(tuple(int(v) for v in weights.pop("image_size")), len(mean))
+    model.load_state_dict(weights)
+    return model.eval(), mean, std
 
 
 def errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
@@ -165,7 +185,6 @@ def predict(model: StateEstimator, views: np.ndarray, mean: torch.Tensor, std: t
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from safetensors.torch import save_file
     from tqdm import tqdm
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -245,9 +264,7 @@ def main(argv: list[str] | None = None) -> dict:
                              **{f"{k}_p90": float(np.quantile(v[select], 0.9)) for k, v in error.items()}})  # fmt: skip
     if args.save_dir is not None:
         args.save_dir.mkdir(parents=True, exist_ok=True)
-        size = torch.tensor(model.image_size)
-        save_file({**model.state_dict(), "target_mean": mean, "target_std": std, "image_size": size},
-                  str(args.save_dir / "estimator.safetensors"))  # fmt: skip
+        save_estimator(args.save_dir / "estimator.safetensors", model, mean, std)
     n_params = sum(p.numel() for p in model.parameters())
     lines = [
         f"# {args.name}: the environment state read from the main view",

@@ -65,24 +65,17 @@ class PoseEstimate:
     the episode's main view (uint8 (H, W, 3)) — what a policy would be told by a visual estimator, not the sim."""
 
     def __init__(self, path: Path) -> None:
-        import torch
-        from safetensors.torch import load_file
+        from experiments.pose_estimator import load_estimator
 
-        from lerobot_saivla.estimator import StateEstimator
-
-        weights = load_file(str(path))
-        self.mean, self.std = weights.pop("target_mean"), weights.pop("target_std")
-        height, width = (int(v) for v in weights.pop("image_size"))
-        self.model = StateEstimator((height, width), len(self.mean))
-        self.model.load_state_dict(weights)
-        self.model.eval()
-        self._torch = torch
+        self.model, self.mean, self.std = load_estimator(path)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        torch = self._torch
+        import torch
+
+        from experiments.pose_estimator import to_batch
+
         with torch.inference_mode():
-            view = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
-            state = (self.model(view)[0] * self.std + self.mean).numpy().astype(np.float32)
+            state = (self.model(to_batch(image[None]))[0] * self.std + self.mean).numpy().astype(np.float32)
         state[3:7] /= max(float(np.linalg.norm(state[3:7])), 1e-6)  # a unit quaternion
         return state
 
