@@ -140,6 +140,69 @@ def reach_frames(dataset_root: Path, episodes: int, seed: int, targets: int = 3,
     return {"views": np.stack(views), "state": np.stack(states), "episode": np.asarray(episode_of)}
 
 
+def policy_frames(tasks: list[tuple[str, int]], image_size: tuple[int, int], episodes: int, seed: int,
+                  policy_path: str, estimator: Path, every: int = 3, max_steps: int | None = None) -> dict:  # fmt: skip
+    """Frames of the estimator's own closed loop: a pose-given checkpoint (``policy_path``) told ``estimator``'s
+    reading of each (H, W) main view plays ``tasks`` in turn, fresh seeds, each for its horizon; a
+    frame every ``every`` steps with the sim's environment state as its label (``max_steps``: cut episodes short). Where the estimate leads the policy (a
+    carry of the object in the hand, a miss with the hand beside it) is where the estimator must be right at inference,
+    and the expert's demonstrations rarely go there: the estimator's DAgger."""
+    from tqdm import tqdm
+
+    from experiments.pose_probe import PoseEstimate
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.eval.runner import PolicyDriver
+    from lerobot_saivla.rollout import run_episode
+
+    height, width = image_size
+    estimate = PoseEstimate(estimator)
+    envs, drivers = {}, {}
+    views, states, episode_of = [], [], []
+    successes = 0
+    for episode in (bar := tqdm(range(episodes), desc="closed-loop frames", unit="ep")):
+        suite, task_id = tasks[episode % len(tasks)]
+        if (suite, task_id) not in envs:
+            envs[suite, task_id] = SaiVLABimanualEnv(suite, task_id, height, width, environment_state=True,
+                                                     action_mode="end_effector")  # fmt: skip
+        if suite not in drivers:
+            drivers[suite] = PolicyDriver(policy_path, suite, (height, width))
+        driver, env = drivers[suite], envs[suite, task_id]
+
+        def act(env, observation, step, driver=driver):
+            return driver.act(env, {**observation, "environment_state": estimate(observation["pixels"]["main"])})
+
+        def record(transition, episode=episode):
+            if transition.step % every == 0:
+                after = transition.next_observations[0]
+                views.append(np.asarray(after["pixels"]["main"]))
+                states.append(np.asarray(after["environment_state"], dtype=np.float32))
+                episode_of.append(-1_000_000 - episode)  # negative: not a dataset episode (nor a reach one)
+
+        result = run_episode(env, act, 30_000_000 + seed * 100_000 + episode, max_steps=min(env.spec_task.max_steps, max_steps or env.spec_task.max_steps),
+                             reset=lambda env, driver=driver: driver.reset(), observers=[record])  # fmt: skip
+        successes += bool(result.info.get("is_success", False))
+        bar.set_postfix(success=f"{successes}/{episode + 1}")
+    for env in envs.values():
+        env.close()
+    return {"views": np.stack(views), "state": np.stack(states), "episode": np.asarray(episode_of),
+            "successes": successes}  # fmt: skip
+
+
+def add_frames(frames: dict, extra: dict) -> None:
+    """Append ``extra``'s frames (views, state, negative episode ids) to ``frames`` as training frames, not lifted."""
+    frames["lifted"] = np.concatenate([frames["lifted"], np.zeros(len(extra["state"]), dtype=bool)])
+    for key in ("views", "state", "episode"):
+        frames[key] = np.concatenate([frames[key], extra[key]])
+
+
+def parse_task(text: str) -> tuple[str, int]:
+    """``SUITE:TASK`` → (suite, task id)."""
+    suite, _, task = text.partition(":")
+    if not suite or not task.isdigit():
+        raise SystemExit(f"--policy-tasks expects SUITE:TASK (e.g. put_in_pot:1), got {text!r}.")
+    return suite, int(task)
+
+
 def to_batch(views: np.ndarray) -> torch.Tensor:
     """(B, H, W, 3) uint8 views → (B, 3, H, W) float in [0, 1], the estimator's input."""
     return torch.from_numpy(np.ascontiguousarray(views)).permute(0, 3, 1, 2).float().div_(255.0)
@@ -187,6 +250,8 @@ def predict(model: StateEstimator, views: np.ndarray, mean: torch.Tensor, std: t
 def main(argv: list[str] | None = None) -> dict:
     from tqdm import tqdm
 
+    from lerobot_saivla.utils.dataset import load_saivla_meta
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset-root", type=Path, required=True)
     parser.add_argument("--steps", type=int, default=3000)
@@ -199,12 +264,23 @@ def main(argv: list[str] | None = None) -> dict:
         default=0,
         help="Add frames of this many random-reaching episodes (`reach_frames`) to the training set.",
     )
+    parser.add_argument(
+        "--policy-episodes",
+        type=int,
+        default=0,
+        help="Add frames of this many closed-loop episodes (`policy_frames`: --policy-path told --policy-estimator).",
+    )
+    parser.add_argument("--policy-path", default=None, help="A pose-given checkpoint, for --policy-episodes.")
+    parser.add_argument("--policy-estimator", type=Path, default=None, help="The estimator it is told, a safetensors.")
+    parser.add_argument("--policy-tasks", nargs="+", default=None, help="SUITE:TASK ... (default: the dataset's).")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save-dir", type=Path, default=None, help="Write the estimator's weights and stats here.")
     parser.add_argument("--output-dir", type=Path, default=EXPERIMENT_RESULTS)
     parser.add_argument("--name", default="pose_estimator")
     args = parser.parse_args(argv)
+    if args.policy_episodes and (args.policy_path is None or args.policy_estimator is None):
+        parser.error("--policy-episodes needs --policy-path (a pose-given checkpoint) and --policy-estimator.")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
@@ -213,14 +289,22 @@ def main(argv: list[str] | None = None) -> dict:
     decode_cpu_s = time.process_time() - start
     episodes = np.unique(frames["episode"])
     held_out = set(episodes[::10].tolist())
-    reach_cpu_s = 0.0
+    reach_cpu_s = policy_cpu_s = 0.0
+    policy_successes = 0
     if args.reach_episodes:
         start = time.process_time()
-        reach = reach_frames(args.dataset_root, args.reach_episodes, args.seed)
+        add_frames(frames, reach_frames(args.dataset_root, args.reach_episodes, args.seed))
         reach_cpu_s = time.process_time() - start
-        frames["lifted"] = np.concatenate([frames["lifted"], np.zeros(len(reach["state"]), dtype=bool)])
-        for key in ("views", "state", "episode"):
-            frames[key] = np.concatenate([frames[key], reach[key]])
+    if args.policy_episodes:
+        start = time.process_time()
+        tasks = [parse_task(text) for text in args.policy_tasks or []] or sorted(
+            {(e["suite"], int(e["task_id"])) for e in load_saivla_meta(args.dataset_root)["episodes"]}
+        )
+        closed_loop = policy_frames(tasks, tuple(frames["views"].shape[1:3]), args.policy_episodes, args.seed,
+                                    args.policy_path, args.policy_estimator)  # fmt: skip
+        policy_successes = closed_loop.pop("successes")
+        add_frames(frames, closed_loop)
+        policy_cpu_s = time.process_time() - start
     val = np.isin(frames["episode"], list(held_out))  # demonstration episodes only: the reach frames all train
     train_index = np.flatnonzero(~val)
     state = torch.from_numpy(frames["state"])
@@ -274,9 +358,16 @@ def main(argv: list[str] | None = None) -> dict:
         f"({args.steps * args.batch_size:.2e} samples), {train_cpu_s / 60:.1f} CPU-min on {args.threads} thread(s) "
         f"(decoding the views: {decode_cpu_s:.0f} CPU-s)"
         + (
-            f"; training set plus {int((frames['episode'] < 0).sum())} frames of {args.reach_episodes} random-reaching "
-            f"episodes ({reach_cpu_s / 60:.1f} CPU-min)"
+            f"; training set plus {int(((frames['episode'] < 0) & (frames['episode'] > -1_000_000)).sum())} frames "
+            f"of {args.reach_episodes} random-reaching episodes ({reach_cpu_s / 60:.1f} CPU-min)"
             if args.reach_episodes
+            else ""
+        )
+        + (
+            f"; plus {int((frames['episode'] <= -1_000_000).sum())} closed-loop frames of {args.policy_episodes} "
+            f"episodes of `{args.policy_path}` told `{args.policy_estimator}`'s reading ({policy_successes} "
+            f"successes; {policy_cpu_s / 60:.1f} CPU-min)"
+            if args.policy_episodes
             else ""
         )
         + f". Held out: every tenth episode ({len(held_out)} of "
@@ -298,6 +389,8 @@ def main(argv: list[str] | None = None) -> dict:
     report = {"command": command_line(), "dataset_root": str(args.dataset_root), "steps": args.steps,
               "batch_size": args.batch_size, "parameters": n_params, "train_cpu_s": train_cpu_s,
               "decode_cpu_s": decode_cpu_s, "reach_episodes": args.reach_episodes, "reach_cpu_s": reach_cpu_s,
+              "policy_episodes": args.policy_episodes, "policy_successes": policy_successes,
+              "policy_cpu_s": policy_cpu_s,
               "held_out_episodes": sorted(int(e) for e in held_out), "rows": rows,
               "curve": curve}  # fmt: skip
     write_report(args.output_dir, args.name, report, "\n".join(lines) + "\n")

@@ -132,3 +132,25 @@ def test_the_trace_follows_an_episode_told_the_estimate_and_one_told_the_truth(t
     assert "## put_in_pot/0 seed 0, told the estimated" in (tmp_path / "trace.md").read_text()
     with pytest.raises(argparse.ArgumentTypeError, match=r"SUITE:TASK:SEED:truth\|estimated, got"):
         estimator_trace.parse_episode("put_in_pot:0:told")
+
+
+@pytest.mark.integration
+def test_closed_loop_frames_are_labelled_by_the_sim_where_the_estimate_leads_the_policy():
+    """pose_estimator.policy_frames with the committed R1 checkpoint told the committed estimator's reading: a frame
+    every 3 steps, the label the sim's true environment state (not the estimate), ids apart from the dataset's and
+    the reach frames'; bad task specs are refused."""
+    from experiments import pose_estimator
+    from experiments.pose_probe import PoseEstimate
+
+    estimator = "pretrained/pose-estimator-ee-64v-reach/estimator.safetensors"
+    frames = pose_estimator.policy_frames([("put_in_pot", 1)], (64, 64), 1, 0,
+                                          "pretrained/ladder-r1-pose-ee-anneal/pretrained_model", estimator,
+                                          max_steps=9)  # fmt: skip
+    assert frames["views"].shape == (3, 64, 64, 3) and frames["state"].shape == (3, 10)
+    assert (frames["episode"] <= -1_000_000).all() and frames["successes"] == 0
+    assert np.allclose(np.linalg.norm(frames["state"][:, 3:7], axis=1), 1.0, atol=1e-4)  # the sim's unit quaternion
+    estimate = PoseEstimate(estimator)
+    told = np.stack([estimate(view) for view in frames["views"]])
+    assert not np.allclose(told, frames["state"], atol=1e-3)  # the label is the truth, not what the policy was told
+    with pytest.raises(SystemExit, match="expects SUITE:TASK"):
+        pose_estimator.parse_task("put_in_pot")
