@@ -143,8 +143,8 @@ def reach_frames(dataset_root: Path, episodes: int, seed: int, targets: int = 3,
 def policy_frames(tasks: list[tuple[str, int]], image_size: tuple[int, int], episodes: int, seed: int,
                   policy_path: str, estimator: Path, every: int = 3, max_steps: int | None = None) -> dict:  # fmt: skip
     """Frames of the estimator's own closed loop: a pose-given checkpoint (``policy_path``) told ``estimator``'s
-    reading of each (H, W) main view plays ``tasks`` in turn, fresh seeds, each for its horizon; a
-    frame every ``every`` steps with the sim's environment state as its label (``max_steps``: cut episodes short). Where the estimate leads the policy (a
+    reading of each (H, W) main view plays ``tasks`` in turn, fresh seeds, each for its horizon (or ``max_steps``); a
+    frame every ``every`` steps with the sim's environment state as its label. Where the estimate leads the policy (a
     carry of the object in the hand, a miss with the hand beside it) is where the estimator must be right at inference,
     and the expert's demonstrations rarely go there: the estimator's DAgger."""
     from tqdm import tqdm
@@ -178,7 +178,8 @@ def policy_frames(tasks: list[tuple[str, int]], image_size: tuple[int, int], epi
                 states.append(np.asarray(after["environment_state"], dtype=np.float32))
                 episode_of.append(-1_000_000 - episode)  # negative: not a dataset episode (nor a reach one)
 
-        result = run_episode(env, act, 30_000_000 + seed * 100_000 + episode, max_steps=min(env.spec_task.max_steps, max_steps or env.spec_task.max_steps),
+        horizon = min(env.spec_task.max_steps, max_steps or env.spec_task.max_steps)
+        result = run_episode(env, act, 30_000_000 + seed * 100_000 + episode, max_steps=horizon,
                              reset=lambda env, driver=driver: driver.reset(), observers=[record])  # fmt: skip
         successes += bool(result.info.get("is_success", False))
         bar.set_postfix(success=f"{successes}/{episode + 1}")
