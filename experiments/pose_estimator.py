@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from benchmarks.report import EXPERIMENT_RESULTS, command_line, write_report
-from lerobot_saivla.estimator import StateEstimator
+from lerobot_saivla.estimator import StateEstimator, save_estimator, to_batch
 from lerobot_saivla.robot.kinematics import quaternion_yaw
 
 CAMERA = "observation.images.main"
@@ -202,30 +202,6 @@ def parse_task(text: str) -> tuple[str, int]:
     if not suite or not task.isdigit():
         raise SystemExit(f"--policy-tasks expects SUITE:TASK (e.g. put_in_pot:1), got {text!r}.")
     return suite, int(task)
-
-
-def to_batch(views: np.ndarray) -> torch.Tensor:
-    """(B, H, W, 3) uint8 views → (B, 3, H, W) float in [0, 1], the estimator's input."""
-    return torch.from_numpy(np.ascontiguousarray(views)).permute(0, 3, 1, 2).float().div_(255.0)
-
-
-def save_estimator(path: Path, model: StateEstimator, mean: torch.Tensor, std: torch.Tensor) -> None:
-    """One file: the network's tensors, the output's normalization (physical units) and the view size."""
-    from safetensors.torch import save_file
-
-    size = torch.tensor(model.image_size)
-    save_file({**model.state_dict(), "target_mean": mean, "target_std": std, "image_size": size}, str(path))
-
-
-def load_estimator(path: Path) -> tuple[StateEstimator, torch.Tensor, torch.Tensor]:
-    """`save_estimator`'s file → (the estimator in eval mode, target mean, target std)."""
-    from safetensors.torch import load_file
-
-    weights = load_file(str(path))
-    mean, std = weights.pop("target_mean"), weights.pop("target_std")
-    model = StateEstimator(tuple(int(v) for v in weights.pop("image_size")), len(mean))
-    model.load_state_dict(weights)
-    return model.eval(), mean, std
 
 
 def errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:

@@ -65,14 +65,14 @@ class PoseEstimate:
     the episode's main view (uint8 (H, W, 3)) — what a policy would be told by a visual estimator, not the sim."""
 
     def __init__(self, path: Path) -> None:
-        from experiments.pose_estimator import load_estimator
+        from lerobot_saivla.estimator import load_estimator
 
         self.model, self.mean, self.std = load_estimator(path)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         import torch
 
-        from experiments.pose_estimator import to_batch
+        from lerobot_saivla.estimator import to_batch
 
         with torch.inference_mode():
             state = (self.model(to_batch(image[None]))[0] * self.std + self.mean).numpy().astype(np.float32)

@@ -549,6 +549,31 @@ def _run_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_attach_estimator_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "attach-estimator",
+        help="Make a pose-given checkpoint run from pixels: attach a trained environment-state estimator to it.",
+        description="A checkpoint trained with observation.environment_state (the sim's object pose and goal) + a "
+        "StateEstimator trained to read that state from a camera (`python -m experiments.pose_estimator --save-dir "
+        "DIR`, DIR/estimator.safetensors) → one checkpoint (config, weights, processors) whose environment-state "
+        "token reads the estimator's reading of the camera: lerobot-eval and `saivla eval` then run it without the "
+        "privileged state. The policy's own weights are unchanged.",
+    )
+    parser.add_argument("checkpoint", type=Path, help="The pose-given checkpoint folder (…/pretrained_model).")
+    parser.add_argument("--estimator", type=Path, required=True, help="The estimator's estimator.safetensors.")
+    parser.add_argument("--output-dir", type=Path, required=True, help="Where to write the attached checkpoint.")
+    parser.add_argument("--camera", default=None, help="The camera it reads (default: the checkpoint's first).")
+    parser.set_defaults(handler=_run_attach_estimator)
+
+
+def _run_attach_estimator(args: argparse.Namespace) -> int:
+    from lerobot_saivla.estimator import attach_estimator
+
+    folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera)
+    print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({args.estimator}).")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="saivla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -565,6 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_meta_parser(subparsers)
     _add_resume_train_parser(subparsers)
     _add_serve_parser(subparsers)
+    _add_attach_estimator_parser(subparsers)
     return parser
 
 

@@ -16,6 +16,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
+from lerobot_saivla.estimator import check_estimator_spec
 from lerobot_saivla.executor import check_decoding
 from lerobot_saivla.loss import check_label_window
 from lerobot_saivla.tokenizer import check_joint_units
@@ -98,6 +99,12 @@ class SaiVLAConfig(PreTrainedConfig):
             carry's direction as one input instead of a difference of two normalized ones. A checkpoint trained
             without it warm-starts with it (`--policy.path`): the token's projection grows by zero columns, so the
             loaded policy acts as before its first step.
+        environment_state_estimator: read the environment state from a camera instead of the dataset or env: the
+            architecture of a `estimator.StateEstimator` (``estimator.estimator_spec``: camera key, view size, output
+            width, widths, the quaternion's slice) whose weights live in the checkpoint (our addition, not in the
+            paper). The environment-state token then reads the estimate in training and at inference, so
+            `observation.environment_state` leaves the input features: `lerobot-eval` runs the policy from pixels.
+            Set by `saivla attach-estimator` (a pose-given checkpoint + a trained estimator); None: no estimator.
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
         roi_calibration: the main camera's calibration (K, R, t, width, height) the wrist ROIs are projected
             with; filled from the dataset's ``meta/saivla.json`` when ``use_roi`` and saved. Without it (datasets
@@ -250,6 +257,7 @@ class SaiVLAConfig(PreTrainedConfig):
     use_roi: bool = True  # two geometry-tied wrist ROIs when calibration exists (ablation A2: off)
     use_environment_state: bool = True  # read observation.environment_state when the dataset has it
     env_state_goal_offset: bool = False  # the env-state token also reads goal − object (dm)
+    environment_state_estimator: dict[str, Any] | None = None  # the env state read from a camera (attach-estimator)
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
     roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved
     roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
@@ -363,6 +371,14 @@ class SaiVLAConfig(PreTrainedConfig):
                 "`env_state_goal_offset` adds the goal relative to the object to the environment-state token, which "
                 "`use_environment_state=false` removes. Set --policy.use_environment_state=true or the offset off."
             )
+        if self.environment_state_estimator is not None:
+            check_estimator_spec(self.environment_state_estimator)
+            if not self.use_environment_state:
+                raise ValueError(
+                    "`environment_state_estimator` feeds the environment-state token, which "
+                    "`use_environment_state=false` removes. Set --policy.use_environment_state=true or drop the "
+                    "estimator."
+                )
         if self.dim_model % self.n_heads != 0:
             raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")
         if not 0.0 <= self.roi_confidence_threshold <= 1.0:
@@ -457,8 +473,10 @@ class SaiVLAConfig(PreTrainedConfig):
     def validate_features(self) -> None:
         """The policy needs an `action` output and at least one camera; the state and the environment state
         (`observation.environment_state`, a second state token) are optional. With ``use_environment_state``
-        false the environment state is removed from the input features (so from the saved config too)."""
-        if not self.use_environment_state and self.input_features and OBS_ENV_STATE in self.input_features:
+        false, or with an `environment_state_estimator` (the state is read from a camera), the environment state is
+        removed from the input features (so from the saved config too)."""
+        drop_env_state = not self.use_environment_state or self.environment_state_estimator is not None
+        if drop_env_state and self.input_features and OBS_ENV_STATE in self.input_features:
             self.input_features = {k: v for k, v in self.input_features.items() if k != OBS_ENV_STATE}
         action = self.action_feature
         if action is None:

@@ -7,10 +7,18 @@ from pixels, so a policy can run without the privileged input: a small CNN over 
 map is read by a spatial soft-argmax (one expected image position per channel, sub-pixel: Levine et al. 2016, the
 keypoints LeRobot's diffusion policy uses), then an MLP to the normalized environment state. It is trained on the
 recorded environment state as a regression label (the label is never an input at inference).
+
+A trained estimator is one safetensors file (`save_estimator`: weights, the output's normalization in physical units,
+the view size); `saivla attach-estimator` puts it inside a pose-given `saivla` checkpoint
+(`SaiVLAConfig.environment_state_estimator`), which then runs from pixels alone.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -64,3 +72,125 @@ class StateEstimator(nn.Module):
         points = self.soft_argmax(features)  # (B, k, 2)
         pooled = F.gelu(features).mean(dim=(2, 3))  # (B, k): is the keypoint's feature present at all
         return self.mlp(torch.cat([points.flatten(1), pooled], dim=-1)).float()  # (B, out_dim)
+
+
+SPEC_KEYS = ("image_key", "image_size", "out_dim", "channels", "keypoints", "hidden", "unit_quaternion")
+
+
+def estimator_spec(model: StateEstimator, image_key: str, unit_quaternion: tuple[int, int] | None) -> dict[str, Any]:
+    """The architecture of ``model`` as `SaiVLAConfig.environment_state_estimator` stores it (JSON): the camera it
+    reads, its view size and widths, and the output slice renormalized to a unit quaternion (None: none)."""
+    first, last = model.convs[0], model.convs[-1]
+    return {"image_key": image_key, "image_size": list(model.image_size), "out_dim": model.mlp[-1].out_features,
+            "channels": first.out_channels * 2, "keypoints": last.out_channels, "hidden": model.mlp[0].out_features,
+            "unit_quaternion": list(unit_quaternion) if unit_quaternion is not None else None}  # fmt: skip
+
+
+def check_estimator_spec(spec: dict[str, Any]) -> None:
+    """Refuse an `environment_state_estimator` entry that `estimator_from_spec` cannot build, saying what is wrong."""
+    if not isinstance(spec, dict) or sorted(spec) != sorted(SPEC_KEYS):
+        got = sorted(spec) if isinstance(spec, dict) else type(spec).__name__
+        raise ValueError(f"environment_state_estimator must be a dict with keys {list(SPEC_KEYS)} (as "
+                         f"`saivla attach-estimator` writes it); got {got}.")  # fmt: skip
+    size, quaternion = spec["image_size"], spec["unit_quaternion"]
+    if len(size) != 2 or any(int(v) <= 0 or int(v) % 4 for v in size):
+        raise ValueError(f"environment_state_estimator.image_size must be (H, W), multiples of 4; got {size}.")
+    if quaternion is not None and (len(quaternion) != 2 or not 0 <= quaternion[0] < quaternion[1] <= spec["out_dim"]
+                                   or quaternion[1] - quaternion[0] != 4):  # fmt: skip
+        raise ValueError(f"environment_state_estimator.unit_quaternion must be a slice [start, start + 4) within the "
+                         f"{spec['out_dim']} outputs, or null; got {quaternion}.")  # fmt: skip
+
+
+def estimator_from_spec(spec: dict[str, Any]) -> StateEstimator:
+    check_estimator_spec(spec)
+    return StateEstimator(tuple(int(v) for v in spec["image_size"]), int(spec["out_dim"]), int(spec["channels"]),
+                          int(spec["keypoints"]), int(spec["hidden"]))  # fmt: skip
+
+
+def to_batch(views: np.ndarray) -> torch.Tensor:
+    """(B, H, W, 3) uint8 views → (B, 3, H, W) float in [0, 1], the estimator's input (as LeRobot's env
+    preprocessing converts a camera)."""
+    return torch.from_numpy(np.ascontiguousarray(views)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def save_estimator(path: Path, model: StateEstimator, mean: Tensor, std: Tensor) -> None:
+    """One file: the network's tensors, the output's normalization (physical units) and the view size."""
+    from safetensors.torch import save_file
+
+    size = torch.tensor(model.image_size)
+    save_file({**model.state_dict(), "target_mean": mean, "target_std": std, "image_size": size}, str(path))
+
+
+def load_estimator(path: Path) -> tuple[StateEstimator, Tensor, Tensor]:
+    """`save_estimator`'s file → (the estimator in eval mode, target mean, target std)."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"No estimator file at {path}: expected the estimator.safetensors that "
+                                "`python -m experiments.pose_estimator --save-dir DIR` writes.")  # fmt: skip
+    weights = load_file(str(path))
+    missing = [key for key in ("target_mean", "target_std", "image_size") if key not in weights]
+    if missing:
+        raise ValueError(f"{path} is not a saved StateEstimator (no {missing}); expected `save_estimator`'s file.")
+    mean, std = weights.pop("target_mean"), weights.pop("target_std")
+    model = StateEstimator(tuple(int(v) for v in weights.pop("image_size")), len(mean))
+    model.load_state_dict(weights)
+    return model.eval(), mean, std
+
+
+def attach_estimator(policy_path: str | Path, estimator_file: str | Path, output_dir: str | Path,
+                     image_key: str | None = None) -> Path:  # fmt: skip
+    """A pose-given `saivla` checkpoint (one that reads `observation.environment_state`) + a trained estimator file →
+    one checkpoint in ``output_dir`` that reads that state from ``image_key`` (default: its first camera) and needs no
+    privileged input: the same Cerebellum, Pons and processors, the estimator's weights in its model.safetensors
+    (`SaiVLAConfig.environment_state_estimator`). The estimate is normalized with the checkpoint's own statistics of
+    the state, so the policy sees what its preprocessor would have made of the true state. Returns ``output_dir``."""
+    import shutil
+
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_saivla.checkpoint import TRAIN_CONFIG_FILE, check_checkpoint, required_files
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+    from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES
+
+    folder, output_dir = check_checkpoint(policy_path), Path(output_dir)
+    policy = SaiVLAPolicy.from_pretrained(folder)
+    config = policy.config
+    env_state = (config.input_features or {}).get(OBS_ENV_STATE)
+    if env_state is None:
+        raise ValueError(f"{folder} does not read '{OBS_ENV_STATE}', so there is nothing for an estimator to provide: "
+                         "attach it to a checkpoint trained with the environment state (`saivla generate "
+                         "--environment-state`, --policy.use_environment_state=true).")  # fmt: skip
+    model, mean, std = load_estimator(estimator_file)
+    width = int(env_state.shape[0])
+    if len(mean) != width:
+        raise ValueError(f"The estimator reads {len(mean)} values but {folder} expects '{OBS_ENV_STATE}' of {width}; "
+                         "train the estimator on the checkpoint's dataset.")  # fmt: skip
+    image_key = image_key or next(iter(config.image_features))
+    if image_key not in config.image_features:
+        raise ValueError(f"{image_key!r} is not a camera of {folder}; cameras: {list(config.image_features)}.")
+    preprocessor, _ = make_pre_post_processors(policy_cfg=config, pretrained_path=str(folder))
+    stats = next((step.stats for step in preprocessor.steps if getattr(step, "stats", None)), None) or {}
+    if OBS_ENV_STATE not in stats:
+        raise ValueError(f"{folder}'s preprocessor holds no statistics of '{OBS_ENV_STATE}' to normalize the "
+                         "estimate with.")  # fmt: skip
+    quaternion = None
+    if width == len(ENVIRONMENT_STATE_NAMES):  # the sim's layout: its object quaternion stays a unit one
+        start = ENVIRONMENT_STATE_NAMES.index("object_qw")
+        quaternion = (start, start + 4)
+    config.environment_state_estimator = estimator_spec(model, image_key, quaternion)
+    config.validate_features()  # the environment state leaves the inputs
+    attached = SaiVLAPolicy(config, dataset_stats=stats)
+    weights = {**policy.state_dict(), **{f"state_estimator.{k}": v for k, v in model.state_dict().items()},
+               "estimator_mean": mean, "estimator_std": std}  # fmt: skip
+    for name in ("env_state_shift", "env_state_scale"):
+        weights[name] = attached.state_dict()[name]  # the checkpoint's statistics of the state
+    attached.load_state_dict(weights, strict=True)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    attached.save_pretrained(output_dir)
+    for name in [n for n in required_files(folder) if n.startswith("policy_")] + [TRAIN_CONFIG_FILE]:
+        if (folder / name).is_file():
+            shutil.copy2(folder / name, output_dir / name)
+    return output_dir

@@ -80,9 +80,26 @@ def render_model_card(
         "license": license or "apache-2.0",
         "embedded_cerebrum": config.cerebrum_model_id == EMBEDDED_CEREBRUM_ID,
         "env_flags": sim_env_flags(config),
+        "environment_state": environment_state_summary(config),
+        "estimator": config.environment_state_estimator is not None,
     }
     template = files("lerobot_saivla.hub_cards").joinpath(TEMPLATE).read_text(encoding="utf-8")
     return ModelCard.from_template(card_data, template_str=template, **context)
+
+
+def environment_state_summary(config) -> str:
+    """Where the policy's environment-state token comes from: a camera (the attached estimator), the env's
+    privileged state, or nowhere."""
+    spec = getattr(config, "environment_state_estimator", None)
+    if spec is not None:
+        from lerobot_saivla.estimator import estimator_from_spec
+
+        size = sum(p.numel() for p in estimator_from_spec(spec).parameters())
+        return (f"read from the {spec['image_key'].split('.')[-1]} view ({'x'.join(map(str, spec['image_size']))}) by "
+                f"a frozen StateEstimator ({size / 1e3:.0f} k parameters, spatial soft-argmax): no privileged input")
+    if OBS_ENV_STATE in (config.input_features or {}):
+        return "the env's privileged `observation.environment_state` (object pose and goal) as an input"
+    return "none (cameras, robot state and instruction only)"
 
 
 def sim_env_flags(config) -> str:

@@ -42,6 +42,7 @@ from lerobot_saivla.cerebrum.model import FrozenCerebrum
 from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from lerobot_saivla.checkpoint import HUB_DOWNLOAD_KWARGS, resolve_checkpoint
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
+from lerobot_saivla.estimator import estimator_from_spec
 from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.model_card import render_model_card, train_command_from_config
@@ -140,6 +141,14 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.state_dim = int(state.shape[0]) if state is not None else 0
         env_state = config.env_state_feature  # privileged object state (e.g. the sim's object pose), optional
         self.env_state_dim = int(env_state.shape[0]) if env_state is not None else 0
+        estimator = config.environment_state_estimator  # or the same state read from a camera
+        if estimator is not None:
+            if estimator["image_key"] not in config.image_features:
+                raise ValueError(
+                    f"environment_state_estimator reads the camera {estimator['image_key']!r}, which is not an input "
+                    f"of this policy; cameras: {self.image_keys}."
+                )
+            self.env_state_dim = int(estimator["out_dim"])
         if config.env_state_goal_offset and self.env_state_dim < len(ENVIRONMENT_STATE_NAMES):
             raise ValueError(
                 f"env_state_goal_offset reads the object and goal positions of '{OBS_ENV_STATE}' in the sim's layout "
@@ -162,6 +171,12 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.tokenizer = TernaryActionTokenizer(calibration)
         self.register_buffer("class_weights", torch.tensor(calibration.class_weights, dtype=torch.float32))
         self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))  # τ schedule, survives resume
+        # The environment-state estimator (frozen: its weights come with the checkpoint, `saivla attach-estimator`)
+        # and its output's normalization in physical units.
+        self.state_estimator = estimator_from_spec(estimator).requires_grad_(False) if estimator else None
+        if estimator is not None:
+            self.register_buffer("estimator_mean", torch.zeros(self.env_state_dim))
+            self.register_buffer("estimator_std", torch.ones(self.env_state_dim))
         # Undo the preprocessor's state normalization: the tokenizer and the executor work in physical units.
         for name, tensor in self._denormalization_buffers(dataset_stats).items():
             self.register_buffer(name, tensor)
@@ -328,6 +343,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     def train(self, mode: bool = True) -> SaiVLAPolicy:
         super().train(mode)
+        if self.state_estimator is not None:
+            self.state_estimator.eval()  # frozen, like the Cerebrum
         for module in getattr(self, "_frozen", {}).values():
             module.train(mode)
         return self
@@ -374,14 +391,17 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.class_weights.copy_(torch.tensor(self.tokenizer.calibration.class_weights, dtype=torch.float32))
         if dataset_stats is not None:
             for name, tensor in self._denormalization_buffers(dataset_stats).items():
+                if name.startswith("env_state_") and OBS_ENV_STATE not in dataset_stats:
+                    continue  # an estimator's policy fine-tuned on a dataset without the state: keep its own
                 getattr(self, name).copy_(tensor)
 
     def _denormalization_buffers(self, dataset_stats: dict | None) -> dict[str, Tensor]:
         """The buffers that undo the preprocessor's normalization (`calibration.state_denormalization`): the robot
-        state's, and with `env_state_goal_offset` the environment state's (the offset is taken in metres)."""
+        state's, and with `env_state_goal_offset` the environment state's (the offset is taken in metres) or with an
+        `environment_state_estimator` (the estimate, in metres, is normalized as the preprocessor would the state)."""
         shift, scale = state_denormalization(self.config, dataset_stats, self.state_dim)
         buffers = {"state_shift": shift, "state_scale": scale}
-        if self.config.env_state_goal_offset:
+        if self.config.env_state_goal_offset or self.config.environment_state_estimator is not None:
             shift, scale = state_denormalization(self.config, dataset_stats, self.env_state_dim, OBS_ENV_STATE, "ENV")
             buffers |= {"env_state_shift": shift, "env_state_scale": scale}
         return buffers
@@ -660,13 +680,31 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     def _env_state_input(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, E) the normalized environment state; with `env_state_goal_offset` (B, E + 3): and the goal relative to
-        the object in decimetres, from the state in physical units."""
-        env_state = batch[OBS_ENV_STATE]
+        the object in decimetres, from the state in physical units. With an `environment_state_estimator`, the state
+        is its reading of the camera, not the batch's."""
+        env_state = batch[OBS_ENV_STATE] if self.state_estimator is None else self.estimated_env_state(batch)
         if not self.config.env_state_goal_offset:
             return env_state
         physical = env_state * self.env_state_scale + self.env_state_shift  # (B, E) m
         offset = (physical[:, GOAL_POSITION] - physical[:, OBJECT_POSITION]) / OBJECT_POSITION_UNIT_M  # (B, 3) dm
         return torch.cat([env_state, offset], dim=-1)
+
+    def estimated_env_state(self, batch: dict[str, Tensor], normalized: bool = True) -> Tensor:
+        """(B, E) the environment state the `environment_state_estimator` reads from its camera (a preprocessed
+        (B, 3, H, W) view in [0, 1], resized to the estimator's input), normalized as the preprocessor normalizes
+        `observation.environment_state` (``normalized=False``: in physical units, m)."""
+        spec = self.config.environment_state_estimator
+        image, size = batch[spec["image_key"]], tuple(self.state_estimator.image_size)
+        if tuple(image.shape[-2:]) != size:
+            image = nn.functional.interpolate(image, size=size, mode="bilinear", antialias=True)
+        with torch.no_grad():
+            physical = self.state_estimator(image) * self.estimator_std + self.estimator_mean  # (B, E) m
+            if spec["unit_quaternion"] is not None:
+                start, stop = spec["unit_quaternion"]
+                quaternion = physical[:, start:stop]
+                physical = torch.cat([physical[:, :start], quaternion / quaternion.norm(dim=-1, keepdim=True).clamp_min(
+                    1e-6), physical[:, stop:]], dim=-1)  # fmt: skip
+        return (physical - self.env_state_shift) / self.env_state_scale if normalized else physical
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
         """(B, 2, 3, h, w) wrist-ROI crops at `roi_size` (the ViT tokenizes them on their own patch grid) and
@@ -709,7 +747,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 got = None if state is None else tuple(state.shape)
                 raise ValueError(f"'{OBS_STATE}' must be (B, {self.state_dim}), got {got}.")
             check_finite(OBS_STATE, state)
-        if self.env_state_dim:
+        if self.env_state_dim and self.state_estimator is None:
             env_state = batch.get(OBS_ENV_STATE)
             if env_state is None or env_state.ndim != 2 or env_state.shape[1] != self.env_state_dim:
                 got = None if env_state is None else tuple(env_state.shape)

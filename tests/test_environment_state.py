@@ -285,3 +285,61 @@ def test_the_goal_offset_input_and_function_preserving_warm_starts(generated, tm
         # The grown checkpoint reloads plainly (its tensors fit its config now).
         warm.save_pretrained(tmp_path / f"{name}_grown")
         SaiVLAPolicy.from_pretrained(tmp_path / f"{name}_grown")
+
+
+def test_an_estimator_policy_reads_the_state_from_its_camera_and_trains_without_it(generated, tmp_path):
+    """`environment_state_estimator`: the env-state token reads the (frozen) estimator's reading of the main view,
+    normalized with the dataset's statistics of the state; the state leaves the inputs (lerobot-eval's env need not
+    give it), the batch's column is never read, the estimator gets no gradient, and a fine-tune on a dataset without
+    the state keeps the normalization the checkpoint came with."""
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_saivla.estimator import StateEstimator, estimator_spec
+    from lerobot_saivla.eval.runner import needs_environment_state
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+
+    spec = estimator_spec(StateEstimator((32, 32), 10, channels=8, keypoints=4, hidden=16), "observation.images.main",
+                          (3, 7))  # fmt: skip
+    policy, dataset = _policy(generated[0], environment_state_estimator=spec)
+    assert OBS_ENV_STATE not in policy.config.input_features and not needs_environment_state(policy.config)
+    assert policy.env_state_dim == 10 and policy.cerebellum.env_state_projection.in_features == 10
+    stats = dataset.meta.stats[OBS_ENV_STATE]
+    torch.testing.assert_close(policy.env_state_shift, torch.as_tensor(stats["mean"], dtype=torch.float32))
+    batch, _ = _preprocessed_batch(policy, dataset, (0, 40, 120))
+    with torch.no_grad():
+        policy.estimator_mean.copy_(torch.as_tensor(stats["mean"], dtype=torch.float32))
+        policy.estimator_std.copy_(torch.as_tensor(stats["std"], dtype=torch.float32))
+    physical = policy.estimated_env_state(batch, normalized=False)
+    assert torch.allclose(physical[:, 3:7].norm(dim=-1), torch.ones(3))  # the quaternion slice is a unit one
+    expected = policy.state_estimator(batch["observation.images.main"]) * policy.estimator_std + policy.estimator_mean
+    torch.testing.assert_close(physical[:, :3], expected[:, :3])
+    normalized = (physical - policy.env_state_shift) / policy.env_state_scale
+    torch.testing.assert_close(policy._env_state_input(batch), normalized)
+
+    policy.train()
+    assert not policy.state_estimator.training
+    loss, _ = policy.forward({k: v for k, v in batch.items() if k != OBS_ENV_STATE})  # no state in the batch
+    loss.backward()
+    assert torch.isfinite(loss) and policy.cerebellum.env_state_projection.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in policy.state_estimator.parameters())
+    assert not any(p is q for p in policy.get_optim_params() for q in policy.state_estimator.parameters())
+    policy.eval()
+    with torch.no_grad():
+        context = policy.context_tokens(batch)
+        base = policy.chunk_logits(batch, context)
+        torch.testing.assert_close(policy.chunk_logits({**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE] + 1.0}, context),
+                                   base)  # the batch's column is never read  # fmt: skip
+        dimmed = {**batch, "observation.images.main": batch["observation.images.main"] * 0.5}
+        assert not torch.allclose(policy._env_state_input(dimmed), policy._env_state_input(batch))
+
+    policy.save_pretrained(tmp_path / "estimator_policy")
+    no_state = {k: v for k, v in dataset.meta.stats.items() if k != OBS_ENV_STATE}
+    loaded = SaiVLAPolicy.from_pretrained(tmp_path / "estimator_policy", dataset_stats=no_state)
+    for name in ("env_state_shift", "env_state_scale", "estimator_mean", "estimator_std"):
+        torch.testing.assert_close(getattr(loaded, name), getattr(policy, name))
+    with pytest.raises(ValueError, match="keys"):
+        _policy(generated[0], environment_state_estimator={"image_key": "observation.images.main"})
+    with pytest.raises(ValueError, match="not an input of this policy"):
+        _policy(generated[0], environment_state_estimator={**spec, "image_key": "observation.images.left"})
+    with pytest.raises(ValueError, match="use_environment_state=false"):
+        _policy(generated[0], environment_state_estimator=spec, use_environment_state=False)

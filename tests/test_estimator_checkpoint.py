@@ -1,0 +1,83 @@
+"""`saivla attach-estimator`: a pose-given checkpoint (the committed R1) + a trained environment-state estimator (the
+committed one) → a checkpoint that runs from pixels: in the sim, without the privileged state, it acts exactly as R1
+told the estimator's reading (experiments/pose_probe.py's ``estimated`` lie, where its success was measured)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+pytestmark = pytest.mark.integration
+
+BIN = Path(sys.executable).parent
+R1 = Path("pretrained/ladder-r1-pose-ee-anneal/pretrained_model")
+ESTIMATOR = Path("pretrained/pose-estimator-ee-64v-reach/estimator.safetensors")
+
+
+def test_the_attached_checkpoint_acts_as_r1_told_the_estimate_without_the_state(tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.utils.constants import OBS_ENV_STATE
+    from safetensors.torch import load_file
+
+    from experiments.pose_probe import PoseEstimate
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.eval.runner import PolicyDriver
+    from lerobot_saivla.model_card import render_model_card
+
+    out = tmp_path / "attached"
+    result = subprocess.run([str(BIN / "saivla"), "attach-estimator", str(R1), "--estimator", str(ESTIMATOR),
+                             "--output-dir", str(out)], capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    config = json.loads((out / "config.json").read_text())
+    assert OBS_ENV_STATE not in config["input_features"] and config["use_environment_state"] is True
+    assert config["environment_state_estimator"]["image_key"] == "observation.images.main"
+    assert config["environment_state_estimator"]["unit_quaternion"] == [3, 7]
+    for name in ("policy_preprocessor.json", "policy_postprocessor.json", "train_config.json"):
+        assert (out / name).read_bytes() == (R1 / name).read_bytes()
+    weights, r1, estimator = (load_file(str(p)) for p in (out / "model.safetensors", R1 / "model.safetensors",
+                                                         ESTIMATOR))  # fmt: skip
+    assert all(torch.equal(weights[k], v) for k, v in r1.items())  # R1's own weights, unchanged
+    assert all(torch.equal(weights[f"state_estimator.{k}"], v) for k, v in estimator.items() if "target" not in k
+               and k != "image_size")  # fmt: skip
+    torch.testing.assert_close(weights["estimator_mean"], estimator["target_mean"])
+    card = render_model_card(PreTrainedConfig.from_pretrained(out), None, training_command="lerobot-train ...")
+    assert "| Environment state | read from the main view (64x64) by a frozen StateEstimator (146 k" in card.content
+    assert "saivla attach-estimator" in card.content and "--env.environment_state" not in card.content
+
+    estimate = PoseEstimate(ESTIMATOR)
+    told, attached, truth = (PolicyDriver(path, "put_in_pot", (64, 64)) for path in (R1, out, R1))
+    env = SaiVLABimanualEnv("put_in_pot", 1, 64, 64, environment_state=True, action_mode="end_effector")
+    observation, _ = env.reset(seed=3)
+    for driver in (told, attached, truth):
+        driver.reset()
+    gaps, truth_gaps = [], []
+    for _ in range(45):  # three chunks (K = 20): decodes from the estimate at steps 0, 20 and 40
+        action = told.act(env, {**observation, "environment_state": estimate(observation["pixels"]["main"])})
+        pixels_only = {k: v for k, v in observation.items() if k != "environment_state"}
+        gaps.append(np.abs(attached.act(env, pixels_only) - action).max())
+        truth_gaps.append(np.abs(truth.act(env, observation) - action).max())
+        observation, *_ = env.step(action)
+    env.close()
+    assert max(gaps) < 1e-5  # the same policy, told the same state
+    assert max(truth_gaps) > 1e-3  # and that state is the estimate, not the truth
+
+
+def test_attach_refuses_what_it_cannot_attach(tmp_path):
+    from lerobot_saivla.estimator import attach_estimator
+
+    pixels = "pretrained/ladder-r2-pixels-ee/pretrained_model"  # a pixel-only checkpoint: no state to estimate
+    with pytest.raises(ValueError, match=r"does not read 'observation\.environment_state'"):
+        attach_estimator(pixels, ESTIMATOR, tmp_path / "a")
+    with pytest.raises(FileNotFoundError, match="No estimator file"):
+        attach_estimator(R1, tmp_path / "missing.safetensors", tmp_path / "b")
+    with pytest.raises(ValueError, match="is not a camera"):
+        attach_estimator(R1, ESTIMATOR, tmp_path / "c", image_key="observation.images.left")
+    assert not (tmp_path / "c").exists()  # nothing written for a refused attach
