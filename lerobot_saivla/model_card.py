@@ -95,8 +95,10 @@ def environment_state_summary(config) -> str:
         from lerobot_saivla.estimator import estimator_from_spec
 
         size = sum(p.numel() for p in estimator_from_spec(spec).parameters())
-        return (f"read from the {spec['image_key'].split('.')[-1]} view ({'x'.join(map(str, spec['image_size']))}) by "
-                f"a frozen StateEstimator ({size / 1e3:.0f} k parameters, spatial soft-argmax): no privileged input")
+        return (
+            f"read from the {spec['image_key'].split('.')[-1]} view ({'x'.join(map(str, spec['image_size']))}) by "
+            f"a frozen StateEstimator ({size / 1e3:.0f} k parameters, spatial soft-argmax): no privileged input"
+        )
     if OBS_ENV_STATE in (config.input_features or {}):
         return "the env's privileged `observation.environment_state` (object pose and goal) as an input"
     return "none (cameras, robot state and instruction only)"
