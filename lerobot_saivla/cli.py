@@ -567,7 +567,7 @@ def _add_attach_estimator_parser(subparsers: argparse._SubParsersAction) -> None
 
 
 def _run_attach_estimator(args: argparse.Namespace) -> int:
-    from lerobot_saivla.estimator import attach_estimator
+    from lerobot_saivla.attach import attach_estimator
 
     folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera)
     print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({args.estimator}).")

@@ -7,9 +7,10 @@ Stages, each resumable (a rerun skips finished stages and continues an interrupt
 3. **train**: Stage B, the fast CPU preset (end-effector actions, 64² views: the shipped checkpoint's setting)
    trained on the cache with the real `lerobot-train` (`--resume` after a kill);
 4. **eval**: the compute-aware evaluation (`saivla eval`) with a Rerun recording of one episode;
-5. **pretrained**: the shipped checkpoint (``pretrained/saivla-bimanual-sim``, trained from pixels on this
-   machine) on a few fixed evaluation seeds no training episode used: its success count, and an image strip and a
-   Rerun recording of its first successful episode (or the statement that none succeeded);
+5. **pretrained**: the shipped checkpoint (``pretrained/saivla-bimanual-sim``, trained on this machine; it runs from
+   pixels, reading the object's pose from the main view) on a few fixed evaluation seeds no training episode used:
+   its success count, and an image strip and a Rerun recording of its first successful episode (or the statement
+   that none succeeded);
 6. **report**: ``report.md`` + ``report.json`` + PNG plots (training loss, success, jitter, latency).
 
 Profiles: the default fits ≤ 15 min on a 2-core CPU and is what CI runs; ``--quick`` (tiny policy, 32² views, a few
@@ -390,8 +391,8 @@ def _pretrained_lines(config: DemoConfig, pretrained: dict) -> list[str]:
         ]
     seeds = ", ".join(map(str, pretrained["seeds"]))
     shipped = pretrained["checkpoint"] == shipped_checkpoint()
-    name = f"`{SHIPPED_REPO_ID}` (trained from pixels alone, see its model card)" if shipped else (
-        f"`{pretrained['checkpoint']}`")  # fmt: skip
+    name = (f"`{SHIPPED_REPO_ID}` (from pixels alone: it reads the object's pose from the main view, see its model "
+            "card)") if shipped else f"`{pretrained['checkpoint']}`"  # fmt: skip
     lines = [
         "## The shipped pretrained checkpoint" if shipped else "## The pretrained checkpoint",
         "",

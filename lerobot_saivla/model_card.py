@@ -142,7 +142,7 @@ def train_command_from_config(train: dict) -> str:
     """A `lerobot-train` command line that reproduces a saved `train_config.json`: the shipped policy preset its
     policy settings are closest to (``--config_path``), then every setting that differs from that preset
     (``--policy.<name>=<value>``; derived fields such as features and calibrations left out), the dataset, steps,
-    batch size and seed."""
+    batch size and seed; a warm start's checkpoint last (``--policy.path``, the training run's own path)."""
     import json
 
     from lerobot_saivla.configuration_saivla import SaiVLAConfig, load_policy_preset, preset_path
@@ -170,4 +170,6 @@ def train_command_from_config(train: dict) -> str:
     parts += [f"--policy.{k}={json.dumps(v) if isinstance(v, list | dict | bool) or v is None else v}".replace(" ", "")
               for k, v in sorted(changed.items())]  # fmt: skip
     parts += [f"--{key}={train[key]}" for key in ("steps", "batch_size", "seed") if train.get(key) is not None]
+    if policy.get("pretrained_path"):
+        parts.append(f"--policy.path={policy['pretrained_path']}")
     return " ".join(parts)

@@ -71,7 +71,7 @@ def test_the_attached_checkpoint_acts_as_r1_told_the_estimate_without_the_state(
 
 
 def test_attach_refuses_what_it_cannot_attach(tmp_path):
-    from lerobot_saivla.estimator import attach_estimator
+    from lerobot_saivla.attach import attach_estimator
 
     pixels = "pretrained/ladder-r2-pixels-ee/pretrained_model"  # a pixel-only checkpoint: no state to estimate
     with pytest.raises(ValueError, match=r"does not read 'observation\.environment_state'"):

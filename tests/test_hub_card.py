@@ -58,6 +58,10 @@ def test_the_training_command_names_the_closest_preset_and_only_what_differs_fro
         "--policy.aux_object_position_weight=1.0 --policy.use_environment_state=false --steps=4000 --batch_size=32 "
         "--seed=1000"
     )
+    warm = {**train, "policy": {**policy, "pretrained_path": "runs/r1/checkpoints/011000/pretrained_model"}}
+    assert train_command_from_config(warm).endswith(
+        " --seed=1000 --policy.path=runs/r1/checkpoints/011000/pretrained_model"
+    )
     defaults = train_command_from_config({"dataset": {"repo_id": "local/x"}, "policy": {"dim_model": 1024}})
     assert defaults == "lerobot-train --policy.type=saivla --dataset.repo_id=local/x"  # the defaults: no preset
 

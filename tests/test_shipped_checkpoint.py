@@ -55,14 +55,16 @@ def test_the_shipped_folder_is_a_hub_repo_with_the_projects_card():
     assert size < 25e6  # the repository's limit for a committed checkpoint
     config = json.loads((SHIPPED_CHECKPOINT / "config.json").read_text())
     assert config["type"] == "saivla" and config["repo_id"] == SHIPPED_REPO_ID
-    assert config["use_environment_state"] is False  # pixels, state and instruction: no privileged pose
+    assert "observation.environment_state" not in config["input_features"]  # no privileged pose: pixels, robot state,
+    assert config["environment_state_estimator"]["image_key"] == "observation.images.main"  # the pose read from pixels
     assert config["output_features"]["action"]["shape"] == [EE_ACTION_DIM]  # end-effector mode
     assert config["cerebrum_cache"] is None  # runs the embedded Cerebrum live, on any machine
     card = (SHIPPED_CHECKPOINT / "README.md").read_text()
     metadata = yaml.safe_load(card.split("---")[1])
     assert metadata["library_name"] == "lerobot" and "saivla" in metadata["tags"]
     assert "## Evaluation" in card and "| put_in_pot/0 |" in card and "2 run(s) × 10 episodes per task" in card
-    assert "--config_path=configs/policy/saivla_cpu_fast.json" in card and "use_environment_state=false" in card
+    assert "--config_path=configs/policy/saivla_cpu_fast.json" in card and "saivla attach-estimator" in card
+    assert "| Environment state | read from the main view (64x64) by a frozen StateEstimator" in card
     assert "--env.action_mode=end_effector" in card  # the lerobot-eval line it needs
     text = "".join(path.read_text() for path in SHIPPED_CHECKPOINT.glob("*.json")) + card
     assert "/work/" not in text and "/root/" not in text  # no machine paths shipped

@@ -1,0 +1,63 @@
+"""`saivla attach-estimator`: a pose-given checkpoint + a trained `estimator.StateEstimator` → one checkpoint that reads
+the environment state from its camera (`SaiVLAConfig.environment_state_estimator`; our addition, not in the paper)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.utils.constants import OBS_ENV_STATE
+
+from lerobot_saivla.checkpoint import TRAIN_CONFIG_FILE, check_checkpoint, required_files
+from lerobot_saivla.estimator import estimator_spec, load_estimator
+from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES
+
+
+def attach_estimator(policy_path: str | Path, estimator_file: str | Path, output_dir: str | Path,
+                     image_key: str | None = None) -> Path:  # fmt: skip
+    """A pose-given `saivla` checkpoint (one that reads `observation.environment_state`) + a trained estimator file →
+    one checkpoint in ``output_dir`` that reads that state from ``image_key`` (default: its first camera) and needs no
+    privileged input: the same Cerebellum, Pons and processors, the estimator's weights in its model.safetensors
+    (`SaiVLAConfig.environment_state_estimator`). The estimate is normalized with the checkpoint's own statistics of
+    the state, so the policy sees what its preprocessor would have made of the true state. Returns ``output_dir``."""
+    folder, output_dir = check_checkpoint(policy_path), Path(output_dir)
+    policy = SaiVLAPolicy.from_pretrained(folder)
+    config = policy.config
+    env_state = (config.input_features or {}).get(OBS_ENV_STATE)
+    if env_state is None:
+        raise ValueError(f"{folder} does not read '{OBS_ENV_STATE}', so there is nothing for an estimator to provide: "
+                         "attach it to a checkpoint trained with the environment state (`saivla generate "
+                         "--environment-state`, --policy.use_environment_state=true).")  # fmt: skip
+    model, mean, std = load_estimator(estimator_file)
+    width = int(env_state.shape[0])
+    if len(mean) != width:
+        raise ValueError(f"The estimator reads {len(mean)} values but {folder} expects '{OBS_ENV_STATE}' of {width}; "
+                         "train the estimator on the checkpoint's dataset.")  # fmt: skip
+    image_key = image_key or next(iter(config.image_features))
+    if image_key not in config.image_features:
+        raise ValueError(f"{image_key!r} is not a camera of {folder}; cameras: {list(config.image_features)}.")
+    preprocessor, _ = make_pre_post_processors(policy_cfg=config, pretrained_path=str(folder))
+    stats = next((step.stats for step in preprocessor.steps if getattr(step, "stats", None)), None) or {}
+    if OBS_ENV_STATE not in stats:
+        raise ValueError(f"{folder}'s preprocessor holds no statistics of '{OBS_ENV_STATE}' to normalize the "
+                         "estimate with.")  # fmt: skip
+    quaternion = None
+    if width == len(ENVIRONMENT_STATE_NAMES):  # the sim's layout: its object quaternion stays a unit one
+        start = ENVIRONMENT_STATE_NAMES.index("object_qw")
+        quaternion = (start, start + 4)
+    config.environment_state_estimator = estimator_spec(model, image_key, quaternion)
+    config.validate_features()  # the environment state leaves the inputs
+    attached = SaiVLAPolicy(config, dataset_stats=stats)
+    weights = {**policy.state_dict(), **{f"state_estimator.{k}": v for k, v in model.state_dict().items()},
+               "estimator_mean": mean, "estimator_std": std}  # fmt: skip
+    for name in ("env_state_shift", "env_state_scale"):
+        weights[name] = attached.state_dict()[name]  # the checkpoint's statistics of the state
+    attached.load_state_dict(weights, strict=True)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    attached.save_pretrained(output_dir)
+    for name in [n for n in required_files(folder) if n.startswith("policy_")] + [TRAIN_CONFIG_FILE]:
+        if (folder / name).is_file():
+            shutil.copy2(folder / name, output_dir / name)
+    return output_dir
