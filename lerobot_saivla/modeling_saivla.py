@@ -343,7 +343,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
 
     def train(self, mode: bool = True) -> SaiVLAPolicy:
         super().train(mode)
-        if self.state_estimator is not None:
+        if getattr(self, "state_estimator", None) is not None:
             self.state_estimator.eval()  # frozen, like the Cerebrum
         for module in getattr(self, "_frozen", {}).values():
             module.train(mode)
