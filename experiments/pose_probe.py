@@ -70,14 +70,10 @@ class PoseEstimate:
         self.model, self.mean, self.std = load_estimator(path)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        import torch
+        from lerobot_saivla.estimator import physical_estimate, to_batch
+        from lerobot_saivla.robot.model import OBJECT_QUATERNION
 
-        from lerobot_saivla.estimator import to_batch
-
-        with torch.inference_mode():
-            state = (self.model(to_batch(image[None]))[0] * self.std + self.mean).numpy().astype(np.float32)
-        state[3:7] /= max(float(np.linalg.norm(state[3:7])), 1e-6)  # a unit quaternion
-        return state
+        return physical_estimate(self.model, to_batch(image[None]), self.mean, self.std, OBJECT_QUATERNION)[0].numpy()
 
 
 def tell(environment_state: np.ndarray, lie: str, seed: int = 0, image=None, estimator=None) -> np.ndarray:

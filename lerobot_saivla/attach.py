@@ -12,7 +12,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 from lerobot_saivla.checkpoint import TRAIN_CONFIG_FILE, check_checkpoint, required_files
 from lerobot_saivla.estimator import estimator_spec, load_estimator
 from lerobot_saivla.modeling_saivla import SaiVLAPolicy
-from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES
+from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES, OBJECT_QUATERNION
 
 
 def attach_estimator(policy_path: str | Path, estimator_file: str | Path, output_dir: str | Path,
@@ -43,10 +43,8 @@ def attach_estimator(policy_path: str | Path, estimator_file: str | Path, output
     if OBS_ENV_STATE not in stats:
         raise ValueError(f"{folder}'s preprocessor holds no statistics of '{OBS_ENV_STATE}' to normalize the "
                          "estimate with.")  # fmt: skip
-    quaternion = None
-    if width == len(ENVIRONMENT_STATE_NAMES):  # the sim's layout: its object quaternion stays a unit one
-        start = ENVIRONMENT_STATE_NAMES.index("object_qw")
-        quaternion = (start, start + 4)
+    # The sim's layout: its object quaternion stays a unit one.
+    quaternion = OBJECT_QUATERNION if width == len(ENVIRONMENT_STATE_NAMES) else None
     config.environment_state_estimator = estimator_spec(model, image_key, quaternion)
     config.validate_features()  # the environment state leaves the inputs
     attached = SaiVLAPolicy(config, dataset_stats=stats)

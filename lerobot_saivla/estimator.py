@@ -107,6 +107,20 @@ def estimator_from_spec(spec: dict[str, Any]) -> StateEstimator:
                           int(spec["keypoints"]), int(spec["hidden"]))  # fmt: skip
 
 
+def physical_estimate(model: StateEstimator, image: Tensor, mean: Tensor, std: Tensor,
+                      unit_quaternion: tuple[int, int] | list[int] | None = None) -> Tensor:  # fmt: skip
+    """(B, 3, H, W) views in [0, 1] → (B, E) the estimated state in physical units (the output's normalization
+    ``mean`` / ``std`` undone), the ``unit_quaternion`` slice renormalized to a unit quaternion. No gradient."""
+    with torch.no_grad():
+        physical = model(image) * std + mean  # (B, E)
+        if unit_quaternion is not None:
+            start, stop = unit_quaternion
+            quaternion = physical[:, start:stop]
+            physical = torch.cat([physical[:, :start], quaternion / quaternion.norm(dim=-1, keepdim=True).clamp_min(
+                1e-6), physical[:, stop:]], dim=-1)  # fmt: skip
+    return physical
+
+
 def to_batch(views: np.ndarray) -> torch.Tensor:
     """(B, H, W, 3) uint8 views → (B, 3, H, W) float in [0, 1], the estimator's input (as LeRobot's env
     preprocessing converts a camera)."""

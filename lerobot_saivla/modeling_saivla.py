@@ -42,7 +42,7 @@ from lerobot_saivla.cerebrum.model import FrozenCerebrum
 from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from lerobot_saivla.checkpoint import HUB_DOWNLOAD_KWARGS, resolve_checkpoint
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
-from lerobot_saivla.estimator import estimator_from_spec
+from lerobot_saivla.estimator import estimator_from_spec, physical_estimate
 from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.model_card import render_model_card, train_command_from_config
@@ -697,13 +697,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         image, size = batch[spec["image_key"]], tuple(self.state_estimator.image_size)
         if tuple(image.shape[-2:]) != size:
             image = nn.functional.interpolate(image, size=size, mode="bilinear", antialias=True)
-        with torch.no_grad():
-            physical = self.state_estimator(image) * self.estimator_std + self.estimator_mean  # (B, E) m
-            if spec["unit_quaternion"] is not None:
-                start, stop = spec["unit_quaternion"]
-                quaternion = physical[:, start:stop]
-                physical = torch.cat([physical[:, :start], quaternion / quaternion.norm(dim=-1, keepdim=True).clamp_min(
-                    1e-6), physical[:, stop:]], dim=-1)  # fmt: skip
+        physical = physical_estimate(
+            self.state_estimator, image, self.estimator_mean, self.estimator_std, spec["unit_quaternion"]
+        )  # (B, E) m
         return (physical - self.env_state_shift) / self.env_state_scale if normalized else physical
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:

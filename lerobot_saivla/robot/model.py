@@ -26,6 +26,8 @@ STATE_NAMES = tuple(name for arm in ARMS for name in [*(f"{arm}_joint_{i}" for i
 ENVIRONMENT_STATE_NAMES = ("object_x", "object_y", "object_z", "object_qw", "object_qx", "object_qy", "object_qz",
                            "goal_x", "goal_y", "goal_z")  # fmt: skip
 """The privileged ``environment_state`` observation (`SaiVLABimanualEnv(environment_state=True)`)."""
+OBJECT_QUATERNION = (ENVIRONMENT_STATE_NAMES.index("object_qw"), ENVIRONMENT_STATE_NAMES.index("object_qz") + 1)
+"""[start, stop) of the object's unit quaternion (w, x, y, z) in the environment state."""
 HAND_INDEX = {arm: STATE_NAMES.index(f"{arm}_gripper") for arm in ARMS}
 """Per arm: the index of its hand opening in the 16-D state / action vector."""
 ARM_JOINT_SLICES = {arm: slice(STATE_NAMES.index(f"{arm}_joint_1"), HAND_INDEX[arm]) for arm in ARMS}
