@@ -19,11 +19,18 @@ control steps after it was requested — in simulated time (`ContextSchedule(lat
 for the policy and wall-clock latency would not age the context there.
 
     python -m benchmarks.async_cerebrum --output-dir benchmarks/results
+
+``--success-only`` re-measures just that success table (e.g. for a newly shipped checkpoint) with the Cerebrum call
+time of the report already in ``--output-dir``, keeping its timing rows (which want a machine to themselves):
+
+    python -m benchmarks.async_cerebrum --success-only --success-checkpoint pretrained/saivla-bimanual-sim \
+        --success-tasks put_in_pot:0,1,2 move_by_distance:0,1,2
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
@@ -221,6 +228,30 @@ def success_with_latency(args: argparse.Namespace, latency_steps: int) -> list[d
     return rows
 
 
+def success_report(args: argparse.Namespace, call_s: float) -> dict:
+    """The success table's section of the report: the asynchronous context ⌈call_s · fps⌉ control steps late."""
+    latency_steps = math.ceil(call_s * args.fps)
+    return {"command": command_line(), "checkpoint": _relative(args.success_checkpoint),
+            "latency_steps": latency_steps, "rows": success_with_latency(args, latency_steps)}  # fmt: skip
+
+
+def rerun_success(args: argparse.Namespace) -> dict:
+    """The report in ``args.output_dir`` with its success section measured again (``--success-only``)."""
+    path = args.output_dir / "async_cerebrum.json"
+    if not path.is_file():
+        raise SystemExit(f"--success-only needs the timing report {path} (the Cerebrum's measured call time); "
+                         "run the full benchmark first.")  # fmt: skip
+    if args.success_checkpoint is None:
+        raise SystemExit("--success-only needs --success-checkpoint (the checkpoint whose success is measured).")
+    torch.set_num_threads(args.threads)
+    report = json.loads(path.read_text())
+    if report.get("fps") != args.fps:
+        raise SystemExit(f"The report in {path} was measured at {report.get('fps')} Hz, not --fps {args.fps}: "
+                         "pass its rate or rerun the full benchmark.")  # fmt: skip
+    report["success"] = success_report(args, report["cerebrum_2b"]["call_s"])
+    return report
+
+
 def _cerebrum_calls(policy) -> int:
     return getattr(getattr(policy, "policy", None), "cerebrum_calls", 0)
 
@@ -297,12 +328,7 @@ def run(args: argparse.Namespace) -> dict:
         env.close()
         shutil.rmtree(work, ignore_errors=True)
     if args.success_checkpoint is not None:
-        latency_steps = math.ceil(report["cerebrum_2b"]["call_s"] * args.fps)
-        report["success"] = {
-            "checkpoint": _relative(args.success_checkpoint),
-            "latency_steps": latency_steps,
-            "rows": success_with_latency(args, latency_steps),
-        }
+        report["success"] = success_report(args, report["cerebrum_2b"]["call_s"])
     by = {(row["setting"], row["async"]): row for row in report["rows"]}
     act_row = report["rows"][-1]
     for setting, _ in settings:
@@ -353,6 +379,7 @@ def to_markdown(report: dict) -> str:
         success = report["success"]
         lines += [
             "",
+            *([f"Success table's command: `{success['command']}`", ""] if success.get("command") else []),
             f"Success of `{success['checkpoint']}` with that Cerebrum, in simulated time (the asynchronous context "
             f"arrives {success['latency_steps']} control steps after it is requested; the synchronous schedule makes "
             "the sim wait):",
@@ -398,8 +425,10 @@ def main(argv: list[str] | None = None) -> None:
                         help="Checkpoint whose success is measured with the latency (none: skip).")  # fmt: skip
     parser.add_argument("--success-tasks", nargs="+", default=["put_in_pot:0,1,2"])
     parser.add_argument("--success-episodes", type=int, default=10, help="Episodes per task and schedule.")
+    parser.add_argument("--success-only", action="store_true",
+                        help="Only the success table, with the call time of the report in --output-dir.")  # fmt: skip
     args = parser.parse_args(argv)
-    report = run(args)
+    report = rerun_success(args) if args.success_only else run(args)
     write_report(args.output_dir, "async_cerebrum", report, to_markdown(report))
 
 

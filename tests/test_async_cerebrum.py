@@ -169,3 +169,19 @@ def test_an_asynchronous_cerebrum_that_finishes_at_once_gives_the_synchronous_ac
         use.age for use in synchronous.context_schedule.uses
     ]
     assert expected.diff(dim=0).abs().max() > 0
+
+
+def test_the_success_only_rerun_refuses_without_a_matching_timing_report(tmp_path):
+    """`--success-only` reuses the committed report's Cerebrum call time: without that report, or with one measured
+    at another control rate, it refuses with what to run instead (and writes nothing)."""
+    import json
+
+    from benchmarks.async_cerebrum import main
+
+    args = ["--success-only", "--output-dir", str(tmp_path), "--success-checkpoint", str(tmp_path / "ckpt")]
+    with pytest.raises(SystemExit, match="needs the timing report .* run the full benchmark first"):
+        main(args)
+    (tmp_path / "async_cerebrum.json").write_text(json.dumps({"fps": 10, "cerebrum_2b": {"call_s": 4.0}}))
+    with pytest.raises(SystemExit, match="measured at 10 Hz, not --fps 20"):
+        main(args)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["async_cerebrum.json"]
