@@ -1,5 +1,6 @@
-"""`saivla attach-estimator`: a pose-given checkpoint + a trained `estimator.StateEstimator` → one checkpoint that reads
-the environment state from its camera (`SaiVLAConfig.environment_state_estimator`; our addition, not in the paper)."""
+"""`saivla attach-estimator`: a pose-given checkpoint + a trained `estimator.StateEstimator` (or several, an
+`estimator.EstimatorEnsemble`) → one checkpoint that reads the environment state from its camera
+(`SaiVLAConfig.environment_state_estimator`; our addition, not in the paper)."""
 
 from __future__ import annotations
 
@@ -10,18 +11,19 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_saivla.checkpoint import TRAIN_CONFIG_FILE, check_checkpoint, required_files
-from lerobot_saivla.estimator import estimator_spec, load_estimator
+from lerobot_saivla.estimator import ensemble_of, estimator_spec, load_estimator
 from lerobot_saivla.modeling_saivla import SaiVLAPolicy
 from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES, OBJECT_QUATERNION
 
 
-def attach_estimator(policy_path: str | Path, estimator_file: str | Path, output_dir: str | Path,
+def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[str | Path], output_dir: str | Path,
                      image_key: str | None = None) -> Path:  # fmt: skip
-    """A pose-given `saivla` checkpoint (one that reads `observation.environment_state`) + a trained estimator file →
-    one checkpoint in ``output_dir`` that reads that state from ``image_key`` (default: its first camera) and needs no
-    privileged input: the same Cerebellum, Pons and processors, the estimator's weights in its model.safetensors
-    (`SaiVLAConfig.environment_state_estimator`). The estimate is normalized with the checkpoint's own statistics of
-    the state, so the policy sees what its preprocessor would have made of the true state. Returns ``output_dir``."""
+    """A pose-given `saivla` checkpoint (one that reads `observation.environment_state`) + a trained estimator file
+    (or a list of several: their ensemble, readings averaged) → one checkpoint in ``output_dir`` that reads that state
+    from ``image_key`` (default: its first camera) and needs no privileged input: the same Cerebellum, Pons and
+    processors, the estimator's weights in its model.safetensors (`SaiVLAConfig.environment_state_estimator`). The
+    estimate is normalized with the checkpoint's own statistics of the state, so the policy sees what its
+    preprocessor would have made of the true state. Returns ``output_dir``."""
     folder, output_dir = check_checkpoint(policy_path), Path(output_dir)
     policy = SaiVLAPolicy.from_pretrained(folder)
     config = policy.config
@@ -30,7 +32,14 @@ def attach_estimator(policy_path: str | Path, estimator_file: str | Path, output
         raise ValueError(f"{folder} does not read '{OBS_ENV_STATE}', so there is nothing for an estimator to provide: "
                          "attach it to a checkpoint trained with the environment state (`saivla generate "
                          "--environment-state`, --policy.use_environment_state=true).")  # fmt: skip
-    model, mean, std = load_estimator(estimator_file)
+    files = list(estimator_file) if isinstance(estimator_file, list | tuple) else [estimator_file]
+    if not files:
+        raise ValueError("attach_estimator needs at least one estimator file.")
+    estimators = [load_estimator(file) for file in files]
+    model, mean, std = estimators[0]
+    if len(estimators) > 1:
+        model = ensemble_of(estimators)
+        mean, std = model.normalization()
     width = int(env_state.shape[0])
     if len(mean) != width:
         raise ValueError(f"The estimator reads {len(mean)} values but {folder} expects '{OBS_ENV_STATE}' of {width}; "

@@ -560,7 +560,9 @@ def _add_attach_estimator_parser(subparsers: argparse._SubParsersAction) -> None
         "privileged state. The policy's own weights are unchanged.",
     )
     parser.add_argument("checkpoint", type=Path, help="The pose-given checkpoint folder (…/pretrained_model).")
-    parser.add_argument("--estimator", type=Path, required=True, help="The estimator's estimator.safetensors.")
+    parser.add_argument("--estimator", type=Path, nargs="+", required=True,
+                        help="The estimator's estimator.safetensors; several (trained apart): their ensemble, "
+                        "readings averaged.")  # fmt: skip
     parser.add_argument("--output-dir", type=Path, required=True, help="Where to write the attached checkpoint.")
     parser.add_argument("--camera", default=None, help="The camera it reads (default: the checkpoint's first).")
     parser.set_defaults(handler=_run_attach_estimator)
@@ -570,7 +572,8 @@ def _run_attach_estimator(args: argparse.Namespace) -> int:
     from lerobot_saivla.attach import attach_estimator
 
     folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera)
-    print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({args.estimator}).")
+    files = ", ".join(map(str, args.estimator))
+    print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({files}).")
     return 0
 
 

@@ -10,7 +10,8 @@ recorded environment state as a regression label (the label is never an input at
 
 A trained estimator is one safetensors file (`save_estimator`: weights, the output's normalization in physical units,
 the view size); `saivla attach-estimator` (`lerobot_saivla.attach`) puts it inside a pose-given `saivla` checkpoint
-(`SaiVLAConfig.environment_state_estimator`), which then runs from pixels alone.
+(`SaiVLAConfig.environment_state_estimator`), which then runs from pixels alone. Several files trained apart (other
+seeds) make an `EstimatorEnsemble`: their readings averaged in physical units.
 """
 
 from __future__ import annotations
@@ -74,24 +75,60 @@ class StateEstimator(nn.Module):
         return self.mlp(torch.cat([points.flatten(1), pooled], dim=-1)).float()  # (B, out_dim)
 
 
+class EstimatorEnsemble(nn.Module):
+    """Several `StateEstimator`s of one architecture, trained apart (other seeds), read as one: each member's output
+    in physical units (its own ``member_mean`` / ``member_std``), averaged, normalized again with the members' mean
+    normalization (``normalization()``). Main view (B, 3, H, W) in [0, 1] → (B, out_dim), like one estimator."""
+
+    def __init__(self, image_size: tuple[int, int], out_dim: int, members: int, channels: int = 64,
+                 keypoints: int = 64, hidden: int = 256) -> None:  # fmt: skip
+        super().__init__()
+        if members < 2:
+            raise ValueError(f"An EstimatorEnsemble needs at least 2 members, got {members}: use a StateEstimator.")
+        self.members = nn.ModuleList(StateEstimator(image_size, out_dim, channels, keypoints, hidden)
+                                     for _ in range(members))  # fmt: skip
+        self.image_size = self.members[0].image_size
+        self.register_buffer("member_mean", torch.zeros(members, out_dim))  # (M, E) physical units
+        self.register_buffer("member_std", torch.ones(members, out_dim))
+
+    def normalization(self) -> tuple[Tensor, Tensor]:
+        """(E,), (E,): the mean and std the ensemble's output is normalized with."""
+        return self.member_mean.mean(dim=0), self.member_std.mean(dim=0)
+
+    def forward(self, image: Tensor) -> Tensor:
+        outputs = torch.stack([member(image) for member in self.members])  # (M, B, E) normalized per member
+        physical = outputs * self.member_std[:, None] + self.member_mean[:, None]  # (M, B, E)
+        mean, std = self.normalization()
+        return (physical.mean(dim=0) - mean) / std  # (B, E)
+
+
 SPEC_KEYS = ("image_key", "image_size", "out_dim", "channels", "keypoints", "hidden", "unit_quaternion")
+OPTIONAL_SPEC_KEYS = ("members",)  # an ensemble's size (absent: one StateEstimator)
 
 
-def estimator_spec(model: StateEstimator, image_key: str, unit_quaternion: tuple[int, int] | None) -> dict[str, Any]:
+def estimator_spec(model: StateEstimator | EstimatorEnsemble, image_key: str,
+                   unit_quaternion: tuple[int, int] | None) -> dict[str, Any]:  # fmt: skip
     """The architecture of ``model`` as `SaiVLAConfig.environment_state_estimator` stores it (JSON): the camera it
-    reads, its view size and widths, and the output slice renormalized to a unit quaternion (None: none)."""
-    first, last = model.convs[0], model.convs[-1]
-    return {"image_key": image_key, "image_size": list(model.image_size), "out_dim": model.mlp[-1].out_features,
-            "channels": first.out_channels * 2, "keypoints": last.out_channels, "hidden": model.mlp[0].out_features,
+    reads, its view size and widths, the output slice renormalized to a unit quaternion (None: none) and, for an
+    ensemble, its number of members."""
+    members = len(model.members) if isinstance(model, EstimatorEnsemble) else 1
+    one = model.members[0] if members > 1 else model
+    first, last = one.convs[0], one.convs[-1]
+    spec = {"image_key": image_key, "image_size": list(one.image_size), "out_dim": one.mlp[-1].out_features,
+            "channels": first.out_channels * 2, "keypoints": last.out_channels, "hidden": one.mlp[0].out_features,
             "unit_quaternion": list(unit_quaternion) if unit_quaternion is not None else None}  # fmt: skip
+    return {**spec, "members": members} if members > 1 else spec
 
 
 def check_estimator_spec(spec: dict[str, Any]) -> None:
     """Refuse an `environment_state_estimator` entry that `estimator_from_spec` cannot build, saying what is wrong."""
-    if not isinstance(spec, dict) or sorted(spec) != sorted(SPEC_KEYS):
+    if not isinstance(spec, dict) or sorted(set(spec) - set(OPTIONAL_SPEC_KEYS)) != sorted(SPEC_KEYS):
         got = sorted(spec) if isinstance(spec, dict) else type(spec).__name__
-        raise ValueError(f"environment_state_estimator must be a dict with keys {list(SPEC_KEYS)} (as "
-                         f"`saivla attach-estimator` writes it); got {got}.")  # fmt: skip
+        raise ValueError(f"environment_state_estimator must be a dict with keys {list(SPEC_KEYS)}, optionally "
+                         f"{list(OPTIONAL_SPEC_KEYS)} (`saivla attach-estimator` writes it); got {got}.")  # fmt: skip
+    if "members" in spec and (not isinstance(spec["members"], int) or spec["members"] < 2):
+        raise ValueError(f"environment_state_estimator.members must be an integer ≥ 2 (an ensemble; leave it out "
+                         f"for one estimator); got {spec['members']!r}.")  # fmt: skip
     size, quaternion = spec["image_size"], spec["unit_quaternion"]
     if len(size) != 2 or any(int(v) <= 0 or int(v) % 4 for v in size):
         raise ValueError(f"environment_state_estimator.image_size must be (H, W), multiples of 4; got {size}.")
@@ -101,10 +138,31 @@ def check_estimator_spec(spec: dict[str, Any]) -> None:
                          f"{spec['out_dim']} outputs, or null; got {quaternion}.")  # fmt: skip
 
 
-def estimator_from_spec(spec: dict[str, Any]) -> StateEstimator:
+def estimator_from_spec(spec: dict[str, Any]) -> StateEstimator | EstimatorEnsemble:
     check_estimator_spec(spec)
-    return StateEstimator(tuple(int(v) for v in spec["image_size"]), int(spec["out_dim"]), int(spec["channels"]),
-                          int(spec["keypoints"]), int(spec["hidden"]))  # fmt: skip
+    size, out_dim = tuple(int(v) for v in spec["image_size"]), int(spec["out_dim"])
+    widths = int(spec["channels"]), int(spec["keypoints"]), int(spec["hidden"])
+    if "members" in spec:
+        return EstimatorEnsemble(size, out_dim, spec["members"], *widths)
+    return StateEstimator(size, out_dim, *widths)
+
+
+def ensemble_of(estimators: list[tuple[StateEstimator, Tensor, Tensor]]) -> EstimatorEnsemble:
+    """`load_estimator`'s (model, mean, std) for each of several files → one `EstimatorEnsemble` holding them."""
+    first = estimators[0][0]
+    widths = estimator_spec(first, "", None)
+    for model, *_ in estimators[1:]:
+        if estimator_spec(model, "", None) != widths:
+            raise ValueError(f"An ensemble's estimators must share one architecture; got {widths} and "
+                             f"{estimator_spec(model, '', None)}.")  # fmt: skip
+    ensemble = EstimatorEnsemble(first.image_size, widths["out_dim"], len(estimators), widths["channels"],
+                                 widths["keypoints"], widths["hidden"])  # fmt: skip
+    for member, (model, *_) in zip(ensemble.members, estimators, strict=True):
+        member.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        ensemble.member_mean.copy_(torch.stack([mean for _, mean, _ in estimators]))
+        ensemble.member_std.copy_(torch.stack([std for _, _, std in estimators]))
+    return ensemble.eval()
 
 
 def physical_estimate(model: StateEstimator, image: Tensor, mean: Tensor, std: Tensor,

@@ -95,9 +95,11 @@ def environment_state_summary(config) -> str:
         from lerobot_saivla.estimator import estimator_from_spec
 
         size = sum(p.numel() for p in estimator_from_spec(spec).parameters())
+        members = spec.get("members", 1)
+        what = "a frozen StateEstimator" if members == 1 else f"an ensemble of {members} frozen StateEstimators"
         return (
             f"read from the {spec['image_key'].split('.')[-1]} view ({'x'.join(map(str, spec['image_size']))}) by "
-            f"a frozen StateEstimator ({size / 1e3:.0f} k parameters, spatial soft-argmax): no privileged input"
+            f"{what} ({size / 1e3:.0f} k parameters, spatial soft-argmax): no privileged input"
         )
     if OBS_ENV_STATE in (config.input_features or {}):
         return "the env's privileged `observation.environment_state` (object pose and goal) as an input"

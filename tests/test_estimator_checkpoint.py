@@ -20,6 +20,7 @@ pytestmark = pytest.mark.integration
 BIN = Path(sys.executable).parent
 R1 = Path("pretrained/ladder-r1-pose-ee-anneal/pretrained_model")
 ESTIMATOR = Path("pretrained/pose-estimator-ee-64v-reach/estimator.safetensors")
+OTHER_ESTIMATOR = Path("pretrained/pose-estimator-ee-64v/estimator.safetensors")  # another training (no reach frames)
 
 
 def test_the_attached_checkpoint_acts_as_r1_told_the_estimate_without_the_state(tmp_path):
@@ -68,6 +69,46 @@ def test_the_attached_checkpoint_acts_as_r1_told_the_estimate_without_the_state(
     env.close()
     assert max(gaps) < 1e-5  # the same policy, told the same state
     assert max(truth_gaps) > 1e-3  # and that state is the estimate, not the truth
+
+
+def test_attaching_two_estimators_reads_their_mean_estimate(tmp_path):
+    """`--estimator A B`: the checkpoint holds both (an `EstimatorEnsemble`), and its environment state, in physical
+    units, is the mean of the two estimators' readings of the same view (its object quaternion made a unit one)."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.estimator import to_batch
+    from lerobot_saivla.model_card import render_model_card
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+
+    out = tmp_path / "ensemble"
+    result = subprocess.run([str(BIN / "saivla"), "attach-estimator", str(R1), "--estimator", str(ESTIMATOR),
+                             str(OTHER_ESTIMATOR), "--output-dir", str(out)], capture_output=True, text=True,
+                            timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert json.loads((out / "config.json").read_text())["environment_state_estimator"]["members"] == 2
+    card = render_model_card(PreTrainedConfig.from_pretrained(out), None, training_command="lerobot-train ...")
+    assert "by an ensemble of 2 frozen StateEstimators (292 k parameters" in card.content
+
+    env = SaiVLABimanualEnv("put_in_pot", 0, 64, 64, environment_state=True, action_mode="end_effector")
+    observation, _ = env.reset(seed=5)
+    env.close()
+    view = to_batch(observation["pixels"]["main"][None])  # (1, 3, 64, 64)
+    readings = [_reading(file, view) for file in (ESTIMATOR, OTHER_ESTIMATOR)]  # (1, 10) each, physical units
+    expected = (readings[0] + readings[1]) / 2
+    quaternion = expected[:, 3:7]
+    expected[:, 3:7] = quaternion / quaternion.norm(dim=-1, keepdim=True)
+    policy = SaiVLAPolicy.from_pretrained(out)
+    estimate = policy.estimated_env_state({"observation.images.main": view}, normalized=False)
+    torch.testing.assert_close(estimate, expected, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(readings[0], readings[1], atol=1e-3)  # two different estimators
+
+
+def _reading(file: Path, view: torch.Tensor) -> torch.Tensor:
+    from lerobot_saivla.estimator import load_estimator, physical_estimate
+
+    model, mean, std = load_estimator(file)
+    return physical_estimate(model, view, mean, std, None)
 
 
 def test_attach_refuses_what_it_cannot_attach(tmp_path):

@@ -55,6 +55,37 @@ def test_the_estimator_learns_where_a_square_is_and_refuses_other_views():
         StateEstimator((30, 32), 2)
 
 
+def test_an_ensemble_averages_its_members_readings_in_physical_units():
+    """Members with their own output normalizations: the ensemble's output, un-normalized with its `normalization()`,
+    is the mean of the members' physical readings; its spec round-trips through `estimator_from_spec`; members of
+    other widths and a bad ``members`` entry are refused."""
+    from lerobot_saivla.estimator import check_estimator_spec, ensemble_of, estimator_from_spec, estimator_spec
+
+    torch.manual_seed(0)
+    members = [(StateEstimator((32, 32), 3, channels=8, keypoints=4, hidden=16).eval(), torch.randn(3),
+                torch.rand(3) + 0.5) for _ in range(3)]  # fmt: skip
+    ensemble = ensemble_of(members)
+    image = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        expected = torch.stack([model(image) * std + mean for model, mean, std in members]).mean(dim=0)
+        mean, std = ensemble.normalization()
+        torch.testing.assert_close(ensemble(image) * std + mean, expected)
+    spec = estimator_spec(ensemble, "observation.images.main", None)
+    assert spec["members"] == 3 and spec["channels"] == 8 and spec["out_dim"] == 3
+    rebuilt = estimator_from_spec(spec)
+    rebuilt.load_state_dict(ensemble.state_dict())  # the same keys and shapes (member_mean / member_std included)
+    torch.testing.assert_close(rebuilt.eval()(image), ensemble(image).detach())
+    assert "members" not in estimator_spec(members[0][0], "observation.images.main", None)  # one stays one
+
+    other = (StateEstimator((32, 32), 3, channels=16, keypoints=4, hidden=16), torch.zeros(3), torch.ones(3))
+    with pytest.raises(ValueError, match="must share one architecture"):
+        ensemble_of([members[0], other])
+    with pytest.raises(ValueError, match=r"members must be an integer ≥ 2 .* got 1"):
+        check_estimator_spec({**spec, "members": 1})
+    with pytest.raises(ValueError, match=r"optionally \['members'\]"):
+        check_estimator_spec({**spec, "member": 2})
+
+
 @pytest.mark.integration
 def test_the_experiment_trains_on_the_video_frames_and_the_probe_tells_its_estimate(tmp_path):
     """experiments.pose_estimator on a recorded dataset: the frames it decodes from the videos are the ones
