@@ -55,19 +55,18 @@ import math
 import os
 import shutil
 import signal
-import statistics
 import subprocess
 import time
 from pathlib import Path
 
 from benchmarks.report import BIN, CPU_PRESET, EXPERIMENT_RESULTS, command_line, write_report
 from benchmarks.train_step import NEEDS_CACHE, VARIANTS
+from experiments.side_by_side import pooled, pooled_task_metrics
 from lerobot_saivla.utils.checkpoints import last_complete_checkpoint
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
               "SVT_LOG": "1"}  # fmt: skip
-PROGRESS_METRICS = ("closest_approach_median", "object_moved_median", "object_lifted_median", "intervention_rate")
 """Per-run metrics of `saivla eval` the report's progress table pools (what a policy at 0 % success has learnt)."""
 
 
@@ -509,11 +508,6 @@ def _plot_curve(rows: list[dict], path: Path) -> None:
     plt.close(figure)
 
 
-def pooled(values: list[float]) -> dict:
-    return {"mean": statistics.mean(values), "std": statistics.pstdev(values) if len(values) > 1 else 0.0,
-            "n": len(values)} if values else {"mean": float("nan"), "std": 0.0, "n": 0}  # fmt: skip
-
-
 def report(args, state: dict) -> None:
     from lerobot_saivla.eval.runner import format_mean_std
 
@@ -525,19 +519,8 @@ def report(args, state: dict) -> None:
     for task in first["tasks"]:
         for variant in args.variants:
             names = [name for name, v, _ in _runs(args) if v == variant]
-
-            def per_run(metric, names=names, task=task):  # every (seed, run) value (an older evaluation may lack one)
-                return [value[metric] for n in names for value in results[n]["tasks"][task]["runs"].values()
-                        if value.get(metric) is not None]  # fmt: skip
-
-            compute = results[names[0]]["compute"]
-            latency = {role: compute["latency"][role]["median_ms_per_call"] for role in ("cerebrum", "cerebellum")}
-            sr_cn = [results[n]["tasks"][task]["summary"]["sr_cn"]["mean"] for n in names]
-            row = {"task": task, "variant": _label(args, variant), "seeds": [state["runs"][n]["seed"] for n in names]}
-            for metric in ("success", "position_error_median", "jitter", "jerk", *PROGRESS_METRICS):
-                row[metric] = pooled(per_run(metric))
-            row["sr_cn"] = pooled([value for value in sr_cn if value == value])
-            row.update(f_fwd=compute["f_fwd"], f_eff=compute["f_eff"], latency_ms=latency)
+            row = {"task": task, "variant": _label(args, variant), "seeds": [state["runs"][n]["seed"] for n in names],
+                   **pooled_task_metrics([results[n] for n in names], task)}  # fmt: skip
             row["train_steps"] = [state["runs"][n].get("checkpoint_step") for n in names]
             rows.append(row)
     budget_line = ", ".join(f"{name}: step {r.get('checkpoint_step')} at {_checkpoint_cpu_min(r)} CPU-min "
