@@ -48,6 +48,21 @@ def pooled_task_metrics(results: list[dict], task: str) -> dict:
     return row
 
 
+def sample_stat(values: list[float]) -> dict:
+    """Mean ± sample std of ``values``, as `saivla eval` summarizes its runs."""
+    return {"mean": statistics.mean(values), "std": statistics.stdev(values) if len(values) > 1 else 0.0,
+            "n": len(values)}  # fmt: skip
+
+
+def evaluation_row(result: dict, task: str) -> dict:
+    """One evaluation's row for ``task``: its own summary over runs (mean ± sample std, the numbers of its
+    results.md) for every metric it has, SR_cn included, with the compute and latency of `pooled_task_metrics`."""
+    row = pooled_task_metrics([result], task)
+    summary = result["tasks"][task]["summary"]
+    row.update({metric: summary[metric] for metric in (*METRICS, *PROGRESS_METRICS, "sr_cn") if metric in summary})
+    return row
+
+
 def _protocol(result: dict) -> dict:
     """Tasks → (runs, episodes per run): what must match for two evaluations to be compared seed for seed."""
     return {task: (len(entry["runs"]), sorted({run["episodes"] for run in entry["runs"].values()}))
@@ -63,14 +78,14 @@ def side_by_side(evaluations: dict[str, dict], cpu_min: dict[str, float]) -> dic
             raise ValueError(f"{label!r} was evaluated on other tasks / runs × episodes than {first_label!r} "
                              f"({protocol} vs {first}): evaluate both with the same --tasks, --runs and "
                              "--episodes.")  # fmt: skip
-    rows = [{"task": task, "policy": label, "cpu_min": cpu_min.get(label), **pooled_task_metrics([result], task)}
+    rows = [{"task": task, "policy": label, "cpu_min": cpu_min.get(label), **evaluation_row(result, task)}
             for task in first for label, result in evaluations.items()]  # fmt: skip
     suites = {}
     for label, result in evaluations.items():
         for task, entry in result["tasks"].items():
             suite = task.split("/")[0]
             suites.setdefault(suite, {}).setdefault(label, []).extend(run["success"] for run in entry["runs"].values())
-    suite_rows = [{"suite": suite, "policy": label, "success": pooled(values)}
+    suite_rows = [{"suite": suite, "policy": label, "success": sample_stat(values)}
                   for suite, by_label in suites.items() for label, values in by_label.items()]  # fmt: skip
     return {"rows": rows, "suites": suite_rows, "protocol": {task: list(p) for task, p in first.items()}}
 
@@ -88,7 +103,8 @@ def to_markdown(name: str, report: dict, sources: dict[str, str]) -> str:
         "",
         f"Command: `{report['command']}`  ",
         "Evaluations: " + "; ".join(f"{label}: `{path}`" for label, path in sources.items()) + ".  ",
-        f"{runs} runs × {episodes[0]} episodes per task (the same seeds for every policy); mean ± std over runs. "
+        f"{runs} runs × {episodes[0]} episodes per task (the same seeds for every policy); mean ± sample std over "
+        "runs (per suite: over its tasks' runs). "
         "Jitter and jerk on the accepted joint targets; SR_cn = success per TFLOP/s of the policy's compute.",
         "",
         "| suite | policy | training CPU-min | success % |",

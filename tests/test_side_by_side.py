@@ -1,6 +1,7 @@
 """experiments/side_by_side.py: two `saivla eval` results in one table, per task and per suite, seed for seed."""
 
 import json
+import statistics
 
 import pytest
 
@@ -14,7 +15,9 @@ def _result(successes: dict[str, list[float]], jitter: float, gflop: float, epis
         runs = {str(r): {"success": s, "jitter": jitter, "jerk": 2.0, "position_error_median": 0.05,
                          "closest_approach_median": 0.01, "object_moved_median": 0.2, "object_lifted_median": 0.1,
                          "intervention_rate": 0.1, "episodes": episodes} for r, s in enumerate(per_run)}  # fmt: skip
-        tasks[task] = {"runs": runs, "summary": {"sr_cn": {"mean": sum(per_run) / len(per_run) / gflop}}}
+        summary = {"success": {"mean": statistics.mean(per_run), "std": statistics.stdev(per_run), "n": len(per_run)},
+                   "sr_cn": {"mean": statistics.mean(per_run) / gflop, "std": 0.5, "n": len(per_run)}}  # fmt: skip
+        tasks[task] = {"runs": runs, "summary": summary}
     compute = {
         "f_fwd": 1.0,
         "f_eff": 20.0,
@@ -32,10 +35,13 @@ def test_the_table_pools_each_policys_runs_per_task_and_per_suite(tmp_path):
     report = side_by_side({"saivla": saivla, "ACT": act}, {"saivla": 362.0, "ACT": 85.6})
     first = report["rows"][0]
     assert (first["task"], first["policy"], first["cpu_min"]) == ("put_in_pot/0", "saivla", 362.0)
-    assert first["success"]["mean"] == pytest.approx(0.5) and first["success"]["std"] == pytest.approx(0.1)
+    assert first["success"]["mean"] == pytest.approx(0.5)  # the evaluation's own summary: sample std over its runs
+    assert first["success"]["std"] == pytest.approx(statistics.stdev([0.4, 0.6])) and first["sr_cn"]["std"] == 0.5
+    assert first["jitter"] == {"mean": 0.01, "std": 0.0, "n": 2}  # a metric its summary lacks: pooled over the runs
     assert first["gflop_per_forward"] == pytest.approx(0.3) and first["latency_ms"]["cerebellum"] == 40.0
     suites = {(row["suite"], row["policy"]): row["success"] for row in report["suites"]}
     assert suites["put_in_pot", "saivla"]["mean"] == pytest.approx(0.35)  # 4 runs of 2 tasks
+    assert suites["put_in_pot", "saivla"]["std"] == pytest.approx(statistics.stdev([0.4, 0.6, 0.2, 0.2]))
     assert suites["put_in_pot", "saivla"]["n"] == 4 and suites["move_by_distance", "ACT"]["mean"] == 0.0
 
     for label, result in (("saivla", saivla), ("act", act)):
@@ -44,7 +50,7 @@ def test_the_table_pools_each_policys_runs_per_task_and_per_suite(tmp_path):
     main(["--eval", f"saivla={tmp_path / 'saivla'}", "--eval", f"ACT={tmp_path / 'act'}", "--cpu-min", "saivla=362",
           "--name", "pair", "--output-dir", str(tmp_path / "out")])  # fmt: skip
     markdown = (tmp_path / "out" / "pair.md").read_text()
-    assert "| put_in_pot | saivla | 362 | 35.0 ± 16.6 |" in markdown
+    assert "| put_in_pot | saivla | 362 | 35.0 ± 19.1 |" in markdown
     assert "| put_in_pot | ACT | – | 0.0 ± 0.0 |" in markdown
     assert "| put_in_pot/0 | ACT | 0.0 ± 0.0 | 5.00 ± 0.00 | 0.600 ± 0.000 |" in markdown
     assert json.loads((tmp_path / "out" / "pair.json").read_text())["sources"]["ACT"] == str(tmp_path / "act")
