@@ -196,12 +196,16 @@ def add_frames(frames: dict, extra: dict) -> None:
         frames[key] = np.concatenate([frames[key], extra[key]])
 
 
-def parse_task(text: str) -> tuple[str, int]:
-    """``SUITE:TASK`` → (suite, task id)."""
-    suite, _, task = text.partition(":")
-    if not suite or not task.isdigit():
-        raise SystemExit(f"--policy-tasks expects SUITE:TASK (e.g. put_in_pot:1), got {text!r}.")
-    return suite, int(task)
+def policy_tasks(specs: list[str]) -> list[tuple[str, int]]:
+    """``--policy-tasks`` (the project's task lists: ``put_in_pot:0,1,2``, a bare suite for all its tasks) → (suite,
+    task id) pairs."""
+    from lerobot_saivla.recording.generate import parse_task_list
+
+    try:
+        suites, _ = parse_task_list(specs)
+    except ValueError as error:
+        raise SystemExit(f"--policy-tasks: {error}") from None
+    return [(suite, task_id) for suite, ids in suites.items() for task_id in ids]
 
 
 def errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
@@ -249,7 +253,8 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--policy-path", default=None, help="A pose-given checkpoint, for --policy-episodes.")
     parser.add_argument("--policy-estimator", type=Path, default=None, help="The estimator it is told, a safetensors.")
-    parser.add_argument("--policy-tasks", nargs="+", default=None, help="SUITE:TASK ... (default: the dataset's).")
+    parser.add_argument("--policy-tasks", nargs="+", default=None,
+                        help="Task lists, e.g. put_in_pot:0,1,2 move_by_distance (default: the dataset's)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save-dir", type=Path, default=None, help="Write the estimator's weights and stats here.")
@@ -274,7 +279,7 @@ def main(argv: list[str] | None = None) -> dict:
         reach_cpu_s = time.process_time() - start
     if args.policy_episodes:
         start = time.process_time()
-        tasks = [parse_task(text) for text in args.policy_tasks or []] or sorted(
+        tasks = policy_tasks(args.policy_tasks or []) or sorted(
             {(e["suite"], int(e["task_id"])) for e in load_saivla_meta(args.dataset_root)["episodes"]}
         )
         closed_loop = policy_frames(tasks, tuple(frames["views"].shape[1:3]), args.policy_episodes, args.seed,

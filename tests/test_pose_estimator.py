@@ -183,5 +183,7 @@ def test_closed_loop_frames_are_labelled_by_the_sim_where_the_estimate_leads_the
     estimate = PoseEstimate(estimator)
     told = np.stack([estimate(view) for view in frames["views"]])
     assert not np.allclose(told, frames["state"], atol=1e-3)  # the label is the truth, not what the policy was told
-    with pytest.raises(SystemExit, match="expects SUITE:TASK"):
-        pose_estimator.parse_task("put_in_pot")
+    assert pose_estimator.policy_tasks(["put_in_pot:0,2", "move_by_distance:1"]) == [
+        ("put_in_pot", 0), ("put_in_pot", 2), ("move_by_distance", 1)]  # fmt: skip
+    with pytest.raises(SystemExit, match="--policy-tasks: Unknown suite 'put_in_pod'"):
+        pose_estimator.policy_tasks(["put_in_pod:1"])
