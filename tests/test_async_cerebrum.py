@@ -179,7 +179,7 @@ def test_the_success_only_rerun_refuses_without_a_matching_timing_report(tmp_pat
     from benchmarks.async_cerebrum import main
 
     args = ["--success-only", "--output-dir", str(tmp_path), "--success-checkpoint", str(tmp_path / "ckpt")]
-    with pytest.raises(SystemExit, match="needs the timing report .* run the full benchmark first"):
+    with pytest.raises(SystemExit, match=r"needs the timing report .* run the full benchmark first"):
         main(args)
     (tmp_path / "async_cerebrum.json").write_text(json.dumps({"fps": 10, "cerebrum_2b": {"call_s": 4.0}}))
     with pytest.raises(SystemExit, match="measured at 10 Hz, not --fps 20"):
