@@ -48,7 +48,8 @@ import sys
 from pathlib import Path
 
 from benchmarks.report import BIN, EXPERIMENT_RESULTS, command_line, write_report
-from experiments.train_budget import pooled, run_all
+from experiments.side_by_side import pooled
+from experiments.train_budget import run_all
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ARMS = ("start", "control", "dagger")  # the starting checkpoint, fine-tuned on the original / aggregated data
