@@ -64,7 +64,7 @@ def test_the_shipped_folder_is_a_hub_repo_with_the_projects_card():
     assert metadata["library_name"] == "lerobot" and "saivla" in metadata["tags"]
     assert "## Evaluation" in card and "| put_in_pot/0 |" in card and "5 run(s) × 10 episodes per task" in card
     assert "--config_path=configs/policy/saivla_cpu_fast.json" in card and "saivla attach-estimator" in card
-    assert "| Environment state | read from the main view (64x64) by an ensemble of 2 frozen StateEstimators" in card
+    assert "| Environment state | read from the main view (64x64) by a frozen StateEstimator" in card
     assert "--env.action_mode=end_effector" in card  # the lerobot-eval line it needs
     text = "".join(path.read_text() for path in SHIPPED_CHECKPOINT.glob("*.json")) + card
     assert "/work/" not in text and "/root/" not in text  # no machine paths shipped
