@@ -16,9 +16,9 @@ A point is ``SERIES=SOURCE[@CPU_MINUTES]``; SOURCE is one of what this project's
 - an `experiments.train_budget` learning curve (``<name>_curve.json``: every row, the included ones too, is a point
   of the series, at its own CPU-minutes).
 
-Per suite, success is the mean over its tasks' evaluation runs. ``--compare A B`` tabulates, at each of B's points,
-A's last point measured at no more CPU-minutes (what A's curve had reached with that compute), and both series' last
-points. Writes ``<name>.md``, ``<name>.json`` and ``<name>.png``.
+Per suite, success is the mean over its tasks' evaluation runs. ``--compare A B`` (repeatable) tabulates, at each of
+B's points, A's last point measured at no more CPU-minutes (what A's curve had reached with that compute), and both
+series' last points. Writes ``<name>.md``, ``<name>.json`` and ``<name>.png``.
 """
 
 from __future__ import annotations
@@ -165,13 +165,13 @@ def to_markdown(name: str, report: dict) -> str:
     for row in sorted(report["rows"], key=lambda r: (r["suite"], r["series"], r["cpu_min"])):
         lines.append(f"| {row['suite']} | {row['series']} | {row['cpu_min']:.1f} | "
                      f"{_percent(row['success']['mean'])} | {row['success']['n']} | `{row['source']}` |")  # fmt: skip
-    if report["comparison"]:
-        first, second = report["compare"]
+    for comparison in report["comparisons"]:
+        first, second = comparison["series"]
         lines += ["", f"{first} against {second}: at each of {second}'s points, {first}'s last point measured at no "
                   f"more CPU-minutes; then both series' last points.", "",
                   f"| suite | at | CPU-min | {second} % | {first} % | {first} CPU-min |",
                   "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
-        for row in report["comparison"]:
+        for row in comparison["rows"]:
             minutes = row[f"{first} CPU-min"]
             lines.append(f"| {row['suite']} | {row['at']} | {row['cpu_min']:.1f} | {_percent(row[second])} | "
                          f"{_percent(row[first])} | {'–' if minutes is None else f'{minutes:.1f}'} |")  # fmt: skip
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--point", action="append", required=True, metavar="SERIES=SOURCE[@CPU_MIN]",
                         help="One evaluated checkpoint (or a whole learning curve) of a labelled series.")  # fmt: skip
-    parser.add_argument("--compare", nargs=2, metavar=("A", "B"),
+    parser.add_argument("--compare", nargs=2, action="append", default=[], metavar=("A", "B"),
                         help="Tabulate series A at each of series B's CPU-minutes, and both last points.")  # fmt: skip
     parser.add_argument("--name", default="learning_curves")
     parser.add_argument("--output-dir", type=Path, default=EXPERIMENT_RESULTS)
@@ -199,11 +199,11 @@ def main(argv: list[str] | None = None) -> None:
         except ValueError as error:
             raise SystemExit(str(error)) from None
     names = set(row["series"] for row in rows)
-    if args.compare and not set(args.compare) <= names:
-        raise SystemExit(f"--compare names {sorted(set(args.compare) - names)}, which no --point labels "
-                         f"({sorted(names)}).")  # fmt: skip
-    report = {"command": command_line(), "rows": rows, "compare": args.compare,
-              "comparison": compare(rows, *args.compare) if args.compare else []}  # fmt: skip
+    unknown = sorted({name for pair in args.compare for name in pair} - names)
+    if unknown:
+        raise SystemExit(f"--compare names {unknown}, which no --point labels ({sorted(names)}).")
+    report = {"command": command_line(), "rows": rows,
+              "comparisons": [{"series": pair, "rows": compare(rows, *pair)} for pair in args.compare]}  # fmt: skip
     write_report(args.output_dir, args.name, report, to_markdown(args.name, report))
     plot(rows, args.output_dir / f"{args.name}.png")
 
