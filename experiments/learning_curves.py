@@ -28,6 +28,7 @@ import json
 from pathlib import Path
 
 from benchmarks.report import EXPERIMENT_RESULTS, command_line, write_report
+from lerobot_saivla.utils.io import atomic_write
 
 
 def _suite(task: str) -> str:
@@ -107,14 +108,17 @@ def load_points(series: str, source: str) -> list[dict]:
             for suite, success in by_suite.items()]  # fmt: skip
 
 
+def _points(rows: list[dict], suite: str, series: str) -> list[dict]:
+    """``series``' points on ``suite``, cheapest first."""
+    return sorted((r for r in rows if r["suite"] == suite and r["series"] == series), key=lambda r: r["cpu_min"])
+
+
 def compare(rows: list[dict], first: str, second: str) -> list[dict]:
     """At each of ``second``'s points (per suite): ``first``'s last point at no more CPU-minutes, and both series'
     last points (a None where ``first`` has no point that cheap)."""
     out = []
     for suite in dict.fromkeys(row["suite"] for row in rows):
-        mine = sorted((r for r in rows if r["suite"] == suite and r["series"] == first), key=lambda r: r["cpu_min"])
-        theirs = sorted((r for r in rows if r["suite"] == suite and r["series"] == second),
-                        key=lambda r: r["cpu_min"])  # fmt: skip
+        mine, theirs = _points(rows, suite, first), _points(rows, suite, second)
         if not mine or not theirs:
             continue
         for point in theirs:
@@ -139,16 +143,13 @@ def plot(rows: list[dict], path: Path) -> None:
     figure, axes = plt.subplots(1, len(suites), figsize=(5.5 * len(suites), 3.8), squeeze=False)
     for axis, suite in zip(axes[0], suites, strict=True):
         for series in dict.fromkeys(row["series"] for row in rows):
-            points = sorted((r for r in rows if r["suite"] == suite and r["series"] == series),
-                            key=lambda r: r["cpu_min"])  # fmt: skip
+            points = _points(rows, suite, series)
             axis.plot([r["cpu_min"] for r in points], [100 * r["success"]["mean"] for r in points], "o-",
                       label=series)  # fmt: skip
         axis.set(title=suite, xlabel="training CPU-minutes", ylabel="success %", ylim=(-3, 103))
         axis.legend(fontsize=7)
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path.with_suffix(".tmp.png"), dpi=100)
-    path.with_suffix(".tmp.png").replace(path)
+    atomic_write(path, lambda file: figure.savefig(file, format="png", dpi=100), binary=True)
     plt.close(figure)
 
 
