@@ -50,6 +50,7 @@ from pathlib import Path
 from benchmarks.report import BIN, EXPERIMENT_RESULTS, command_line, write_report
 from experiments.side_by_side import pooled
 from experiments.train_budget import run_all
+from lerobot_saivla.utils.io import atomic_savefig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ARMS = ("start", "control", "dagger")  # the starting checkpoint, fine-tuned on the original / aggregated data
@@ -218,7 +219,7 @@ def plot(path: Path, rows: list[dict]) -> None:
         axis.set_title(suite)
         axis.set_ylabel("closest approach, cm (lower: nearer)")
     figure.tight_layout()
-    figure.savefig(path, dpi=100)
+    atomic_savefig(figure, path, dpi=100)
     plt.close(figure)
 
 

@@ -25,6 +25,7 @@ import json
 from pathlib import Path
 
 from benchmarks.report import EXPERIMENT_RESULTS, command_line, write_report
+from lerobot_saivla.utils.io import atomic_savefig
 
 METRICS = ("success", "closest_approach_median", "object_moved_median", "jitter")
 SERIES = (  # (arms, x shift, style) of the plot's series
@@ -144,7 +145,7 @@ def plot(path: Path, rows: list[dict]) -> None:
         axis.set_xticks(sorted({r["round"] for r in rows}))
         axis.legend(fontsize=7)
     figure.tight_layout()
-    figure.savefig(path, dpi=100)
+    atomic_savefig(figure, path, dpi=100)
     plt.close(figure)
 
 

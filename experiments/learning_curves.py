@@ -28,7 +28,7 @@ import json
 from pathlib import Path
 
 from benchmarks.report import EXPERIMENT_RESULTS, command_line, write_report
-from lerobot_saivla.utils.io import atomic_write
+from lerobot_saivla.utils.io import atomic_savefig
 
 
 def _suite(task: str) -> str:
@@ -149,7 +149,7 @@ def plot(rows: list[dict], path: Path) -> None:
         axis.set(title=suite, xlabel="training CPU-minutes", ylabel="success %", ylim=(-3, 103))
         axis.legend(fontsize=7)
     figure.tight_layout()
-    atomic_write(path, lambda file: figure.savefig(file, format="png", dpi=100), binary=True)
+    atomic_savefig(figure, path, dpi=100)
     plt.close(figure)
 
 

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import EXPERIMENT_RESULTS, command_line, write_report
+from lerobot_saivla.utils.io import atomic_savefig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -132,10 +133,8 @@ def plot(rows: list[dict], tasks: list[tuple[str, int]], path: Path) -> None:
         axis.set_ylim(bottom=0)
     axes[0][0].legend()
     figure.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    figure.savefig(tmp, dpi=110)
+    atomic_savefig(figure, path, dpi=110)
     plt.close(figure)
-    tmp.replace(path)
 
 
 def main() -> None:

@@ -63,6 +63,7 @@ from benchmarks.report import BIN, CPU_PRESET, EXPERIMENT_RESULTS, command_line,
 from benchmarks.train_step import NEEDS_CACHE, VARIANTS
 from experiments.side_by_side import pooled, pooled_task_metrics
 from lerobot_saivla.utils.checkpoints import last_complete_checkpoint
+from lerobot_saivla.utils.io import atomic_savefig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled",
@@ -502,9 +503,7 @@ def _plot_curve(rows: list[dict], path: Path) -> None:
         axes[-1, column].set(xlabel="training CPU-minutes")
         axes[0, column].legend()
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path.with_suffix(".tmp.png"), dpi=100)
-    path.with_suffix(".tmp.png").replace(path)
+    atomic_savefig(figure, path, dpi=100)
     plt.close(figure)
 
 

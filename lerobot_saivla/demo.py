@@ -34,7 +34,7 @@ from lerobot_saivla.configuration_saivla import load_policy_preset, preset_path
 from lerobot_saivla.eval.runner import EvalConfig, evaluate, format_mean_std, write_reports
 from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset, parse_task_list
 from lerobot_saivla.utils.checkpoints import last_complete_checkpoint
-from lerobot_saivla.utils.io import atomic_write, atomic_write_json
+from lerobot_saivla.utils.io import atomic_savefig, atomic_write, atomic_write_json
 
 STATE_FILE = "demo_state.json"
 REPORT_JSON = "report.json"
@@ -512,7 +512,7 @@ def plot_losses(losses: list[tuple[int, float]], path: Path) -> None:
     axis.set_title("Stage-B training loss (lerobot-train)")
     axis.grid(alpha=0.3)
     figure.tight_layout()
-    figure.savefig(path, dpi=100)
+    atomic_savefig(figure, path, dpi=100)
     plt.close(figure)
 
 

@@ -42,7 +42,7 @@ from lerobot_saivla.eval.runner import (
 )
 from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS
 from lerobot_saivla.rollout import run_episodes
-from lerobot_saivla.utils.io import atomic_write_json
+from lerobot_saivla.utils.io import atomic_savefig, atomic_write_json
 
 ERROR_KEYS = ("position_error", "pot_distance", "fold_error")  # the task's error in info, whichever it reports
 
@@ -363,5 +363,5 @@ def plot_log(log: list[dict], path: Path) -> None:
         axis.set_xlabel("iteration")
         axis.grid(alpha=0.3)
     figure.tight_layout()
-    figure.savefig(path, dpi=90)
+    atomic_savefig(figure, path, dpi=90)
     plt.close(figure)

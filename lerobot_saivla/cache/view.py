@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_saivla.cache.store import MANIFEST, read_manifest
+from lerobot_saivla.utils.io import atomic_savefig
 
 
 def view_cache(cache_dir: str | Path, output: str | Path, samples: int = 4, seed: int = 0) -> Path:
@@ -45,7 +46,6 @@ def view_cache(cache_dir: str | Path, output: str | Path, samples: int = 4, seed
         axes[1, column].set(title="PCA of tokens", xlabel="PC 1", ylabel="PC 2")
     figure.suptitle(f"{manifest['big_brain_id']} features of {manifest['dataset_id']} ({manifest['prompt_id']})")
     figure.tight_layout()
-    output.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(output, dpi=80)
+    atomic_savefig(figure, output, dpi=80)
     plt.close(figure)
     return output

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from lerobot_saivla.eval.runner import EvalConfig, evaluate
-from lerobot_saivla.utils.io import atomic_write, atomic_write_json
+from lerobot_saivla.utils.io import atomic_savefig, atomic_write, atomic_write_json
 
 # Stability controls off: no hysteresis memory, no EMA, no entropy cap (the entropy of 3 classes never exceeds
 # ln 3), and no return-to-zero margin (None: the paper's literal hysteresis).
@@ -188,5 +188,5 @@ def write_ablation_report(output_dir: Path, report: dict) -> None:
                       yerr=[scale * r[metric]["std"] for r in report["rows"]], marker="o", capsize=3)  # fmt: skip
         axis.set(xlabel=factor, ylabel=name, title=f"{name} vs {factor}")
     figure.tight_layout()
-    figure.savefig(output_dir / f"ablation_{factor}.png", dpi=80)
+    atomic_savefig(figure, output_dir / f"ablation_{factor}.png", dpi=80)
     plt.close(figure)

@@ -37,7 +37,7 @@ from lerobot_saivla.eval.showcase import FIRST_SUCCESS_FILE, EpisodeRecorder, sa
 from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS, STATE_NAMES, action_mode_of
 from lerobot_saivla.roi import ROI_BOXES_KEY, ROI_CONFIDENCE_KEY, ROI_VISIBILITY_KEY
 from lerobot_saivla.rollout import run_episodes, stack_observations
-from lerobot_saivla.utils.io import atomic_write, atomic_write_json
+from lerobot_saivla.utils.io import atomic_savefig, atomic_write, atomic_write_json
 from lerobot_saivla.utils.locks import exclusive_writer
 
 logger = logging.getLogger(__name__)
@@ -668,14 +668,14 @@ def plot_results(output_dir: Path, results: dict) -> None:
     for axis in axes:
         axis.tick_params(axis="x", rotation=30)
     figure.tight_layout()
-    figure.savefig(output_dir / "success.png", dpi=80)
+    atomic_savefig(figure, output_dir / "success.png", dpi=80)
     plt.close(figure)
 
     figure, axis = plt.subplots(figsize=(5, 3.5))
     axis.hist(results["jitter_per_episode"], bins=20, color="C1")
     axis.set(xlabel="jitter rate (sign flips per step and joint)", ylabel="episodes")
     figure.tight_layout()
-    figure.savefig(output_dir / "jitter_hist.png", dpi=80)
+    atomic_savefig(figure, output_dir / "jitter_hist.png", dpi=80)
     plt.close(figure)
 
     compute = results["compute"]
@@ -695,5 +695,5 @@ def plot_results(output_dir: Path, results: dict) -> None:
     axes[1].bar(labels, per_step, color=["C4", "C0"][: len(labels)])
     axes[1].set(ylabel="ms per control step", title="amortized per control step")
     figure.tight_layout()
-    figure.savefig(output_dir / "latency.png", dpi=80)
+    atomic_savefig(figure, output_dir / "latency.png", dpi=80)
     plt.close(figure)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_saivla.envs.rerun_view import save_episode_recording
-from lerobot_saivla.utils.io import atomic_write_json
+from lerobot_saivla.utils.io import atomic_savefig, atomic_write_json
 
 FIRST_SUCCESS_FILE = "first_success.json"
 STRIP_FILE = "first_success.png"
@@ -67,9 +67,7 @@ def save_image_strip(frames: list[np.ndarray], path: str | Path, title: str, cou
         axis.axis("off")
     figure.suptitle(title, fontsize=10)
     figure.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100)
+    path = atomic_savefig(figure, path, dpi=100)
     plt.close(figure)
     return path
 

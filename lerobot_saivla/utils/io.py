@@ -50,6 +50,14 @@ def atomic_write(path: Path, write: Callable[[IO], None], binary: bool = False) 
         raise
 
 
+def atomic_savefig(figure: Any, path: Path, dpi: int = 100) -> Path:
+    """Save a matplotlib ``figure`` as PNG at ``path`` atomically (`atomic_write`): a plot being rewritten by a
+    killed run is the old plot or the new one, never a truncated PNG. Returns ``path``."""
+    path = Path(path)
+    atomic_write(path, lambda file: figure.savefig(file, format="png", dpi=dpi), binary=True)
+    return path
+
+
 def atomic_write_json(path: Path, payload: dict) -> None:
     """Write ``payload`` as JSON to ``path`` atomically (`atomic_write`)."""
     atomic_write(path, lambda file: json.dump(jsonable(payload), file, indent=2))
