@@ -1,0 +1,63 @@
+"""The committed campaign checkpoint `pretrained/ladder-r1-scratch-goal-offset/` (R1 trained from step 0 with the goal
+offset, docs/experiments.md "R1 from the start with the goal offset, on the move-heavy set"): a whole
+`lerobot-train` checkpoint a fresh machine can continue (optimizer, scheduler and RNG state, no machine paths) that
+drives the sim."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+CHECKPOINT = Path("pretrained/ladder-r1-scratch-goal-offset")
+STEP = 7250
+
+
+def test_the_checkpoint_is_a_whole_training_state_without_machine_paths():
+    from safetensors.torch import load_file
+
+    model_dir, state_dir = CHECKPOINT / "pretrained_model", CHECKPOINT / "training_state"
+    size = sum(path.stat().st_size for path in CHECKPOINT.rglob("*") if path.is_file())
+    assert size <= 25e6, f"{size / 1e6:.1f} MB: committed checkpoints stay <= 25 MB"
+    config = json.loads((model_dir / "config.json").read_text())
+    assert config["use_environment_state"] and config["env_state_goal_offset"]
+    assert config["cerebrum_cache"] is None
+    train = json.loads((model_dir / "train_config.json").read_text())
+    assert train["dataset"]["root"] == "data/ee_64v_move150" and not train["output_dir"].startswith("/")
+    for path in CHECKPOINT.rglob("*.json"):
+        assert "/work/" not in path.read_text() and "/root/" not in path.read_text(), path
+
+    assert json.loads((state_dir / "training_step.json").read_text())["step"] == STEP
+    assert json.loads((state_dir / "scheduler_state.json").read_text())["last_epoch"] == STEP
+    weights = load_file(str(model_dir / "model.safetensors"))
+    optimizer = load_file(str(state_dir / "optimizer_state.safetensors"))
+    moments = {key.split("/")[1] for key in optimizer if key.endswith("/exp_avg")}
+    trainable = [key for key in weights if key.startswith(("pons.", "cerebellum."))]  # the Cerebrum is not saved
+    assert len(moments) == len(trainable) > 0  # one AdamW moment pair per trained tensor: the run can resume
+    assert all(np.isfinite(tensor.float().numpy()).all() for tensor in optimizer.values())
+
+
+@pytest.mark.integration
+def test_the_checkpoint_drives_the_sim_told_the_pose():
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.eval.runner import PolicyDriver
+
+    driver = PolicyDriver(CHECKPOINT / "pretrained_model", "move_by_distance", (64, 64))
+    env = SaiVLABimanualEnv("move_by_distance", 0, 64, 64, environment_state=True, action_mode="end_effector")
+    observation, _ = env.reset(seed=1)
+    driver.reset()
+    start = observation["agent_pos"].copy()
+    actions = []
+    for _ in range(25):  # two chunks (K = 20)
+        action = driver.act(env, observation)
+        actions.append(action)
+        observation, *_ = env.step(action)
+    env.close()
+    actions = np.stack(actions)
+    assert actions.shape == (25, env.action_space.shape[0]) and np.isfinite(actions).all()
+    assert np.abs(observation["agent_pos"] - start).max() > 1e-3  # it moves the arms
