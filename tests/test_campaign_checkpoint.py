@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.test_readme import MACHINE_PATH  # the project's one definition of a machine path
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 CHECKPOINT = Path("pretrained/ladder-r1-scratch-goal-offset")
@@ -30,7 +32,7 @@ def test_the_checkpoint_is_a_whole_training_state_without_machine_paths():
     train = json.loads((model_dir / "train_config.json").read_text())
     assert train["dataset"]["root"] == "data/ee_64v_move150" and not train["output_dir"].startswith("/")
     for path in CHECKPOINT.rglob("*.json"):
-        assert "/work/" not in path.read_text() and "/root/" not in path.read_text(), path
+        assert not MACHINE_PATH.search(path.read_text()), path
 
     assert json.loads((state_dir / "training_step.json").read_text())["step"] == STEP
     assert json.loads((state_dir / "scheduler_state.json").read_text())["last_epoch"] == STEP
