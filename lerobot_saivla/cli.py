@@ -521,6 +521,39 @@ def _run_resume_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_export_checkpoint_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "export-checkpoint",
+        help="Copy a lerobot-train checkpoint without machine paths, to commit it and continue the run elsewhere.",
+        description="CHECKPOINT (a run's checkpoints/<step> folder) → DESTINATION with the same pretrained_model/ "
+        "and training_state/, whose JSON paths under --base become relative to it and whose other machine paths and "
+        "Stage-A cache path become null (printed). Continue it on another machine with lerobot-train "
+        "--config_path=DESTINATION/pretrained_model/train_config.json --resume=true --policy.cerebrum_cache=CACHE "
+        "(and --output_dir if it was cleared), or warm-start from DESTINATION/pretrained_model.",
+    )
+    parser.add_argument("checkpoint", type=Path, help="The checkpoints/<step> folder (or checkpoints/last).")
+    parser.add_argument("destination", type=Path, help="Where to write it (must not exist).")
+    parser.add_argument("--base", type=Path, default=Path("."),
+                        help="Paths under it are kept, relative to it (default: the current folder).")  # fmt: skip
+    parser.add_argument("--weights-only", action="store_true",
+                        help="Leave out training_state/ (a finished schedule: nothing to resume).")  # fmt: skip
+    parser.add_argument("--weights-dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+                        help="Weights' dtype on disk (bf16 / fp16: half the size; loaded as float32).")  # fmt: skip
+    parser.set_defaults(handler=_run_export_checkpoint)
+
+
+def _run_export_checkpoint(args: argparse.Namespace) -> int:
+    from lerobot_saivla.utils.checkpoints import export_checkpoint
+
+    cleared = export_checkpoint(args.checkpoint, args.destination, args.base, not args.weights_only,
+                                args.weights_dtype)  # fmt: skip
+    size = sum(path.stat().st_size for path in args.destination.rglob("*") if path.is_file())
+    print(f"Wrote {args.destination} ({size / 1e6:.1f} MB) from {args.checkpoint}.")
+    if cleared:
+        print("Cleared (machine paths; set them when resuming): " + ", ".join(cleared))
+    return 0
+
+
 def _add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "serve",
@@ -592,6 +625,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_publish_parser(subparsers)
     _add_meta_parser(subparsers)
     _add_resume_train_parser(subparsers)
+    _add_export_checkpoint_parser(subparsers)
     _add_serve_parser(subparsers)
     _add_attach_estimator_parser(subparsers)
     return parser

@@ -28,9 +28,9 @@ def _policy_flags() -> list[str]:
     return flags
 
 
-def _run(args: list[str]) -> subprocess.CompletedProcess:
+def _run(args: list[str], cwd: Path | None = None) -> subprocess.CompletedProcess:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    result = subprocess.run([LEROBOT_TRAIN, *args], capture_output=True, text=True, timeout=900, env=env)
+    result = subprocess.run([LEROBOT_TRAIN, *args], capture_output=True, text=True, timeout=900, env=env, cwd=cwd)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
     return result
 
@@ -85,6 +85,25 @@ def test_resume_continues_from_the_checkpoint(trained):
     assert "Resuming" in result.stdout + result.stderr
     assert (output / "checkpoints" / "000006").is_dir()
     assert _optimizer_step(output / "checkpoints" / "000006") == 6
+
+
+def test_an_exported_checkpoint_resumes_on_another_machine(trained, tmp_path):
+    """`saivla export-checkpoint` → a folder without the first machine's paths that `lerobot-train --resume`
+    continues elsewhere: the dataset at the same relative path, a new output folder, the optimizer's step kept."""
+    import shutil
+
+    from lerobot_saivla.utils.checkpoints import export_checkpoint
+
+    base, output = trained
+    other = tmp_path / "other_machine"
+    shutil.copytree(base / "dataset", other / "dataset")
+    export_checkpoint(output / "checkpoints" / "000004", other / "pretrained" / "run", base=base)
+    train_config = other / "pretrained" / "run" / "pretrained_model" / "train_config.json"
+    assert json.loads(train_config.read_text())["dataset"]["root"] == "dataset"
+    config_path = train_config.relative_to(other)
+    result = _run([f"--config_path={config_path}", "--resume=true", "--output_dir=run", "--steps=6"], cwd=other)
+    assert "Resuming" in result.stdout + result.stderr
+    assert _optimizer_step(other / "run" / "checkpoints" / "000006") == 6
 
 
 def _load_like_lerobot_eval(model_dir: Path, dataset_root: Path):
