@@ -300,6 +300,10 @@ class Cerebellum(nn.Module):
         query_layout: "per_dimension" (paper): K·D queries q_kj read out by the shared 3-way `ParaCATHead`;
             "per_step": K queries q_k read out by a D×3 `ParaCATStepHead`.
         probe_dim: width of the auxiliary probe of the visual tokens (`AttentionReadout`, training only; 0: none).
+        query_conditioning: also add an MLP of the robot and environment state (B, S + E) to every action query
+            (our addition, not the paper's): the numbers reach each query directly, as in a state MLP, not only
+            through attention to their tokens. Its last layer starts at zero, so turning it on changes nothing until
+            it is trained.
     """
 
     def __init__(
@@ -325,6 +329,7 @@ class Cerebellum(nn.Module):
         env_state_dim: int = 0,
         query_layout: str = "per_dimension",
         probe_dim: int = 0,
+        query_conditioning: bool = False,
     ) -> None:
         super().__init__()
         if query_layout not in ("per_dimension", "per_step"):
@@ -352,6 +357,15 @@ class Cerebellum(nn.Module):
         if num_rois:  # wrist ROIs (paper §ROI): shared ViT, own modality, main-view tokens cross-attend to them
             self.roi_fusion = ROIFusion(dim_model, n_heads, num_rois, attention_dropout)
         self.visual_probe = AttentionReadout(dim_model, probe_dim) if probe_dim else None
+        self.query_conditioning = None
+        if query_conditioning:
+            if not state_dim + env_state_dim:
+                raise ValueError("query_conditioning needs a robot state or an environment state (both widths are 0).")
+            self.query_conditioning = nn.Sequential(
+                nn.Linear(state_dim + env_state_dim, dim_model), nn.GELU(), nn.Linear(dim_model, dim_model)
+            )
+            nn.init.zeros_(self.query_conditioning[-1].weight)  # starts as the policy without it
+            nn.init.zeros_(self.query_conditioning[-1].bias)
 
     def _modality(self, name: str) -> Tensor:
         return self.modality_embeddings[MODALITIES.index(name)]
@@ -385,19 +399,31 @@ class Cerebellum(nn.Module):
             raise ValueError("probe=True needs a Cerebellum built with probe_dim > 0.")
         *prefix, visual = self._prefix(context, views, text, state, rois, roi_confidence, env_state)
         steps = torch.arange(self.chunk_size, device=context.device)
+        condition = self._query_condition(state, env_state)  # (B, 1, d) or 0
         if self.per_step:  # one query per step: its rotary position is the step k
             queries = self.action_queries + self._modality("action")  # (K, d)
-            z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), steps)  # (B, K, d)
+            z = self.decode_queries(prefix, (queries[None] + condition).expand(batch, -1, -1), steps)  # (B, K, d)
             logits = self.head(z)  # (B, K, D, 3)
         else:
             queries = (self.action_queries + self._modality("action")).flatten(0, 1)  # (K * D, d)
             query_steps = steps.repeat_interleave(self.action_dim)  # q_kj at the rotary position of its step k
-            z = self.decode_queries(prefix, queries[None].expand(batch, -1, -1), query_steps)  # (B, K * D, d)
+            z = self.decode_queries(prefix, (queries[None] + condition).expand(batch, -1, -1), query_steps)
             logits = self.head(z.view(batch, self.chunk_size, self.action_dim, -1))  # (B, K, D, 3)
         if not probe:
             return logits
         tokens, _, mask = prefix
         return logits, self.visual_probe(tokens[:, visual], mask[:, visual])
+
+    def _query_condition(self, state: Tensor | None, env_state: Tensor | None) -> Tensor | float:
+        """`query_conditioning`'s (B, 1, d) offset of every action query from the robot and environment state
+        (0.0 without it)."""
+        if self.query_conditioning is None:
+            return 0.0
+        inputs = [x for x, projection in ((state, self.state_projection), (env_state, self.env_state_projection))
+                  if projection is not None]  # fmt: skip
+        if any(x is None for x in inputs):
+            raise ValueError("This Cerebellum's action queries read the state (query_conditioning): pass it.")
+        return self.query_conditioning(torch.cat(inputs, dim=-1))[:, None]
 
     def decode_queries(self, prefix: tuple[Tensor, Tensor, Tensor], queries: Tensor, query_positions: Tensor) -> Tensor:
         """Run the blocks over the observation prefix (`observation_prefix`) followed by ``queries`` (B, Q, d) at

@@ -99,6 +99,10 @@ class SaiVLAConfig(PreTrainedConfig):
             carry's direction as one input instead of a difference of two normalized ones. A checkpoint trained
             without it warm-starts with it (`--policy.path`): the token's projection grows by zero columns, so the
             loaded policy acts as before its first step.
+        query_state_conditioning: also add an MLP of the robot state and environment state to every action query
+            (our addition): the numbers reach each query directly, as in R0's state MLP, not only through attention
+            to their two tokens. Its last layer starts at zero; a checkpoint trained without it warm-starts with it
+            unchanged until its first step.
         environment_state_estimator: read the environment state from a camera instead of the dataset or env: the
             architecture of a `estimator.StateEstimator` (``estimator.estimator_spec``: camera key, view size, output
             width, widths, the quaternion's slice) whose weights live in the checkpoint (our addition, not in the
@@ -257,6 +261,7 @@ class SaiVLAConfig(PreTrainedConfig):
     use_roi: bool = True  # two geometry-tied wrist ROIs when calibration exists (ablation A2: off)
     use_environment_state: bool = True  # read observation.environment_state when the dataset has it
     env_state_goal_offset: bool = False  # the env-state token also reads goal − object (dm)
+    query_state_conditioning: bool = False  # every action query also reads an MLP of the state(s)
     environment_state_estimator: dict[str, Any] | None = None  # the env state read from a camera (attach-estimator)
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
     roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved

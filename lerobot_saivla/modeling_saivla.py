@@ -220,6 +220,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             env_state_dim=self.env_state_dim + (GOAL_OFFSET_DIMS if config.env_state_goal_offset else 0),
             query_layout=config.action_query_layout,
             probe_dim=OBJECT_POSITION_DIMS if config.aux_object_position_weight > 0 else 0,
+            query_conditioning=config.query_state_conditioning,
         )
         # Frozen helpers live outside the module tree (not in state_dict); see `_apply` and `train`.
         self._frozen: dict[str, nn.Module] = {}
@@ -426,7 +427,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
         """The stored tensors grown, function-preserving, to this policy's options when it turns on one the checkpoint
         was trained without (a warm start through `--policy.path`): `env_state_goal_offset` appends zero columns to
         the environment-state projection (the new input starts unread), `aux_object_position_weight` keeps the new
-        probe's initialisation (it never acts). None when the checkpoint already fits (the plain strict load)."""
+        probe's initialisation (it never acts), `query_state_conditioning` keeps the new MLP's (its last layer is zero).
+        None when the checkpoint already fits (the plain strict load)."""
         from safetensors import safe_open
 
         own = self.state_dict()
@@ -440,7 +442,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 and stored_file.get_slice(projection).get_shape()[1] + GOAL_OFFSET_DIMS == own[projection].shape[1]
             )
             new_probe = [name for name in own if name.startswith("cerebellum.visual_probe.") and name not in names]
-            if not widen and not new_probe:
+            new_conditioning = [name for name in own if name.startswith("cerebellum.query_conditioning.")
+                                and name not in names]  # fmt: skip
+            if not widen and not new_probe and not new_conditioning:
                 return None
             stored = {name: stored_file.get_tensor(name) for name in names}
         if widen:
@@ -448,12 +452,11 @@ class SaiVLAPolicy(PreTrainedPolicy):
             stored[projection] = torch.cat([weight, weight.new_zeros(weight.shape[0], GOAL_OFFSET_DIMS)], dim=1)
             for name in ("env_state_shift", "env_state_scale"):
                 stored.setdefault(name, own[name])  # the dataset's; `_buffers_follow_the_data` sets them
-        for name in new_probe:
+        for name in new_probe + new_conditioning:
             stored[name] = own[name]
-        logger.info(
-            "Warm start: grew %s to this config's options (function-preserving).",
-            ", ".join(([projection] if widen else []) + (["cerebellum.visual_probe"] if new_probe else [])),
-        )
+        grown = ([projection] if widen else []) + (["cerebellum.visual_probe"] if new_probe else [])
+        grown += ["cerebellum.query_conditioning"] if new_conditioning else []
+        logger.info("Warm start: grew %s to this config's options (function-preserving).", ", ".join(grown))
         return stored
 
     def generate_model_card(

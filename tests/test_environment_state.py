@@ -264,6 +264,7 @@ def test_the_goal_offset_input_and_function_preserving_warm_starts(generated, tm
     for name, overrides, grown in (
         ("pose", {}, {"env_state_goal_offset": True}),
         ("pixels", {"use_environment_state": False}, {"aux_object_position_weight": 1.0}),
+        ("conditioned", {}, {"query_state_conditioning": True}),
     ):
         base, _ = _policy(generated[0], **overrides)
         base.save_pretrained(tmp_path / name)
@@ -277,8 +278,17 @@ def test_the_goal_offset_input_and_function_preserving_warm_starts(generated, tm
             torch.testing.assert_close(weight[:, :10], base.cerebellum.env_state_projection.weight)
             assert torch.count_nonzero(weight[:, 10:]) == 0
             assert torch.count_nonzero(warm._env_state_input(batch)[:, 10:]) > 0  # the new input is there, unread
-        else:
+        elif name == "pixels":
             assert warm.cerebellum.visual_probe is not None and base.cerebellum.visual_probe is None
+        else:  # the queries' state MLP: there, zero at its output, and trained by the loss from the first step
+            last = warm.cerebellum.query_conditioning[-1]
+            assert base.cerebellum.query_conditioning is None and torch.count_nonzero(last.weight) == 0
+            warm.train()
+            loss, _ = warm.forward(batch)
+            loss.backward()
+            assert torch.count_nonzero(last.weight.grad) > 0
+            warm.zero_grad(set_to_none=True)
+            warm.eval()
         with torch.no_grad():
             context = base.context_tokens(batch)
             torch.testing.assert_close(warm.chunk_logits(batch, context), base.chunk_logits(batch, context))
