@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from tests.test_readme import MACHINE_PATH  # the project's one definition of a machine path
 
@@ -42,6 +43,27 @@ def test_the_checkpoint_is_a_whole_training_state_without_machine_paths():
     trainable = [key for key in weights if key.startswith(("pons.", "cerebellum."))]  # the Cerebrum is not saved
     assert len(moments) == len(trainable) > 0  # one AdamW moment pair per trained tensor: the run can resume
     assert all(np.isfinite(tensor.float().numpy()).all() for tensor in optimizer.values())
+
+
+ANNEALED = Path("pretrained/ladder-r1-scratch-goal-offset-anneal")
+
+
+def test_the_annealed_checkpoint_is_the_committed_one_annealed_without_machine_paths():
+    """Step 7 250 annealed (batch 128, 800 steps to a zero learning rate), exported by `saivla export-checkpoint
+    --weights-only`: its schedule is spent, so no training state; it names the checkpoint it started from."""
+    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
+
+    model_dir = ANNEALED / "pretrained_model"
+    assert sorted(p.name for p in ANNEALED.iterdir()) == ["pretrained_model"]
+    train = json.loads((model_dir / "train_config.json").read_text())
+    assert train["policy"]["pretrained_path"] == str(CHECKPOINT / "pretrained_model")
+    assert (train["steps"], train["batch_size"], train["scheduler"]["num_decay_steps"]) == (800, 128, 800)
+    assert train["dataset"]["root"] == "data/ee_64v_move150"
+    for path in ANNEALED.rglob("*.json"):
+        assert not MACHINE_PATH.search(path.read_text()), path
+    policy = SaiVLAPolicy.from_pretrained(model_dir)
+    assert policy.config.env_state_goal_offset and policy.config.cerebrum_cache is None
+    assert all(torch.isfinite(p).all() for p in policy.parameters())
 
 
 @pytest.mark.integration
