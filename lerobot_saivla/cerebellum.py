@@ -422,7 +422,11 @@ class Cerebellum(nn.Module):
         inputs = [x for x, projection in ((state, self.state_projection), (env_state, self.env_state_projection))
                   if projection is not None]  # fmt: skip
         if any(x is None for x in inputs):
-            raise ValueError("This Cerebellum's action queries read the state (query_conditioning): pass it.")
+            raise ValueError(
+                "This Cerebellum's action queries read the robot and environment state (query_conditioning): "
+                f"expected state (B, S) and env_state (B, E), got {'state' if state is None else 'env_state'}=None. "
+                "Pass both (the policy's preprocessor gives them)."
+            )
         return self.query_conditioning(torch.cat(inputs, dim=-1))[:, None]
 
     def decode_queries(self, prefix: tuple[Tensor, Tensor, Tensor], queries: Tensor, query_positions: Tensor) -> Tensor:
