@@ -522,6 +522,8 @@ def _run_resume_train(args: argparse.Namespace) -> int:
 
 
 def _add_export_checkpoint_parser(subparsers: argparse._SubParsersAction) -> None:
+    from lerobot_saivla.utils.checkpoints import WEIGHT_DTYPES
+
     parser = subparsers.add_parser(
         "export-checkpoint",
         help="Copy a lerobot-train checkpoint without machine paths, to commit it and continue the run elsewhere.",
@@ -537,7 +539,7 @@ def _add_export_checkpoint_parser(subparsers: argparse._SubParsersAction) -> Non
                         help="Paths under it are kept, relative to it (default: the current folder).")  # fmt: skip
     parser.add_argument("--weights-only", action="store_true",
                         help="Leave out training_state/ (a finished schedule: nothing to resume).")  # fmt: skip
-    parser.add_argument("--weights-dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+    parser.add_argument("--weights-dtype", default="float32", choices=WEIGHT_DTYPES,
                         help="Weights' dtype on disk (bf16 / fp16: half the size; loaded as float32).")  # fmt: skip
     parser.set_defaults(handler=_run_export_checkpoint)
 

@@ -115,6 +115,11 @@ def _dataset_identity(dataset_meta) -> tuple[str, str, dict] | None:
     return str(dataset_meta.repo_id), str(dataset_meta.root), dataset_fingerprint(dataset_meta)
 
 
+FRESH_ON_WARM_START = ("cerebellum.visual_probe.", "cerebellum.query_conditioning.")
+"""Modules an option adds whose own initialisation is function-preserving (the probe never acts; the queries' state
+MLP ends in a zero layer): a warm start over a checkpoint without them keeps their initial tensors."""
+
+
 class SaiVLAPolicy(PreTrainedPolicy):
     """SaiVLA-0 (Cerebrum / Pons / Cerebellum with ParaCAT) for LeRobot."""
 
@@ -441,10 +446,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 and projection in names
                 and stored_file.get_slice(projection).get_shape()[1] + GOAL_OFFSET_DIMS == own[projection].shape[1]
             )
-            new_probe = [name for name in own if name.startswith("cerebellum.visual_probe.") and name not in names]
-            new_conditioning = [name for name in own if name.startswith("cerebellum.query_conditioning.")
-                                and name not in names]  # fmt: skip
-            if not widen and not new_probe and not new_conditioning:
+            fresh = [name for name in own if name.startswith(FRESH_ON_WARM_START) and name not in names]
+            if not widen and not fresh:
                 return None
             stored = {name: stored_file.get_tensor(name) for name in names}
         if widen:
@@ -452,10 +455,10 @@ class SaiVLAPolicy(PreTrainedPolicy):
             stored[projection] = torch.cat([weight, weight.new_zeros(weight.shape[0], GOAL_OFFSET_DIMS)], dim=1)
             for name in ("env_state_shift", "env_state_scale"):
                 stored.setdefault(name, own[name])  # the dataset's; `_buffers_follow_the_data` sets them
-        for name in new_probe + new_conditioning:
+        for name in fresh:
             stored[name] = own[name]
-        grown = ([projection] if widen else []) + (["cerebellum.visual_probe"] if new_probe else [])
-        grown += ["cerebellum.query_conditioning"] if new_conditioning else []
+        grown = [projection] if widen else []
+        grown += [module.rstrip(".") for module in FRESH_ON_WARM_START if any(n.startswith(module) for n in fresh)]
         logger.info("Warm start: grew %s to this config's options (function-preserving).", ", ".join(grown))
         return stored
 
