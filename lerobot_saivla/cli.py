@@ -695,8 +695,8 @@ def _add_rl_parser(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Fine-tune only the Cerebellum (or its ParaCAT head) of a saivla checkpoint in the bimanual sim with a "
             "clipped factorised policy gradient and a KL penalty to the BC policy (paper Appendix, Cerebellum-only "
-            "RL). Rewards: success, progress on the task error, jerk, jitter, latency. Writes LeRobot checkpoints "
-            "(<output-dir>/checkpoints/<iteration>/pretrained_model), rl_log.jsonl and rl_curves.png."
+            "RL). Rewards: success, progress on the task error, jerk, jitter, GFLOP per chunk. Writes LeRobot "
+            "checkpoints (<output-dir>/checkpoints/<iteration>/pretrained_model), rl_log.jsonl and rl_curves.png."
         ),
     )
     parser.add_argument("--policy-path", required=True, help="Behaviour-cloned saivla checkpoint folder.")
@@ -708,7 +708,7 @@ def _add_rl_parser(subparsers: argparse._SubParsersAction) -> None:
     for name in ("iterations", "num_envs", "chunks", "epochs", "save_every", "seed"):
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
     for name in ("learning_rate", "clip", "kl_coef", "gamma", "reward_success", "reward_progress", "reward_jerk",
-                 "reward_jitter", "reward_latency"):  # fmt: skip
+                 "reward_jitter", "reward_compute"):  # fmt: skip
         parser.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
     parser.add_argument("--device", default="cpu")
     parser.set_defaults(handler=_run_rl)

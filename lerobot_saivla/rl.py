@@ -6,11 +6,12 @@ value-free: returns normalized across the batch of envs at each chunk) over the 
 of the K×D ternary decisions, plus a KL penalty to the frozen BC policy.
 
 Rollouts: each chunk, the policy's tempered logits (τ = temperature_end) are sampled per (step, dim); the decisions
-move the joint targets by ±δ per control step from the last target (the executor's integration; exploration replaces
-its hysteresis). The env enforces the safety bounds (joint limits, a maximum target change per step: a velocity
-bound; with ternary steps the acceleration is bounded by 2δ per step²). The Cerebrum runs once every N chunks, as at
-inference. Rewards (`RLConfig`, paper components): success bonus, progress on the task's error (position error,
-distance to the pot or fold error), jerk and jitter penalties, and a mild latency cost per Cerebellum forward.
+move the targets by ±δ per control step from the last accepted command (the executor's integration; exploration
+replaces its hysteresis), in the checkpoint's action mode: joint targets, or grasp-centre poses the env maps by IK.
+The env enforces the safety bounds (joint limits, a maximum target change per step: a velocity bound; with ternary
+steps the acceleration is bounded by 2δ per step²). The Cerebrum runs once every N chunks, as at inference. Rewards:
+`reward.chunk_reward` (success bonus, progress on the task's error, jerk and jitter penalties on the accepted joint
+targets, a mild cost per GFLOP of the forwards), weighted by `RLConfig`'s ``reward_*`` fields.
 
 Checkpoints are written in the LeRobot format (policy + the source checkpoint's processors), so `lerobot-eval` and
 `saivla eval` load them unchanged.
@@ -32,7 +33,7 @@ from torch import Tensor
 from lerobot_saivla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, required_files
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
-from lerobot_saivla.eval.metrics import JITTER_DEADBAND, jerk, jitter_rate
+from lerobot_saivla.eval.flops import count_flops
 from lerobot_saivla.eval.runner import (
     EvalConfig,
     checkpoint_action_mode,
@@ -40,11 +41,11 @@ from lerobot_saivla.eval.runner import (
     needs_environment_state,
     policy_inputs,
 )
-from lerobot_saivla.robot.model import ARM_JOINT_DIMS, CONTROL_FPS
+from lerobot_saivla.reward import chunk_reward, initial_history, task_error
 from lerobot_saivla.rollout import run_episodes
 from lerobot_saivla.utils.io import atomic_savefig, atomic_write_json
 
-ERROR_KEYS = ("position_error", "pot_distance", "fold_error")  # the task's error in info, whichever it reports
+REWARD_TERMS = ("success", "progress", "jerk", "jitter", "compute")  # `reward.ChunkReward`'s weighted terms
 
 
 @dataclass
@@ -67,7 +68,7 @@ class RLConfig:
     reward_progress: float = 10.0  # per metre of error reduction
     reward_jerk: float = 1e-4  # per rad/s³ of mean |jerk|
     reward_jitter: float = 0.5  # per sign flip per step and dim
-    reward_latency: float = 0.01  # per second of Cerebellum forward
+    reward_compute: float = 0.01  # per GFLOP of the chunk's forwards (Cerebellum, + Cerebrum when it ran)
     seed: int = 2_000_000  # rollout seeds start here (the generators' range: evaluation seeds stay unseen)
     save_every: int = 5
     device: str = "cpu"
@@ -105,18 +106,11 @@ def kl_to_reference(logits: Tensor, reference: Tensor) -> Tensor:
     return (log_p.exp() * (log_p - log_q)).sum(-1).mean(dim=(1, 2))
 
 
-def chunk_penalties(targets: np.ndarray, previous: np.ndarray, dt: float, joint_dims: list[int]) -> tuple:
-    """Mean |jerk| (rad/s³) and jitter rate (`lerobot_saivla.eval.metrics`, the evaluation's own definitions) of
-    one env's chunk of targets (T, D), continued from its ``previous`` 3 targets."""
-    path = np.concatenate([previous, targets])
-    return jerk(path, dt, joint_dims)["mean_abs"], jitter_rate(path, JITTER_DEADBAND, joint_dims)
-
-
 class ChunkSampler:
     """The RL rollout's `rollout.Controller` (and observer, `observe`): every K steps it samples a ternary chunk from
     the trainable Cerebellum at temperature τ (the Cerebrum's context reused for N chunks), integrates it from the
-    commanded targets, and stores what the update needs (batch, context, decisions, reference logits, log-probs);
-    each step it adds the reward (progress, success), each chunk's end the jerk / jitter penalties."""
+    accepted command, and stores what the update needs (batch, context, decisions, reference logits, log-probs);
+    each step it keeps the envs' infos, each chunk's end turns them into the chunk's reward (`chunk_reward`)."""
 
     def __init__(self, run: CerebellumRL) -> None:
         self.run, self.config, self.policy = run, run.config, run.policy
@@ -129,10 +123,12 @@ class ChunkSampler:
         n = len(envs)
         self.envs, self.tasks = envs, [env.task_description for env in envs]
         self.targets = torch.as_tensor(np.stack([o["agent_pos"] for o in observations]), dtype=torch.float32)
-        self.history = [np.repeat(self.targets[b : b + 1].numpy(), 3, axis=0) for b in range(n)]
-        self.errors = [_task_error(info) for info in infos]
+        self.history = [initial_history(info) for info in infos]  # accepted joint targets, in both action modes
+        self.errors = [task_error(info) for info in infos]
         self.success = np.zeros(n, dtype=bool)
+        self.step_infos: list[list[dict]] = [[] for _ in range(n)]  # the current chunk's executed steps
         self.stats = {"jerk": [[] for _ in range(n)], "jitter": [[] for _ in range(n)]}
+        self.terms = {term: [] for term in REWARD_TERMS}
 
     def act(self, step, envs, observations, infos, running) -> np.ndarray:
         k = step % self.chunk_steps
@@ -141,14 +137,16 @@ class ChunkSampler:
         return self.current["targets"][:, k].numpy()
 
     def _sample_chunk(self, index: int, observations, running) -> None:
-        config, policy, run = self.config, self.policy, self.run
+        policy, run = self.policy, self.run
         batch = run._batch(observations, self.envs, self.tasks)
+        gflop = 0.0  # per env: the deployed policy's compute for this chunk (the reference forward is RL's own)
         with torch.no_grad():
             if index % int(policy.config.cerebrum_interval) == 0:
-                self.context = policy.context_tokens(batch)
-            start = time.perf_counter()
-            logits = policy.chunk_logits(batch, self.context) / run.temperature  # (B, K, D, 3)
-            forward_s = time.perf_counter() - start
+                self.context, flops = run.counted("cerebrum", policy.context_tokens, batch)
+                gflop += flops
+            logits, flops = run.counted("cerebellum", policy.chunk_logits, batch, self.context)
+            logits = logits / run.temperature  # (B, K, D, 3)
+            gflop += flops
             reference = policy.chunk_logits(batch, self.context, cerebellum=run.reference) / run.temperature
         probs = torch.softmax(logits, -1)
         decisions = torch.multinomial(probs.reshape(-1, 3), 1, generator=run.generator).reshape(probs.shape[:-1])
@@ -156,38 +154,34 @@ class ChunkSampler:
         self.current = {
             "batch": batch, "context": self.context, "decisions": decisions, "reference": reference,
             "log_probs": decision_log_probs(logits, decisions), "mask": torch.as_tensor(running.copy()),
-            "rewards": np.full(len(self.envs), -config.reward_latency * forward_s),
+            "rewards": np.zeros(len(self.envs)), "gflop": gflop,
             "targets": self.targets[:, None] + steps.cumsum(dim=1),  # (B, K, D)
         }  # fmt: skip
 
     def observe(self, transition) -> None:
-        config, rewards = self.config, self.current["rewards"]
         for b in np.flatnonzero(transition.running):
-            info = transition.infos[b]
-            error = _task_error(info)
-            if error is not None and self.errors[b] is not None:
-                rewards[b] += config.reward_progress * (self.errors[b] - error)
-            self.errors[b] = error
-            if info.get("is_success"):
-                self.success[b] = True
-                rewards[b] += config.reward_success
+            self.step_infos[b].append(transition.infos[b])
         if transition.step % self.chunk_steps == self.chunk_steps - 1:
             self.finish_chunk()
 
     def finish_chunk(self) -> None:
-        """Close the chunk being executed (at its K-th step, or when every episode ended before): penalties, then
-        re-anchor the integration on the env's commanded targets (the executor's anchor, clipped by the env)."""
+        """Close the chunk being executed (at its K-th step, or when every episode ended before): its reward from
+        the executed steps' infos, then re-anchor the integration on the env's accepted command (the executor's
+        anchor, clipped by the env; in end-effector mode the pose its accepted joint targets reach)."""
         if self.current is None:
             return
         chunk, self.current = self.current, None
         for b in np.flatnonzero(chunk["mask"].numpy()):
-            executed = chunk["targets"][b].numpy()
-            chunk_jerk, chunk_jitter = chunk_penalties(executed, self.history[b], 1.0 / CONTROL_FPS, ARM_JOINT_DIMS)
-            self.history[b] = np.concatenate([self.history[b], executed])[-3:]
-            chunk["rewards"][b] -= self.config.reward_jerk * chunk_jerk + self.config.reward_jitter * chunk_jitter
-            self.stats["jerk"][b].append(chunk_jerk)
-            self.stats["jitter"][b].append(chunk_jitter)
-        self.targets = torch.as_tensor(np.stack([env.commanded_target for env in self.envs]), dtype=torch.float32)
+            reward = chunk_reward(self.step_infos[b], self.history[b], self.errors[b], bool(self.success[b]),
+                                  chunk["gflop"], self.config)  # fmt: skip
+            chunk["rewards"][b] = reward.total
+            self.history[b], self.errors[b], self.success[b] = reward.history, reward.error, reward.succeeded
+            self.stats["jerk"][b].append(reward.mean_abs_jerk)
+            self.stats["jitter"][b].append(reward.jitter_rate)
+            for term in REWARD_TERMS:
+                self.terms[term].append(getattr(reward, term))
+            self.step_infos[b] = []
+        self.targets = torch.as_tensor(np.stack([env.commanded_action for env in self.envs]), dtype=torch.float32)
         del chunk["targets"]
         self.chunks.append(chunk)
 
@@ -199,12 +193,8 @@ class CerebellumRL:
 
         self.config = config
         eval_config = EvalConfig(policy_path=config.policy_path, output_dir=config.output_dir, device=config.device)
-        env_config = SaiVLABimanualEnvConfig(task=config.suite)
-        if checkpoint_action_mode(eval_config) != "joint":
-            raise ValueError(
-                f"{config.policy_path} acts in the sim's end-effector mode; Cerebellum-only RL fine-tunes joint-mode "
-                "checkpoints for now (its rollouts integrate and penalise joint targets)."
-            )
+        self.action_mode = checkpoint_action_mode(eval_config)  # the envs act in the checkpoint's action layout
+        env_config = SaiVLABimanualEnvConfig(task=config.suite, action_mode=self.action_mode)
         self.policy, self.preprocessor, _, self.env_pre, _ = load_policy(eval_config, env_config)
         if getattr(self.policy.config, "type", None) != "saivla":
             raise ValueError(f"Cerebellum-only RL fine-tunes saivla checkpoints; {config.policy_path} is "
@@ -217,11 +207,22 @@ class CerebellumRL:
         self.temperature = float(self.policy.config.temperature_end)
         self.step_size = self.policy.tokenizer.step.to(config.device)  # (D,) δ per dim
         self.generator = torch.Generator().manual_seed(config.seed)
+        self.gflop_per_sample: dict[str, float] = {}  # counted on the first call of each (deterministic)
+
+    def counted(self, role: str, function, batch: dict, *args):
+        """(result, GFLOP per env) of a policy forward: the FLOPs are counted on the first call of each role
+        (`count_flops`, whose result is used) and are fixed afterwards (fixed shapes), so the compute term is
+        deterministic."""
+        if role in self.gflop_per_sample:
+            return function(batch, *args), self.gflop_per_sample[role]
+        flops, result = count_flops(function, batch, *args)
+        self.gflop_per_sample[role] = flops / 1e9 / max(len(batch["observation.state"]), 1)
+        return result, self.gflop_per_sample[role]
 
     def _envs(self, task_id: int) -> list:
         height, width = self.config.image_size
-        return [SaiVLABimanualEnv(self.config.suite, task_id, height, width, environment_state=self.environment_state)
-                for _ in range(self.config.num_envs)]  # fmt: skip
+        return [SaiVLABimanualEnv(self.config.suite, task_id, height, width, environment_state=self.environment_state,
+                                  action_mode=self.action_mode) for _ in range(self.config.num_envs)]  # fmt: skip
 
     def _batch(self, observations: list[dict], envs: list, tasks: list[str]) -> dict:
         """The policy's batch at a chunk boundary; an ROI policy also gets each hand's visibility, rendered here
@@ -252,6 +253,7 @@ class CerebellumRL:
             "jerk": float(np.mean([np.mean(v) for v in sampler.stats["jerk"] if v])),
             "jitter": float(np.mean([np.mean(v) for v in sampler.stats["jitter"] if v])),
             "final_error": float(np.mean(known)) if known else None,
+            **{f"reward_{term}": float(np.mean(values)) for term, values in sampler.terms.items() if values},
         }
 
     def update(self, chunks: list[dict]) -> dict:
@@ -338,13 +340,6 @@ class CerebellumRL:
                                                                  for k, v in asdict(config).items()})  # fmt: skip
         plot_log(log, config.output_dir / "rl_curves.png")
         return log
-
-
-def _task_error(info: dict) -> float | None:
-    for key in ERROR_KEYS:
-        if info.get(key) is not None:
-            return float(info[key])
-    return None
 
 
 def plot_log(log: list[dict], path: Path) -> None:

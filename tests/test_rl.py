@@ -100,14 +100,18 @@ def test_head_only_rl_changes_only_the_paracat_head(checkpoint, tmp_path):
     assert changed and all(key.startswith("head.") for key in changed)
 
 
-def test_rl_feeds_the_environment_state_to_a_checkpoint_that_reads_it(tmp_path):
+@pytest.mark.parametrize("action_mode", ["joint", "end_effector"])
+def test_rl_feeds_the_environment_state_to_a_checkpoint_that_reads_it(tmp_path, action_mode):
     """A BC checkpoint trained with the privileged object pose (`--environment-state` data) is fine-tuned in envs
-    that report it; the token's projection is part of the Cerebellum and trains with it."""
+    that report it; the token's projection is part of the Cerebellum and trains with it. An end-effector checkpoint
+    (the campaign's action mode) acts in end-effector envs; its rewards are measured on the accepted joint targets
+    and its compute term is the counted GFLOP of the forwards (deterministic)."""
     from lerobot_saivla.recording.generate import GeneratorConfig, generate_dataset
 
     root = tmp_path / "dataset"
     generate_dataset(GeneratorConfig(root=root, tasks={"move_by_distance": [0]}, episodes_per_task=1,
-                                     image_size=(32, 32), video=False, workers=1, environment_state=True))  # fmt: skip
+                                     image_size=(32, 32), video=False, workers=1, environment_state=True,
+                                     action_mode=action_mode))  # fmt: skip
     dataset = LeRobotDataset("local/saivla_bimanual", root=root)
     torch.manual_seed(0)
     policy = make_policy(SaiVLAConfig(**TINY_POLICY_OVERRIDES), ds_meta=dataset.meta)
@@ -115,12 +119,20 @@ def test_rl_feeds_the_environment_state_to_a_checkpoint_that_reads_it(tmp_path):
     preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
     for part in (policy, preprocessor, postprocessor):
         part.save_pretrained(tmp_path / "bc")
-    trainer = CerebellumRL(_config(tmp_path / "bc", tmp_path / "rl", iterations=1))
-    assert trainer.environment_state
+    trainer = CerebellumRL(_config(tmp_path / "bc", tmp_path / "rl", iterations=1, chunks=3, reward_compute=0.5))
+    assert trainer.environment_state and trainer.action_mode == action_mode
     before = trainer.policy.cerebellum.env_state_projection.weight.detach().clone()
     (entry,) = trainer.run(progress=False)
     assert np.isfinite(entry["loss"])
     assert not torch.equal(trainer.policy.cerebellum.env_state_projection.weight, before)
+    flops = trainer.gflop_per_sample
+    assert flops["cerebellum"] > 0 and flops["cerebrum"] > 0
+    # chunks 0 and 2 of 3 run the Cerebrum (N = 2 in the tiny preset), every chunk the Cerebellum
+    interval = int(trainer.policy.config.cerebrum_interval)
+    ran = [c % interval == 0 for c in range(3)]
+    expected = -0.5 * np.mean([flops["cerebellum"] + flops["cerebrum"] * r for r in ran])
+    assert entry["reward_compute"] == pytest.approx(expected)
+    assert entry["jerk"] >= 0 and 0 <= entry["jitter"] <= 1
 
 
 def test_factorised_log_probs_and_kl():
