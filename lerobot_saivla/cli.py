@@ -686,7 +686,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 
 def _add_rl_parser(subparsers: argparse._SubParsersAction) -> None:
-    from lerobot_saivla.rl import RLConfig
+    from lerobot_saivla.rl import ROLLOUTS, RLConfig
 
     defaults = RLConfig(policy_path="", output_dir=Path("."))
     parser = subparsers.add_parser(
@@ -705,10 +705,13 @@ def _add_rl_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--task-ids", type=int, nargs="+", default=defaults.task_ids)
     parser.add_argument("--image-size", type=int, nargs=2, default=defaults.image_size, metavar=("H", "W"))
     parser.add_argument("--head-only", action="store_true", help="Train only the ParaCAT head.")
+    parser.add_argument("--rollout", choices=ROLLOUTS, default=defaults.rollout,
+                        help="executor: sampled decisions played through the deployed executor (class weights divided "
+                             "out); integrate: ±δ sums from the last accepted command.")  # fmt: skip
     for name in ("iterations", "num_envs", "chunks", "epochs", "save_every", "seed"):
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
-    for name in ("learning_rate", "clip", "kl_coef", "gamma", "reward_success", "reward_progress", "reward_jerk",
-                 "reward_jitter", "reward_compute"):  # fmt: skip
+    for name in ("learning_rate", "exploration_temperature", "clip", "kl_coef", "gamma", "reward_success",
+                 "reward_progress", "reward_jerk", "reward_jitter", "reward_compute"):  # fmt: skip
         parser.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
     parser.add_argument("--device", default="cpu")
     parser.set_defaults(handler=_run_rl)

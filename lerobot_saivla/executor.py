@@ -479,8 +479,12 @@ class TernaryExecutor:
         self._chunk_step = step
         self._index = 0
 
-    def step(self) -> Tensor:
-        """Execute the next step of the chunk: (B, D) absolute targets, or per-step deltas in delta mode."""
+    def step(self, decision: Tensor | None = None) -> Tensor:
+        """Execute the next step of the chunk: (B, D) absolute targets, or per-step deltas in delta mode.
+
+        ``decision`` (B, D) in {-1, 0, +1} replaces the decoded one (hysteresis / sigma-delta / entropy cap) for
+        this step, e.g. a decision sampled by RL exploration; the EMA, integration, re-anchoring and anti-windup
+        apply to it as to a decoded one."""
         if self._probs is None:
             raise RuntimeError("No chunk to execute: call start_chunk(logits, measured_state) first.")
         if self._index >= self._probs.shape[1]:
@@ -489,7 +493,12 @@ class TernaryExecutor:
                 "forward's logits (see `needs_chunk`)."
             )
         probs = self._probs[:, self._index]  # (B, D, 3)
-        decision = self.decide(probs, self._decision)  # (B, D)
+        if decision is None:
+            decision = self.decide(probs, self._decision)  # (B, D)
+        else:
+            decision = check_shape("decision", decision, f"(B={probs.shape[0]}, D={self.action_dim})",
+                                   tuple(probs.shape[:2]), "Pass one decision in {-1, 0, +1} per batch element and "
+                                   "dimension.").to(probs.dtype)  # fmt: skip
         alpha = self._per_sample("ema_alpha", probs.shape[0], probs.device, probs.dtype)
         self._ema = alpha * self._ema + (1.0 - alpha) * decision * self._chunk_step  # (B, D)
         self._decision = decision

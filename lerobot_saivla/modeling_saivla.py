@@ -601,15 +601,19 @@ class SaiVLAPolicy(PreTrainedPolicy):
         batch = dict(batch)
         self._validate_observation(batch)
         logits = self.chunk_logits(batch, self.context_tokens(batch))
-        executor = TernaryExecutor(
-            self.tokenizer.step.to(logits.device),
+        measured = None if self.config.delta_actions else self.physical_state(batch)
+        return self.new_executor().rollout_chunk(logits, measured)
+
+    def new_executor(self) -> TernaryExecutor:
+        """A fresh `TernaryExecutor` with this policy's inference settings (not the running one: no conservative
+        fallback), e.g. to decode a chunk aside or to drive RL rollouts as deployed."""
+        return TernaryExecutor(
+            self.tokenizer.step.to(self.class_weights.device),
             executor_config(self.config),
             dim_kinds=self.tokenizer.calibration.dim_kinds,
-            class_weights=self.class_weights,  # already on the logits' device
+            class_weights=self.class_weights,
             target_bounds=executor_target_bounds(self.config, self.tokenizer.calibration),
         )
-        measured = None if self.config.delta_actions else self.physical_state(batch)
-        return executor.rollout_chunk(logits, measured)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

@@ -5,9 +5,14 @@ ParaCAT head) is fine-tuned from a behaviour-cloned checkpoint with a clipped po
 value-free: returns normalized across the batch of envs at each chunk) over the factorised categorical distribution
 of the K×D ternary decisions, plus a KL penalty to the frozen BC policy.
 
-Rollouts: each chunk, the policy's tempered logits (τ = temperature_end) are sampled per (step, dim); the decisions
-move the targets by ±δ per control step from the last accepted command (the executor's integration; exploration
-replaces its hysteresis), in the checkpoint's action mode: joint targets, or grasp-centre poses the env maps by IK.
+Rollouts (``RLConfig.rollout``): each chunk, one ternary decision per (step, dim) is sampled and executed in the
+checkpoint's action mode (joint targets, or grasp-centre poses the env maps by IK). ``"executor"`` (default) samples
+from the head's class frequencies, softmax(o / τ − log w) with the loss's class weights w divided out (the
+distribution whose mean the deployed sigma-delta decoder executes), and plays the sampled decisions through the
+policy's own `TernaryExecutor` (anchoring on the measured state, EMA, anti-windup): the rollouts are the deployed
+controller with exploration (``exploration_temperature`` < 1 sharpens the sampling: at 1, i.i.d. samples of every
+dimension at every step make the policy fail where it deploys well). ``"integrate"`` (the first version) samples
+softmax(o / τ) and moves the targets by ±δ per step from the last accepted command, without the executor.
 The env enforces the safety bounds (joint limits, a maximum target change per step: a velocity bound; with ternary
 steps the acceleration is bounded by 2δ per step²). The Cerebrum runs once every N chunks, as at inference. Rewards:
 `reward.chunk_reward` (success bonus, progress on the task's error, jerk and jitter penalties on the accepted joint
@@ -45,6 +50,7 @@ from lerobot_saivla.reward import chunk_reward, initial_history, task_error
 from lerobot_saivla.rollout import run_episodes
 from lerobot_saivla.utils.io import atomic_savefig, atomic_write_json
 
+ROLLOUTS = ("executor", "integrate")
 REWARD_TERMS = ("success", "progress", "jerk", "jitter", "compute")  # `reward.ChunkReward`'s weighted terms
 
 
@@ -64,6 +70,8 @@ class RLConfig:
     kl_coef: float = 0.1  # KL(π || π_BC) per decision
     gamma: float = 0.95  # per chunk
     head_only: bool = False  # train only the ParaCAT head (else the whole Cerebellum)
+    rollout: str = "executor"  # "executor": sampled decisions through the deployed executor; "integrate": ±δ sums
+    exploration_temperature: float = 0.5  # divides the sampling logits: 1 samples the head's own distribution
     reward_success: float = 1.0
     reward_progress: float = 10.0  # per metre of error reduction
     reward_jerk: float = 1e-4  # per rad/s³ of mean |jerk|
@@ -81,6 +89,12 @@ class RLConfig:
         if not 0 < self.clip < 1 or self.kl_coef < 0 or not 0 < self.gamma <= 1:
             raise ValueError(f"Need 0 < clip < 1, kl_coef ≥ 0 and 0 < gamma ≤ 1; got {self.clip}, {self.kl_coef}, "
                              f"{self.gamma}.")  # fmt: skip
+        if not self.exploration_temperature > 0:
+            raise ValueError(f"exploration_temperature must be > 0 (1: the head's own distribution, < 1 sharper); "
+                             f"got {self.exploration_temperature}.")  # fmt: skip
+        if self.rollout not in ROLLOUTS:
+            raise ValueError(f"rollout must be one of {ROLLOUTS} (the deployed executor, or plain ±δ integration); got "
+                             f"{self.rollout!r}.")  # fmt: skip
 
 
 def trainable_parameters(policy, head_only: bool) -> list[torch.nn.Parameter]:
@@ -127,6 +141,7 @@ class ChunkSampler:
         self.errors = [task_error(info) for info in infos]
         self.success = np.zeros(n, dtype=bool)
         self.step_infos: list[list[dict]] = [[] for _ in range(n)]  # the current chunk's executed steps
+        self.executor = self.policy.new_executor() if self.config.rollout == "executor" else None
         self.stats = {"jerk": [[] for _ in range(n)], "jitter": [[] for _ in range(n)]}
         self.terms = {term: [] for term in REWARD_TERMS}
 
@@ -144,18 +159,22 @@ class ChunkSampler:
             if index % int(policy.config.cerebrum_interval) == 0:
                 self.context, flops = run.counted("cerebrum", policy.context_tokens, batch)
                 gflop += flops
-            logits, flops = run.counted("cerebellum", policy.chunk_logits, batch, self.context)
-            logits = logits / run.temperature  # (B, K, D, 3)
+            raw, flops = run.counted("cerebellum", policy.chunk_logits, batch, self.context)  # (B, K, D, 3)
             gflop += flops
-            reference = policy.chunk_logits(batch, self.context, cerebellum=run.reference) / run.temperature
+            logits = run.exploration_logits(raw)
+            reference = run.exploration_logits(policy.chunk_logits(batch, self.context, cerebellum=run.reference))
         probs = torch.softmax(logits, -1)
         decisions = torch.multinomial(probs.reshape(-1, 3), 1, generator=run.generator).reshape(probs.shape[:-1])
-        steps = (decisions - 1).float() * run.step_size  # (B, K, D): −δ, 0, +δ
+        if self.executor is not None:  # the deployed executor plays the sampled decisions
+            self.executor.start_chunk(raw, policy.physical_state(batch))
+            targets = torch.stack([self.executor.step(decisions[:, k] - 1) for k in range(decisions.shape[1])], 1)
+        else:
+            targets = self.targets[:, None] + ((decisions - 1).float() * run.step_size).cumsum(dim=1)  # ±δ steps
         self.current = {
             "batch": batch, "context": self.context, "decisions": decisions, "reference": reference,
             "log_probs": decision_log_probs(logits, decisions), "mask": torch.as_tensor(running.copy()),
             "rewards": np.zeros(len(self.envs)), "gflop": gflop,
-            "targets": self.targets[:, None] + steps.cumsum(dim=1),  # (B, K, D)
+            "targets": targets,  # (B, K, D)
         }  # fmt: skip
 
     def observe(self, transition) -> None:
@@ -208,6 +227,15 @@ class CerebellumRL:
         self.step_size = self.policy.tokenizer.step.to(config.device)  # (D,) δ per dim
         self.generator = torch.Generator().manual_seed(config.seed)
         self.gflop_per_sample: dict[str, float] = {}  # counted on the first call of each (deterministic)
+
+    def exploration_logits(self, logits: Tensor) -> Tensor:
+        """(B, K, D, 3) the logits of the sampling distribution: o / τ, minus log w (the loss's class weights,
+        divided out as the deployed decoder does) in the ``executor`` rollout, divided by the exploration
+        temperature (< 1: closer to the distribution's mode, so closer to the deployed decoder's choices)."""
+        logits = logits / self.temperature
+        if self.config.rollout == "executor":
+            logits = logits - torch.log(self.policy.class_weights).to(logits)
+        return logits / self.config.exploration_temperature
 
     def counted(self, role: str, function, batch: dict, *args):
         """(result, GFLOP per env) of a policy forward: the FLOPs are counted on the first call of each role
@@ -274,7 +302,7 @@ class CerebellumRL:
                 alive = returns[c][mask.numpy()]
                 advantage = torch.zeros(len(mask))
                 advantage[mask] = torch.as_tensor((alive - alive.mean()) / (alive.std() + 1e-6), dtype=torch.float32)
-                logits = self.policy.chunk_logits(chunk["batch"], chunk["context"]) / self.temperature
+                logits = self.exploration_logits(self.policy.chunk_logits(chunk["batch"], chunk["context"]))
                 ratio = (decision_log_probs(logits, chunk["decisions"]) - chunk["log_probs"]).exp()  # (B, K, D)
                 weight = advantage[:, None, None]
                 surrogate = torch.minimum(ratio * weight, ratio.clamp(1 - config.clip, 1 + config.clip) * weight)

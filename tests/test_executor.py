@@ -504,3 +504,24 @@ def test_sigma_delta_divides_out_the_loss_class_weights():
         TernaryExecutor(step, config, class_weights=torch.ones(2, 3))
     with pytest.raises(ValueError, match="> 0"):
         TernaryExecutor(step, config, class_weights=torch.tensor([[1.0, 0.0, 1.0]]))
+
+
+@pytest.mark.parametrize("decoding", ["hysteresis", "sigma_delta"])
+def test_given_decisions_replace_the_decoded_ones_and_pass_through_the_ema(decoding):
+    """RL exploration plays sampled decisions through the executor: `step(decision)` ignores the chunk's
+    probabilities for that step (here they say "rest") and applies the EMA and integration to the given one."""
+    step = torch.tensor([math.radians(1.0), 0.005])
+    executor = TernaryExecutor(step, ExecutorConfig(ema_alpha=0.5, decoding=decoding))
+    rest = perfect_logits(torch.zeros(1, 4, 2).long())  # confident "0" on every step and dimension
+    executor.start_chunk(rest, torch.zeros(1, 2))
+    given = torch.tensor([[1, -1], [1, -1], [0, 0], [-1, 1]])
+    executed = torch.stack([executor.step(given[k : k + 1]) for k in range(4)])[:, 0].double()  # (4, 2)
+    ema, target, expected = torch.zeros(2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64), []
+    for decision in given.double():
+        ema = 0.5 * ema + 0.5 * decision * step.double()
+        target = target + ema
+        expected.append(target.clone())
+    torch.testing.assert_close(executed, torch.stack(expected), rtol=0, atol=1e-6)
+    executor.start_chunk(rest, torch.zeros(1, 2))
+    with pytest.raises(ValueError, match=r"decision"):
+        executor.step(torch.zeros(2, 2))  # a batch of 2 for an episode of 1

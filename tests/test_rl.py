@@ -48,6 +48,11 @@ def test_rl_changes_only_the_cerebellum_and_saves_loadable_checkpoints(checkpoin
 
     trainer = CerebellumRL(_config(checkpoint, tmp_path / "rl"))
     policy = trainer.policy
+    # the executor rollout samples the head's class frequencies: softmax(o / τ) with the class weights divided out
+    raw = torch.randn(2, 3, policy.action_dim, 3)
+    frequencies = torch.softmax(raw / trainer.temperature, -1) / policy.class_weights
+    sharpened = frequencies ** (1 / trainer.config.exploration_temperature)  # 0.5 by default: squared
+    torch.testing.assert_close(torch.softmax(trainer.exploration_logits(raw), -1), sharpened / sharpened.sum(-1, True))
     assert policy.use_roi  # the sim dataset is calibrated: ROIs (and the sim's occlusion term) are in the loop
     pons, cerebellum = _state(policy.pons), _state(policy.cerebellum)
     text = _state(policy.text_encoder)
@@ -93,7 +98,7 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(checkpoint, tmp_pat
 
 
 def test_head_only_rl_changes_only_the_paracat_head(checkpoint, tmp_path):
-    trainer = CerebellumRL(_config(checkpoint, tmp_path / "rl", head_only=True, iterations=1))
+    trainer = CerebellumRL(_config(checkpoint, tmp_path / "rl", head_only=True, iterations=1, rollout="integrate"))
     before = _state(trainer.policy.cerebellum)
     trainer.run(progress=False)
     changed = {k for k, v in _state(trainer.policy.cerebellum).items() if not torch.equal(v, before[k])}
