@@ -122,9 +122,10 @@ def kl_to_reference(logits: Tensor, reference: Tensor) -> Tensor:
 
 class ChunkSampler:
     """The RL rollout's `rollout.Controller` (and observer, `observe`): every K steps it samples a ternary chunk from
-    the trainable Cerebellum at temperature τ (the Cerebrum's context reused for N chunks), integrates it from the
-    accepted command, and stores what the update needs (batch, context, decisions, reference logits, log-probs);
-    each step it keeps the envs' infos, each chunk's end turns them into the chunk's reward (`chunk_reward`)."""
+    the trainable Cerebellum (`CerebellumRL.exploration_logits`; the Cerebrum's context reused for N chunks), turns
+    it into targets (through the policy's executor, or ±δ sums from the accepted command: ``RLConfig.rollout``), and
+    stores what the update needs (batch, context, decisions, reference logits, log-probs); each step it keeps the
+    envs' infos, each chunk's end turns them into the chunk's reward (`chunk_reward`)."""
 
     def __init__(self, run: CerebellumRL) -> None:
         self.run, self.config, self.policy = run, run.config, run.policy
@@ -185,8 +186,9 @@ class ChunkSampler:
 
     def finish_chunk(self) -> None:
         """Close the chunk being executed (at its K-th step, or when every episode ended before): its reward from
-        the executed steps' infos, then re-anchor the integration on the env's accepted command (the executor's
-        anchor, clipped by the env; in end-effector mode the pose its accepted joint targets reach)."""
+        the executed steps' infos; the ``integrate`` rollout then re-anchors on the env's accepted command (clipped
+        by the env; in end-effector mode the pose its accepted joint targets reach), the executor anchors itself on
+        the measured state at the next chunk."""
         if self.current is None:
             return
         chunk, self.current = self.current, None
@@ -200,7 +202,8 @@ class ChunkSampler:
             for term in REWARD_TERMS:
                 self.terms[term].append(getattr(reward, term))
             self.step_infos[b] = []
-        self.targets = torch.as_tensor(np.stack([env.commanded_action for env in self.envs]), dtype=torch.float32)
+        if self.executor is None:
+            self.targets = torch.as_tensor(np.stack([env.commanded_action for env in self.envs]), dtype=torch.float32)
         del chunk["targets"]
         self.chunks.append(chunk)
 
