@@ -174,7 +174,12 @@ def main() -> None:
     logs = {}
     for seed in args.seeds:
         last, logs[seed] = _rl(args, seed, state)
-        cpu = state["rl_cpu_s"][str(seed)]
+        cpu = state["rl_cpu_s"].get(str(seed))
+        if cpu is None:
+            raise RuntimeError(
+                f"The RL run of seed {seed} is finished ({last}) but its CPU time is not in {state_path} (a run made "
+                f'by another driver?): add it as rl_cpu_s["{seed}"] in seconds, or delete the run to redo it.'
+            )
         kl = [entry["kl"] for entry in logs[seed] if entry["iteration"] == args.iterations - 1 and entry["kl"]]
         rows.append({"arm": ARMS[1], "seed": seed, "cpu_s": cpu, "kl": statistics.mean(kl) if kl else None,
                      "results": _evaluate(args, last, f"rl_{seed}")})  # fmt: skip
