@@ -233,14 +233,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
             self._frozen["text_encoder"] = text_encoder
         else:
             self.text_encoder_trainable = text_encoder
-        self.executor = TernaryExecutor(
-            self.tokenizer.step,
-            executor_config(self.config),
-            conservative=executor_config(self.config, conservative=True),
-            dim_kinds=self.tokenizer.calibration.dim_kinds,
-            class_weights=self.class_weights,  # the loss's weights (buffer above)
-            target_bounds=executor_target_bounds(self.config, self.tokenizer.calibration),
-        )
+        self.executor = self.new_executor(conservative_fallback=True)  # the running one (`select_action`)
         self.cerebrum_calls = 0
         self._schedule: ContextSchedule | None = None
         self.reset()
@@ -604,12 +597,14 @@ class SaiVLAPolicy(PreTrainedPolicy):
         measured = None if self.config.delta_actions else self.physical_state(batch)
         return self.new_executor().rollout_chunk(logits, measured)
 
-    def new_executor(self) -> TernaryExecutor:
-        """A fresh `TernaryExecutor` with this policy's inference settings (not the running one: no conservative
-        fallback), e.g. to decode a chunk aside or to drive RL rollouts as deployed."""
+    def new_executor(self, conservative_fallback: bool = False) -> TernaryExecutor:
+        """A `TernaryExecutor` with this policy's inference settings and the loss's class weights (buffer);
+        ``conservative_fallback`` adds the low-ROI-confidence settings, as the running executor has. A fresh one
+        decodes a chunk aside (`predict_action_chunk`) or drives RL rollouts as deployed."""
         return TernaryExecutor(
             self.tokenizer.step.to(self.class_weights.device),
             executor_config(self.config),
+            conservative=executor_config(self.config, conservative=True) if conservative_fallback else None,
             dim_kinds=self.tokenizer.calibration.dim_kinds,
             class_weights=self.class_weights,
             target_bounds=executor_target_bounds(self.config, self.tokenizer.calibration),

@@ -38,7 +38,7 @@ from torch import Tensor
 from lerobot_saivla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, required_files
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
-from lerobot_saivla.eval.flops import count_flops
+from lerobot_saivla.eval.probe import PolicyProbe
 from lerobot_saivla.eval.runner import (
     EvalConfig,
     checkpoint_action_mode,
@@ -155,13 +155,11 @@ class ChunkSampler:
     def _sample_chunk(self, index: int, observations, running) -> None:
         policy, run = self.policy, self.run
         batch = run._batch(observations, self.envs, self.tasks)
-        gflop = 0.0  # per env: the deployed policy's compute for this chunk (the reference forward is RL's own)
+        cerebrum_ran = index % int(policy.config.cerebrum_interval) == 0
         with torch.no_grad():
-            if index % int(policy.config.cerebrum_interval) == 0:
-                self.context, flops = run.counted("cerebrum", policy.context_tokens, batch)
-                gflop += flops
-            raw, flops = run.counted("cerebellum", policy.chunk_logits, batch, self.context)  # (B, K, D, 3)
-            gflop += flops
+            if cerebrum_ran:
+                self.context = policy.context_tokens(batch)
+            raw = policy.chunk_logits(batch, self.context)  # (B, K, D, 3)
             logits = run.exploration_logits(raw)
             reference = run.exploration_logits(policy.chunk_logits(batch, self.context, cerebellum=run.reference))
         probs = torch.softmax(logits, -1)
@@ -174,7 +172,8 @@ class ChunkSampler:
         self.current = {
             "batch": batch, "context": self.context, "decisions": decisions, "reference": reference,
             "log_probs": decision_log_probs(logits, decisions), "mask": torch.as_tensor(running.copy()),
-            "rewards": np.zeros(len(self.envs)), "gflop": gflop,
+            "rewards": np.zeros(len(self.envs)),
+            "gflop": run.gflop_per_sample["cerebellum"] + (run.gflop_per_sample["cerebrum"] if cerebrum_ran else 0.0),
             "targets": targets,  # (B, K, D)
         }  # fmt: skip
 
@@ -229,7 +228,7 @@ class CerebellumRL:
         self.temperature = float(self.policy.config.temperature_end)
         self.step_size = self.policy.tokenizer.step.to(config.device)  # (D,) δ per dim
         self.generator = torch.Generator().manual_seed(config.seed)
-        self.gflop_per_sample: dict[str, float] = {}  # counted on the first call of each (deterministic)
+        self.probe = PolicyProbe(self.policy)  # FLOPs of the Cerebrum and Cerebellum forwards, counted once each
 
     def exploration_logits(self, logits: Tensor) -> Tensor:
         """(B, K, D, 3) the logits of the sampling distribution: o / τ, minus log w (the loss's class weights,
@@ -240,15 +239,11 @@ class CerebellumRL:
             logits = logits - torch.log(self.policy.class_weights).to(logits)
         return logits / self.config.exploration_temperature
 
-    def counted(self, role: str, function, batch: dict, *args):
-        """(result, GFLOP per env) of a policy forward: the FLOPs are counted on the first call of each role
-        (`count_flops`, whose result is used) and are fixed afterwards (fixed shapes), so the compute term is
-        deterministic."""
-        if role in self.gflop_per_sample:
-            return function(batch, *args), self.gflop_per_sample[role]
-        flops, result = count_flops(function, batch, *args)
-        self.gflop_per_sample[role] = flops / 1e9 / max(len(batch["observation.state"]), 1)
-        return result, self.gflop_per_sample[role]
+    @property
+    def gflop_per_sample(self) -> dict[str, float]:
+        """GFLOP per env of one Cerebrum call and one Cerebellum forward (`eval.probe.PolicyProbe`: counted on the
+        first call of each, fixed shapes afterwards, so the compute term is deterministic; 0 before the first)."""
+        return {role: (flops or 0.0) / 1e9 for role, flops in self.probe.flops_per_sample.items()}
 
     def _envs(self, task_id: int) -> list:
         height, width = self.config.image_size
