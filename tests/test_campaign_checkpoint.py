@@ -1,7 +1,7 @@
-"""The committed campaign checkpoint `pretrained/ladder-r1-scratch-goal-offset/` (R1 trained from step 0 with the goal
-offset, docs/experiments.md "R1 from the start with the goal offset, on the move-heavy set"): a whole
-`lerobot-train` checkpoint a fresh machine can continue (optimizer, scheduler and RNG state, no machine paths) that
-drives the sim."""
+"""The committed campaign checkpoints: `pretrained/ladder-r1-scratch-goal-offset/` (R1 trained from step 0 with the
+goal offset, docs/experiments.md "R1 from the start with the goal offset, on the move-heavy set") and the balanced-set
+run in progress, whole `lerobot-train` checkpoints a fresh machine can continue (optimizer, scheduler and RNG state,
+no machine paths), the first driving the sim; and its annealed copy (weights only)."""
 
 from __future__ import annotations
 
@@ -21,22 +21,31 @@ CHECKPOINT = Path("pretrained/ladder-r1-scratch-goal-offset")
 STEP = 7250
 
 
-def test_the_checkpoint_is_a_whole_training_state_without_machine_paths():
+BALANCED = Path("pretrained/ladder-r1-scratch-balanced-query-conditioning")  # the run in progress (docs/experiments.md
+# "R1 from the start on the balanced set, the queries reading the state"), committed so another machine continues it
+RESUMABLE = [(CHECKPOINT, STEP, "data/ee_64v_move150", False), (BALANCED, 4250, "data/ee_64v_bal150", True)]
+
+
+@pytest.mark.parametrize(("checkpoint", "step", "dataset_root", "query_state_conditioning"), RESUMABLE)
+def test_the_checkpoint_is_a_whole_training_state_without_machine_paths(
+    checkpoint, step, dataset_root, query_state_conditioning
+):
     from safetensors.torch import load_file
 
-    model_dir, state_dir = CHECKPOINT / "pretrained_model", CHECKPOINT / "training_state"
-    size = sum(path.stat().st_size for path in CHECKPOINT.rglob("*") if path.is_file())
+    model_dir, state_dir = checkpoint / "pretrained_model", checkpoint / "training_state"
+    size = sum(path.stat().st_size for path in checkpoint.rglob("*") if path.is_file())
     assert size <= 25e6, f"{size / 1e6:.1f} MB: committed checkpoints stay <= 25 MB"
     config = json.loads((model_dir / "config.json").read_text())
     assert config["use_environment_state"] and config["env_state_goal_offset"]
+    assert config.get("query_state_conditioning", False) == query_state_conditioning
     assert config["cerebrum_cache"] is None
     train = json.loads((model_dir / "train_config.json").read_text())
-    assert train["dataset"]["root"] == "data/ee_64v_move150" and not train["output_dir"].startswith("/")
-    for path in CHECKPOINT.rglob("*.json"):
+    assert train["dataset"]["root"] == dataset_root and not (train["output_dir"] or "").startswith("/")
+    for path in checkpoint.rglob("*.json"):
         assert not MACHINE_PATH.search(path.read_text()), path
 
-    assert json.loads((state_dir / "training_step.json").read_text())["step"] == STEP
-    assert json.loads((state_dir / "scheduler_state.json").read_text())["last_epoch"] == STEP
+    assert json.loads((state_dir / "training_step.json").read_text())["step"] == step
+    assert json.loads((state_dir / "scheduler_state.json").read_text())["last_epoch"] == step
     weights = load_file(str(model_dir / "model.safetensors"))
     optimizer = load_file(str(state_dir / "optimizer_state.safetensors"))
     moments = {key.split("/")[1] for key in optimizer if key.endswith("/exp_avg")}
