@@ -13,7 +13,9 @@ environment state the policy is shown (the scene, the images and the robot state
   1 / 2 cm off horizontally, in their own direction drawn per episode (`estimator_offsets`), for the whole episode
   (does the policy still succeed with an estimated pose instead of the true one?);
 - ``estimated``: what a trained visual estimator (`experiments/pose_estimator.py`, ``--estimator``) reads from the
-  episode's main view at each step, the whole environment state;
+  episode's main view at each step, the whole environment state; ``estimated_object`` / ``estimated_goal``: only
+  the object's pose / only the goal read so, the rest the truth (which part of the estimate costs the success);
+  ``held_goal``: the goal read on the episode's first view and held (as `estimator_goal_hold_chunks=1`), the rest true;
 - ``yaw_mirrored``: the object's yaw reported with the opposite sign (quaternion z negated); ``yaw_zero``: reported
   as 0 (identity quaternion). The grasp position should not depend on the yaw at all: the scripted expert grasps at
   the object's centre whatever its yaw.
@@ -46,7 +48,10 @@ from lerobot_saivla.robot.kinematics import quaternion_yaw as yaw_of
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 LIES = ("truth", "x+4cm", "y+4cm", "yaw_mirrored", "yaw_zero", "goal_x+4cm", "goal_y+4cm", "error1cm", "error2cm",
-        "estimated")  # fmt: skip
+        "estimated", "estimated_object", "estimated_goal", "held_goal")  # fmt: skip
+# The estimator's reading: all, the object, the goal; the goal read on the episode's first view and held.
+ESTIMATED = ("estimated", "estimated_object", "estimated_goal", "held_goal")
+OBJECT_POSE, GOAL = slice(0, 7), slice(7, 10)
 SHIFT_M = 0.04
 LIFT_M = 0.02  # object height above its rest that counts as lifted (as experiments/set_down.py)
 ERROR_M = {"error1cm": 0.01, "error2cm": 0.02}  # a pose estimator's error: see `estimator_offsets`
@@ -82,10 +87,17 @@ def tell(environment_state: np.ndarray, lie: str, seed: int = 0, image=None, est
     told = np.array(environment_state, dtype=np.float32, copy=True)
     if lie == "truth":
         return told
-    if lie == "estimated":
+    if lie in ESTIMATED:
         if estimator is None or image is None:
-            raise ValueError("The 'estimated' lie needs the main view and an estimator (--estimator).")
-        return estimator(image)
+            raise ValueError(f"The {lie!r} lie needs the main view and an estimator (--estimator).")
+        if lie == "held_goal":
+            raise ValueError("The 'held_goal' lie holds the first view's reading: play it with measure_episode.")
+        estimate = estimator(image)
+        if lie == "estimated":
+            return estimate
+        part = OBJECT_POSE if lie == "estimated_object" else GOAL  # the rest stays the truth
+        told[part] = estimate[part]
+        return told
     if lie in ERROR_M:
         object_error, goal_error = estimator_offsets(seed, ERROR_M[lie])
         told[0:2] += object_error
@@ -115,14 +127,19 @@ def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None, e
     hand, site = hand_index(env), env.index.tcp_sites[env.spec_task.arm]
     record = {"seed": seed, "lie": lie, "yaw": None, "grasp_step": None, "grasp": None, "told": None, "true": None,
               "lifted": False, "final": None}  # fmt: skip
-    opening, last_told = {}, {}
+    opening, last_told, held = {}, {}, {}
 
     def lying_act(env, observation, step):
         shown = dict(observation)
-        image = observation["pixels"]["main"] if lie == "estimated" else None
-        shown["environment_state"] = last_told["state"] = tell(
-            observation["environment_state"], lie, seed, image, estimator
-        )
+        image = observation["pixels"]["main"] if lie in ESTIMATED else None
+        if lie == "held_goal":  # the goal as the first view reads it, to the episode's end; the rest true
+            if "goal" not in held:
+                held["goal"] = tell(observation["environment_state"], "estimated_goal", seed, image, estimator)[GOAL]
+            told = np.array(observation["environment_state"], dtype=np.float32, copy=True)
+            told[GOAL] = held["goal"]
+        else:
+            told = tell(observation["environment_state"], lie, seed, image, estimator)
+        shown["environment_state"] = last_told["state"] = told
         return act(env, shown, step)
 
     def observe(transition) -> None:
@@ -135,7 +152,7 @@ def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None, e
         opening.setdefault("open", float(transition.observations[0]["agent_pos"][hand]))
         if record["grasp_step"] is None and width <= opening["open"] - close_m:
             record.update(grasp_step=transition.step, grasp=[float(v) for v in env.data.site_xpos[site][:2]],
-                          told=[float(v) for v in (last_told["state"] if lie == "estimated"
+                          told=[float(v) for v in (last_told["state"] if lie in ESTIMATED
                                                            else tell(state, lie, seed))[:2]],
                           true=[float(v) for v in state[:2]])  # fmt: skip
 
@@ -220,7 +237,7 @@ def play(args, lies: list[str]) -> tuple[str, list[dict]]:
             "--tasks: fold_cloth has no rigid object pose to lie about; give put_in_pot or move_by_distance tasks."
         )
     mode = checkpoint_action_mode(EvalConfig(policy_path=args.policy_path, output_dir=Path("unused")))
-    estimator = PoseEstimate(args.estimator) if "estimated" in lies else None
+    estimator = PoseEstimate(args.estimator) if set(lies) & set(ESTIMATED) else None
     episodes = []
     progress = tqdm(total=sum(map(len, suites.values())) * len(lies) * args.episodes, desc="pose probe", unit="ep")
     for suite, task_ids in suites.items():
@@ -267,7 +284,7 @@ def main() -> None:
     parser.add_argument("--name", default="pose_probe")
     args = parser.parse_args()
     lies = ["truth", *(lie for lie in args.lies if lie != "truth")]
-    if "estimated" in lies and args.estimator is None and args.from_results is None:
+    if set(lies) & set(ESTIMATED) and args.estimator is None and args.from_results is None:
         raise SystemExit("--lies estimated reads the pose with a saved estimator: pass --estimator <file>.")
     if args.from_results is not None:
         earlier = json.loads(args.from_results.read_text())
@@ -292,7 +309,8 @@ def main() -> None:
         f"{args.episodes - 1}, as `saivla eval`'s first run); each lie changes only the environment state the policy "
         f"is shown (x+4cm / y+4cm: object and goal {100 * SHIFT_M:g} cm further; goal_x+4cm / goal_y+4cm: only the "
         "goal; error1cm / error2cm: object and goal each 1 / 2 cm off in a direction drawn per episode; estimated: "
-        "read from the main view by a trained estimator; "
+        "read from the main view by a trained estimator (estimated_object / estimated_goal: only that part, the rest "
+        "true; held_goal: the goal read on the first view, held); "
         "yaw_mirrored: quaternion z negated; yaw_zero: identity quaternion). Grasp point: the task arm's grasp "
         f"centre when its hand first closes {args.close_mm:g} mm; distances horizontal, cm, medians over the episodes "
         "with a grasp; shift: against the same seed's truth episode (signed per axis, and its length: a shift that "

@@ -724,9 +724,12 @@ def _run_rl(args: argparse.Namespace) -> int:
 
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(RLConfig)}
     log = CerebellumRL(RLConfig(**fields)).run()
-    last = log[-1]
-    print(f"RL done: {len(log)} iterations; last success {last['success']:.2f}, return {last['return']:.3f}, "
-          f"KL {last['kl']}; checkpoints in {args.output_dir / 'checkpoints'}")  # fmt: skip
+    last = log[-1]  # one row per iteration and task: the last task's of the last iteration
+    iterations = len({row["iteration"] for row in log})
+    kl = "– (no update)" if last["kl"] is None else f"{last['kl']:.4f}"  # None: under two episodes to compare
+    print(f"RL done: {iterations} iterations ({len(log)} task rollouts); last rollout (task {last['task_id']}): "
+          f"success {last['success']:.2f}, return {last['return']:.3f}, KL {kl}; checkpoints in "
+          f"{args.output_dir / 'checkpoints'}")  # fmt: skip
     return 0
 
 

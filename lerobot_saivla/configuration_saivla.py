@@ -109,6 +109,12 @@ class SaiVLAConfig(PreTrainedConfig):
             paper). The environment-state token then reads the estimate in training and at inference, so
             `observation.environment_state` leaves the input features: `lerobot-eval` runs the policy from pixels.
             Set by `saivla attach-estimator` (a pose-given checkpoint + a trained estimator); None: no estimator.
+        estimator_goal_hold_chunks: with an estimator, the goal is a constant of the episode (the pot does not move;
+            move_by_distance's target is the start plus the commanded displacement), but one frame shows it only
+            while the object is still on the table: n > 0 averages the estimator's goal over an episode's first n
+            chunks (after `reset()`) and holds it to the episode's end; the object's pose is still read every chunk
+            (our addition). 0: the goal read from every chunk's view. Inference only (`select_action`); training,
+            `predict_action_chunk` and RL read every view.
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
         roi_calibration: the main camera's calibration (K, R, t, width, height) the wrist ROIs are projected
             with; filled from the dataset's ``meta/saivla.json`` when ``use_roi`` and saved. Without it (datasets
@@ -263,6 +269,7 @@ class SaiVLAConfig(PreTrainedConfig):
     env_state_goal_offset: bool = False  # the env-state token also reads goal − object (dm)
     query_state_conditioning: bool = False  # every action query also reads an MLP of the state(s)
     environment_state_estimator: dict[str, Any] | None = None  # the env state read from a camera (attach-estimator)
+    estimator_goal_hold_chunks: int = 0  # average the estimated goal over an episode's first n chunks, then hold it
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
     roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved
     roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
@@ -384,6 +391,15 @@ class SaiVLAConfig(PreTrainedConfig):
                     "`use_environment_state=false` removes. Set --policy.use_environment_state=true or drop the "
                     "estimator."
                 )
+        if self.estimator_goal_hold_chunks < 0 or (
+            self.estimator_goal_hold_chunks and self.environment_state_estimator is None
+        ):
+            raise ValueError(
+                "`estimator_goal_hold_chunks` (n >= 0) holds the goal an `environment_state_estimator` reads; got "
+                f"{self.estimator_goal_hold_chunks} with estimator "
+                f"{'attached' if self.environment_state_estimator else 'none'}. Use 0, or attach an estimator first "
+                "(saivla attach-estimator)."
+            )
         if self.dim_model % self.n_heads != 0:
             raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")
         if not 0.0 <= self.roi_confidence_threshold <= 1.0:

@@ -154,6 +154,11 @@ class SaiVLAPolicy(PreTrainedPolicy):
                     f"of this policy; cameras: {self.image_keys}."
                 )
             self.env_state_dim = int(estimator["out_dim"])
+            if config.estimator_goal_hold_chunks and self.env_state_dim != len(ENVIRONMENT_STATE_NAMES):
+                raise ValueError(
+                    f"estimator_goal_hold_chunks holds the goal of the sim's layout {ENVIRONMENT_STATE_NAMES}; this "
+                    f"estimator reads {self.env_state_dim} values. Set it to 0."
+                )
         if config.env_state_goal_offset and self.env_state_dim < len(ENVIRONMENT_STATE_NAMES):
             raise ValueError(
                 f"env_state_goal_offset reads the object and goal positions of '{OBS_ENV_STATE}' in the sim's layout "
@@ -501,6 +506,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self.executor.reset()
         self.context_schedule.reset()
         self._control_step = 0  # control steps executed since reset
+        self._held_goal: Tensor | None = None  # (B, 3) m, the estimated goal averaged over the first chunks
+        self._goal_readings = 0
+        self._goal_read_at: int | None = None  # the control step of the last reading (one per chunk)
 
     def set_roi_confidence(self, confidence: Tensor) -> Tensor:
         """(B, R) confidences of the wrist ROIs for the current frame (`lerobot_saivla.roi.roi_confidence`).
@@ -630,7 +638,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         context = self.context_schedule.context(step, lambda: self._context_in_background(batch))
         if self.use_roi:  # low-confidence ROIs: conservative decoding for this chunk (paper §ROI)
             self.set_roi_confidence(batch[ROI_CONFIDENCE_KEY])
-        logits = self.chunk_logits(batch, context)
+        logits = self.chunk_logits(batch, context, hold_goal=True)
         measured = None if self.config.delta_actions else self.physical_state(batch)
         self.executor.start_chunk(logits, measured)
 
@@ -663,10 +671,16 @@ class SaiVLAPolicy(PreTrainedPolicy):
         return self.pons(features.hidden_states, features.attention_mask.to(views.device))
 
     def chunk_logits(
-        self, batch: dict[str, Tensor], context: Tensor, cerebellum: nn.Module | None = None, probe: bool = False
+        self,
+        batch: dict[str, Tensor],
+        context: Tensor,
+        cerebellum: nn.Module | None = None,
+        probe: bool = False,
+        hold_goal: bool = False,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """(B, K, D, 3) logits of this policy's Cerebellum, or of another one with the same architecture (the frozen
-        behaviour-cloning reference of Cerebellum-only RL); with ``probe``, also the visual probe's (B, 3) reading."""
+        behaviour-cloning reference of Cerebellum-only RL); with ``probe``, also the visual probe's (B, 3) reading;
+        ``hold_goal``: a chunk of the running episode (`estimator_goal_hold_chunks`)."""
         size = tuple(self.config.image_size)
         views = torch.stack(
             [
@@ -679,15 +693,21 @@ class SaiVLAPolicy(PreTrainedPolicy):
         )  # (B, V, 3, H, W): cameras of any size, resized to the ViT input
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
-        env_state = self._env_state_input(batch) if self.env_state_dim else None
+        env_state = self._env_state_input(batch, hold_goal) if self.env_state_dim else None
         rois, confidence = self._rois(batch)
         return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence, env_state, probe=probe)
 
-    def _env_state_input(self, batch: dict[str, Tensor]) -> Tensor:
+    def _env_state_input(self, batch: dict[str, Tensor], hold_goal: bool = False) -> Tensor:
         """(B, E) the normalized environment state; with `env_state_goal_offset` (B, E + 3): and the goal relative to
         the object in decimetres, from the state in physical units. With an `environment_state_estimator`, the state
-        is its reading of the camera, not the batch's."""
-        env_state = batch[OBS_ENV_STATE] if self.state_estimator is None else self.estimated_env_state(batch)
+        is its reading of the camera, not the batch's (with ``hold_goal`` and `estimator_goal_hold_chunks`, its goal
+        the episode's held one)."""
+        if self.state_estimator is None:
+            env_state = batch[OBS_ENV_STATE]
+        elif hold_goal and self.config.estimator_goal_hold_chunks:
+            env_state = self._normalize_env_state(self._hold_goal(self.estimated_env_state(batch, normalized=False)))
+        else:
+            env_state = self.estimated_env_state(batch)
         if not self.config.env_state_goal_offset:
             return env_state
         physical = env_state * self.env_state_scale + self.env_state_shift  # (B, E) m
@@ -705,7 +725,31 @@ class SaiVLAPolicy(PreTrainedPolicy):
         physical = physical_estimate(
             self.state_estimator, image, self.estimator_mean, self.estimator_std, spec["unit_quaternion"]
         )  # (B, E) m
-        return (physical - self.env_state_shift) / self.env_state_scale if normalized else physical
+        return self._normalize_env_state(physical) if normalized else physical
+
+    def _normalize_env_state(self, physical: Tensor) -> Tensor:
+        """(B, E) the environment state in physical units → normalized as the preprocessor normalizes it."""
+        return (physical - self.env_state_shift) / self.env_state_scale
+
+    def _hold_goal(self, physical: Tensor) -> Tensor:
+        """(B, E) the estimate with its goal replaced by the episode's: the running mean of the goals read on the
+        first `estimator_goal_hold_chunks` chunks since `reset()`, then held (the goal does not move in an episode;
+        once the object is carried, one view no longer shows where it started)."""
+        goal = physical[:, GOAL_POSITION]  # (B, 3) m
+        if self._held_goal is not None and self._held_goal.shape != goal.shape:
+            raise ValueError(
+                f"The episode's held goal is for a batch of {self._held_goal.shape[0]} environments; this chunk has "
+                f"{goal.shape[0]}. Call policy.reset() when a new batch of episodes starts."
+            )
+        fresh_chunk = self._goal_read_at != self._control_step  # a second forward of a chunk (a FLOP count) reads none
+        if fresh_chunk and self._goal_readings < self.config.estimator_goal_hold_chunks:
+            self._goal_read_at = self._control_step
+            self._goal_readings += 1
+            held = goal if self._held_goal is None else self._held_goal
+            self._held_goal = held + (goal - held) / self._goal_readings
+        physical = physical.clone()
+        physical[:, GOAL_POSITION] = self._held_goal
+        return physical
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
         """(B, 2, 3, h, w) wrist-ROI crops at `roi_size` (the ViT tokenizes them on their own patch grid) and

@@ -122,3 +122,68 @@ def test_attach_refuses_what_it_cannot_attach(tmp_path):
     with pytest.raises(ValueError, match="is not a camera"):
         attach_estimator(R1, ESTIMATOR, tmp_path / "c", image_key="observation.images.left")
     assert not (tmp_path / "c").exists()  # nothing written for a refused attach
+
+
+SHIPPED = Path("pretrained/saivla-bimanual-sim")  # R1 + the long-trained estimator, the Hub layout
+
+
+@pytest.mark.parametrize("hold_chunks", [1, 2])
+def test_the_goal_is_read_on_the_first_chunks_and_held_while_the_object_is_read_every_chunk(hold_chunks):
+    """`estimator_goal_hold_chunks=n`: in a sim episode driven by `select_action`, the goal the environment-state
+    token reads is the mean of the estimator's goal on the episode's first n chunks, held to the end, while the
+    object's pose is each chunk's own reading; `reset()` starts a new reading; a second forward of the same chunk
+    (the evaluation's FLOP count runs one) reads nothing; training-style forwards read every view."""
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.eval.runner import PolicyDriver
+    from lerobot_saivla.modeling_saivla import GOAL_POSITION, OBJECT_POSITION
+
+    driver = PolicyDriver(SHIPPED, "move_by_distance", (64, 64),
+                          policy_overrides={"estimator_goal_hold_chunks": hold_chunks})  # fmt: skip
+    policy = driver.policy
+    inputs, readings = [], []
+    original = policy._env_state_input
+
+    def recording(batch, hold_goal=False):
+        readings.append(policy.estimated_env_state(batch, normalized=False))  # (1, 10) m, this chunk's view
+        value = original(batch, hold_goal)
+        if hold_goal:
+            original(batch, hold_goal)  # a second forward of the same chunk
+        inputs.append(value * policy.env_state_scale + policy.env_state_shift)  # back to metres
+        return value
+
+    policy._env_state_input = recording
+    env = SaiVLABimanualEnv("move_by_distance", 0, 64, 64, action_mode="end_effector")
+    for seed in (0, 1):
+        observation, _ = env.reset(seed=seed)
+        driver.reset()
+        inputs.clear(), readings.clear()
+        for _ in range(65):  # four chunks: decoded at steps 0, 20, 40 and 60
+            observation, *_ = env.step(driver.act(env, observation))
+        assert len(inputs) == 4
+        goals = torch.stack([r[:, GOAL_POSITION] for r in readings])  # (chunks, 1, 3)
+        held = goals[:hold_chunks].mean(dim=0)
+        for chunk, (told, read) in enumerate(zip(inputs, readings, strict=True)):
+            so_far = goals[: min(chunk + 1, hold_chunks)].mean(dim=0)  # the running mean, then held
+            torch.testing.assert_close(told[:, GOAL_POSITION], so_far, atol=1e-5, rtol=0)
+            torch.testing.assert_close(told[:, OBJECT_POSITION], read[:, OBJECT_POSITION], atol=1e-5, rtol=0)
+        assert (goals[hold_chunks:] - held).abs().max() > 1e-4  # the later views read other goals, which are not used
+    env.close()
+    assert policy._goal_readings == hold_chunks
+    view = {policy.config.environment_state_estimator["image_key"]: torch.rand(2, 3, 64, 64)}
+    per_view = policy._env_state_input(view)  # not a running-episode chunk: the view's own reading
+    torch.testing.assert_close(per_view, policy.estimated_env_state(view))
+    with pytest.raises(ValueError, match="held goal is for a batch of 1 environments; this chunk has 2"):
+        policy._env_state_input(view, hold_goal=True)
+
+
+def test_a_goal_hold_without_an_estimator_is_refused():
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = PreTrainedConfig.from_pretrained(R1)
+    config.estimator_goal_hold_chunks = 1
+    with pytest.raises(ValueError, match="holds the goal an `environment_state_estimator` reads; got 1 with estimator "
+                       "none"):  # fmt: skip
+        config.__post_init__()
+    config.estimator_goal_hold_chunks = -1
+    with pytest.raises(ValueError, match=r"n >= 0"):
+        config.__post_init__()

@@ -379,3 +379,29 @@ def test_the_report_names_the_dimensions_the_safety_clip_holds_most():
     lines = _clamp_lines({"tasks": {"move_by_distance/2": {"summary": {"safety_clamps_per_dim": clamps}}}})
     assert lines[-1] == "| move_by_distance/2 | left_joint_4 10.0, right_joint_2 1.3 | – |"  # largest first, ≥ 1 %
     assert _clamp_lines({"tasks": {"put_in_pot/0": {"summary": {"safety_clamps_per_dim": {}}}}}) == []
+
+
+def test_flops_per_sample_do_not_depend_on_the_batch_nor_include_the_instruction_encoding(tiny_checkpoint, tmp_path):
+    """The probe counts a repeat of each role's first call: the frozen text encoder, which encodes an instruction
+    once and memoises it, is neither charged to every forward nor divided by the batch size, so the Cerebellum's and
+    the Cerebrum's per-sample FLOPs are the same at batch 1 and 3."""
+    from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
+    from lerobot_saivla.eval.flops import count_flops
+    from lerobot_saivla.eval.probe import PolicyProbe
+    from lerobot_saivla.eval.runner import load_policy, rollout_batch
+
+    per_sample = {}
+    for batch in (1, 3):
+        env_config = SaiVLABimanualEnvConfig(task="put_in_pot", task_ids=[0], observation_height=32,
+                                             observation_width=32, episode_length=8)  # fmt: skip
+        policy, *processors = load_policy(_base(tiny_checkpoint, tmp_path), env_config)
+        env = env_config.create_envs(batch)["put_in_pot"][0]
+        probe = PolicyProbe(policy)
+        rollout_batch(env, policy, processors, list(range(batch)), probe, list(range(batch)), 20)
+        env.close()
+        per_sample[batch] = dict(probe.flops_per_sample)
+    for role in ("cerebrum", "cerebellum"):
+        assert per_sample[1][role] > 0
+        assert per_sample[3][role] == pytest.approx(per_sample[1][role], rel=1e-6), role
+    instruction, _ = count_flops(policy.text_encoder._encode, ["put the cube in the pot"], "cpu")
+    assert instruction > 0.1 * per_sample[1]["cerebellum"]  # large enough that charging it would have shown

@@ -4,6 +4,7 @@ reading."""
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -187,3 +188,54 @@ def test_closed_loop_frames_are_labelled_by_the_sim_where_the_estimate_leads_the
         ("put_in_pot", 0), ("put_in_pot", 2), ("move_by_distance", 1)]  # fmt: skip
     with pytest.raises(SystemExit, match="--policy-tasks: Unknown suite 'put_in_pod'"):
         pose_estimator.policy_tasks(["put_in_pod:1"])
+
+
+def test_the_partial_estimate_lies_replace_only_their_part_of_the_state():
+    """pose_probe's ``estimated_object`` / ``estimated_goal``: the committed estimator's reading of a real sim view in
+    place of the object's pose (position + quaternion) / the goal, the rest of the state the truth."""
+    from experiments import pose_probe
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+
+    env = SaiVLABimanualEnv("move_by_distance", 2, 64, 64, environment_state=True, action_mode="end_effector")
+    observation, _ = env.reset(seed=4)
+    env.close()
+    estimate = pose_probe.PoseEstimate(Path("pretrained/pose-estimator-ee-64v-reach-long/estimator.safetensors"))
+    truth, image = observation["environment_state"], observation["pixels"]["main"]
+    read = pose_probe.tell(truth, "estimated", 4, image, estimate)
+    assert np.abs(read - truth).max() > 1e-4  # an estimate, not the truth
+    object_only = pose_probe.tell(truth, "estimated_object", 4, image, estimate)
+    goal_only = pose_probe.tell(truth, "estimated_goal", 4, image, estimate)
+    np.testing.assert_array_equal(object_only[:7], read[:7])
+    np.testing.assert_array_equal(object_only[7:], truth[7:])
+    np.testing.assert_array_equal(goal_only[:7], truth[:7])
+    np.testing.assert_array_equal(goal_only[7:], read[7:])
+    with pytest.raises(ValueError, match="'estimated_goal' lie needs the main view"):
+        pose_probe.tell(truth, "estimated_goal")
+
+
+def test_the_held_goal_lie_shows_the_first_views_goal_for_the_whole_episode():
+    """pose_probe's ``held_goal`` (what `estimator_goal_hold_chunks=1` tells the policy): every step is shown the
+    goal the estimator read on the episode's first view, and the true object pose."""
+    from experiments import pose_probe
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+
+    estimate = pose_probe.PoseEstimate(Path("pretrained/pose-estimator-ee-64v-reach-long/estimator.safetensors"))
+    env = SaiVLABimanualEnv("move_by_distance", 2, 64, 64, environment_state=True, action_mode="end_effector")
+    expert = ScriptedExpert(env)
+    shown, first = [], {}
+
+    def act(env, observation, step):
+        first.setdefault("goal", estimate(observation["pixels"]["main"])[7:10])
+        shown.append((step, observation["environment_state"].copy(), env._environment_state()))
+        return expert.act()
+
+    record = pose_probe.measure_episode(env, act, 1, "held_goal", 0.005, lambda env: expert.reset(), estimate)
+    env.close()
+    assert record["lie"] == "held_goal" and len(shown) > 100 and record["success"]  # the expert moves the object
+    for _, told, truth in shown:
+        np.testing.assert_array_equal(told[7:10], first["goal"])
+        np.testing.assert_allclose(told[:7], truth[:7], atol=1e-6)
+    assert np.abs(shown[-1][1][:2] - shown[0][1][:2]).max() > 0.05  # the object pose shown moved with the object
+    with pytest.raises(ValueError, match="play it with measure_episode"):
+        pose_probe.tell(shown[0][2], "held_goal", 1, np.zeros((64, 64, 3), np.uint8), estimate)

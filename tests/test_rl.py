@@ -150,3 +150,17 @@ def test_factorised_log_probs_and_kl():
     assert (kl_to_reference(logits, torch.zeros_like(logits)) > 0).all()
     with pytest.raises(ValueError, match="clip"):
         RLConfig(policy_path="x", output_dir="y", clip=1.5)
+
+
+def test_the_rl_command_reports_its_iterations_not_its_log_rows(checkpoint, tmp_path, capsys):
+    """`saivla rl` on two tasks for one iteration (one env: no update, which it says): one iteration of two task
+    rollouts, its checkpoint written."""
+    from lerobot_saivla.cli import main
+
+    output = tmp_path / "rl_cli"
+    code = main(["rl", "--policy-path", str(checkpoint), "--output-dir", str(output), "--task-ids", "0", "1",
+                 "--iterations", "1", "--num-envs", "1", "--chunks", "2", "--image-size", "32", "32"])  # fmt: skip
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "RL done: 1 iterations (2 task rollouts); last rollout (task 1)" in printed and "KL – (no update)" in printed
+    assert (output / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors").is_file()

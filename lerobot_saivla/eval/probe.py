@@ -2,7 +2,9 @@
 
 For `SaiVLAPolicy` the Cerebrum side is `context_tokens` (frozen VLM + Pons, run once every N chunks) and the
 Cerebellum side `chunk_logits` (one forward per chunk); for any other LeRobot policy the forward is
-`predict_action_chunk` and there is no Cerebrum. FLOPs are measured on the first call of each (per sample)."""
+`predict_action_chunk` and there is no Cerebrum. FLOPs are measured once per role (per sample), on a repeat of its
+first call: the steady-state cost, without one-off work a policy memoises (saivla's frozen text encoder encodes
+each instruction once)."""
 
 from __future__ import annotations
 
@@ -33,14 +35,16 @@ class PolicyProbe:
         @functools.wraps(original)
         def timed(batch, *args, **kwargs):
             size = _batch_size(batch)
-            if self._count and self.flops_per_sample[role] is None:
-                flops, _ = count_flops(original, batch, *args, **kwargs)
-                self.flops_per_sample[role] = flops / max(size, 1)
             start = time.perf_counter()
             result = original(batch, *args, **kwargs)
             self.latency_s[role].append(time.perf_counter() - start)
             self.calls[role] += 1
             self.batch[role].append(size)
+            if self._count and self.flops_per_sample[role] is None:
+                # Counted on a repeat of the first call, so what a policy computes once and memoises (saivla's frozen
+                # text encoder: once per instruction) is not charged to every forward, nor divided by the batch.
+                flops, _ = count_flops(original, batch, *args, **kwargs)
+                self.flops_per_sample[role] = flops / max(size, 1)
             return result
 
         setattr(self.policy, name, timed)
