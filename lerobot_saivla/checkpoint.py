@@ -15,6 +15,7 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 TRAIN_CONFIG_FILE = "train_config.json"
+RL_CONFIG_FILE = "rl_config.json"  # `saivla rl`'s settings, in the checkpoints it writes (the card's RL command)
 PUBLISHED_PATTERNS = ("*.safetensors", "*.json", "*.md")
 """What a `saivla` Hub repo holds (LeRobot's own push also allows *.yaml; we write none)."""
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".pkl", ".pickle", ".ckpt", ".npy", ".npz")

@@ -11,6 +11,7 @@ from pathlib import Path
 from lerobot_saivla.checkpoint import (
     CONFIG_FILE,
     PUBLISHED_PATTERNS,
+    RL_CONFIG_FILE,
     TRAIN_CONFIG_FILE,
     CheckpointError,
     check_checkpoint,
@@ -19,7 +20,7 @@ from lerobot_saivla.checkpoint import (
     required_files,
 )
 from lerobot_saivla.eval.runner import format_mean_std
-from lerobot_saivla.model_card import render_model_card, train_command_from_config
+from lerobot_saivla.model_card import render_model_card, rl_command_from_config, train_command_from_config
 from lerobot_saivla.utils.io import atomic_write_json
 
 CARD_FILE = "README.md"
@@ -73,8 +74,9 @@ def stage_checkpoint(
     tags: list[str] | None = None,
 ) -> list[str]:
     """Copy what a Hub repo of ``checkpoint`` needs into ``stage_dir`` (config with ``repo_id``, safetensors, the
-    processors, `train_config.json` when present, the evaluation as `eval_results.json`) and render the card into
-    it as README.md; returns the staged file names. Pickled files are refused, other files left out."""
+    processors, `train_config.json` and `rl_config.json` when present, the evaluation as `eval_results.json`) and
+    render the card into it as README.md; returns the staged file names. Pickled files are refused, other files
+    left out."""
     from lerobot.configs.policies import PreTrainedConfig
 
     checkpoint, stage_dir = check_checkpoint(checkpoint), Path(stage_dir)
@@ -92,8 +94,7 @@ def stage_checkpoint(
     config.repo_id = repo_id
     stage_dir.mkdir(parents=True, exist_ok=True)
     names = [n for n in required_files(checkpoint) if n != CONFIG_FILE]
-    if (checkpoint / TRAIN_CONFIG_FILE).is_file():
-        names.append(TRAIN_CONFIG_FILE)
+    names += [name for name in (TRAIN_CONFIG_FILE, RL_CONFIG_FILE) if (checkpoint / name).is_file()]
     for name in names:
         shutil.copy2(checkpoint / name, stage_dir / name)
     config._save_pretrained(stage_dir)
@@ -107,6 +108,7 @@ def stage_checkpoint(
         license=license or getattr(config, "license", None),
         tags=tags or getattr(config, "tags", None),
         training_command=train_command_from_config(train) if train else None,
+        rl_command=rl_command_from_config(read_json(checkpoint / RL_CONFIG_FILE)) if RL_CONFIG_FILE in names else None,
         evaluation=evaluation_rows(evaluation) if evaluation is not None else None,
         evaluation_protocol=evaluation_protocol(evaluation) if evaluation is not None else None,
     )

@@ -29,6 +29,7 @@ def render_model_card(
     license: str | None = None,
     tags: list[str] | None = None,
     training_command: str | None = None,
+    rl_command: str | None = None,
     evaluation: list[dict[str, str]] | None = None,
     evaluation_protocol: str | None = None,
     cache_hash: str | None = None,
@@ -74,6 +75,7 @@ def render_model_card(
         "cache_dataset": cache.get("dataset_id"),
         "dataset_repo_id": dataset_repo_id or "unknown",
         "training_command": training_command,
+        "rl_command": rl_command,
         "evaluation": evaluation,
         "evaluation_protocol": evaluation_protocol,
         "repo_id": config.repo_id,
@@ -182,4 +184,31 @@ def train_command_from_config(train: dict) -> str:
     parts += [f"--{key}={train[key]}" for key in ("steps", "batch_size", "seed") if train.get(key) is not None]
     if policy.get("pretrained_path"):
         parts.append(f"--policy.path={policy['pretrained_path']}")
+    return " ".join(parts)
+
+
+def rl_command_from_config(settings: dict) -> str:
+    """A `saivla rl` command line that reproduces a checkpoint's `rl_config.json` (`rl.rl_settings`): the BC
+    checkpoint, suite, tasks, length and seed, then every other setting that differs from `RLConfig`'s default."""
+    from dataclasses import MISSING, fields
+
+    from lerobot_saivla.rl import RLConfig
+
+    def flag(name: str) -> str:
+        return "--" + name.replace("_", "-")
+
+    def words(value) -> list[str]:
+        return [str(v) for v in value] if isinstance(value, list | tuple) else [str(value)]
+
+    always = ("policy_path", "suite", "task_ids", "iterations", "num_envs", "chunks", "image_size", "seed")
+    parts = ["saivla rl", *(f"{flag(k)} {' '.join(words(settings[k]))}" for k in always if k in settings)]
+    parts.append("--output-dir <folder>")
+    for spec in fields(RLConfig):
+        name, value = spec.name, settings.get(spec.name)
+        if name in always or name == "output_dir" or name not in settings:
+            continue
+        default = spec.default if spec.default is not MISSING else spec.default_factory()  # type: ignore[misc]
+        if value == (list(default) if isinstance(default, tuple) else default):
+            continue
+        parts.append(flag(name) if value is True else f"{flag(name)} {' '.join(words(value))}")
     return " ".join(parts)

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lerobot_saivla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, required_files
+from lerobot_saivla.checkpoint import CONFIG_FILE, RL_CONFIG_FILE, TRAIN_CONFIG_FILE, WEIGHTS_FILE, required_files
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
 from lerobot_saivla.eval.probe import PolicyProbe
@@ -316,13 +316,12 @@ class CerebellumRL:
                 "return": float(returns[0].mean())}  # fmt: skip
 
     def save(self, name: str) -> Path:
-        """The policy + the source checkpoint's processors at ``output_dir/checkpoints/<name>/pretrained_model``."""
+        """The policy + the source checkpoint's processors at ``output_dir/checkpoints/<name>/pretrained_model``,
+        with how it was made: the source's `train_config.json` (its behaviour cloning) and this run's settings
+        (`RL_CONFIG_FILE`, which `saivla publish` puts on the model card)."""
         target = self.config.output_dir / "checkpoints" / name / "pretrained_model"
         self.policy.save_pretrained(target)
-        source = Path(self.config.policy_path)
-        for file in required_files(source):
-            if file not in (CONFIG_FILE, WEIGHTS_FILE):  # the processors and their state, unchanged
-                shutil.copy2(source / file, target / file)
+        record_provenance(Path(self.config.policy_path), target, self.config)
         return target
 
     def _resume(self) -> list[dict]:
@@ -362,10 +361,28 @@ class CerebellumRL:
                     file.write(json.dumps(entry) + "\n")
             if (iteration + 1) % config.save_every == 0 or iteration + 1 == config.iterations:
                 self.save(f"{iteration + 1:06d}")
-        atomic_write_json(config.output_dir / "rl_config.json", {k: str(v) if isinstance(v, Path) else v
-                                                                 for k, v in asdict(config).items()})  # fmt: skip
+        atomic_write_json(config.output_dir / RL_CONFIG_FILE, rl_settings(config, with_output_dir=True))
         plot_log(log, config.output_dir / "rl_curves.png")
         return log
+
+
+def rl_settings(config: RLConfig, with_output_dir: bool = False) -> dict:
+    """The run's settings as JSON; the output folder (a machine path, not a setting) only ``with_output_dir``."""
+    settings = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
+    if not with_output_dir:
+        settings.pop("output_dir")
+    return settings
+
+
+def record_provenance(source: Path, target: Path, config: RLConfig) -> None:
+    """Next to an RL checkpoint's config and weights in ``target``: the BC ``source``'s processors and their state
+    (unchanged), its `train_config.json` when it has one, and this run's settings (`RL_CONFIG_FILE`)."""
+    for file in required_files(source):
+        if file not in (CONFIG_FILE, WEIGHTS_FILE):
+            shutil.copy2(source / file, target / file)
+    if (source / TRAIN_CONFIG_FILE).is_file():
+        shutil.copy2(source / TRAIN_CONFIG_FILE, target / TRAIN_CONFIG_FILE)
+    atomic_write_json(target / RL_CONFIG_FILE, rl_settings(config))
 
 
 def plot_log(log: list[dict], path: Path) -> None:

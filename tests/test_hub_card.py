@@ -75,3 +75,38 @@ def test_the_eval_line_carries_the_env_flags_the_checkpoint_needs(config):
     config.image_size = (64, 64)
     assert sim_env_flags(config) == (" --env.observation_height=64 --env.observation_width=64 "
                                      "--env.action_mode=end_effector --env.environment_state=true")  # fmt: skip
+
+
+def test_the_rl_command_reproduces_the_run_and_the_card_shows_it(config):
+    """`rl_command_from_config` of a run's saved settings parses back (by `saivla rl`'s own parser) to the same
+    `RLConfig`, naming only the settings that differ from the defaults; the card shows it after the training."""
+    import dataclasses
+    import shlex
+
+    from lerobot_saivla.cli import build_parser
+    from lerobot_saivla.model_card import rl_command_from_config
+    from lerobot_saivla.rl import RLConfig, rl_settings
+
+    run = RLConfig(policy_path="pretrained/saivla-bimanual-sim", output_dir="/tmp/machine/path", suite="put_in_pot",
+                   task_ids=[0, 1, 2], iterations=12, num_envs=6, chunks=20, image_size=(64, 64), seed=2000000,
+                   head_only=True, exploration_temperature=0.2)  # fmt: skip
+    settings = rl_settings(run)
+    assert "output_dir" not in settings  # a machine path, not a setting
+    command = rl_command_from_config(settings)
+    assert command.startswith(
+        "saivla rl --policy-path pretrained/saivla-bimanual-sim --suite put_in_pot --task-ids 0 1 2"
+    )
+    assert "--head-only" in command and "--exploration-temperature 0.2" in command
+    assert "--learning-rate" not in command and "--kl-coef" not in command  # defaults left out
+    args = build_parser().parse_args(shlex.split(command.replace("<folder>", "/tmp/machine/path"))[1:])
+    parsed = RLConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RLConfig)})
+    assert rl_settings(parsed, with_output_dir=True) == rl_settings(run, with_output_dir=True)
+
+    card = render_model_card(config, "local/saivla_bimanual", training_command="lerobot-train ...", rl_command=command)
+    text = card.text
+    assert (
+        text.index("lerobot-train ...")
+        < text.index("fine-tuned in the sim by Cerebellum-only RL")
+        < text.index(command)
+    )
+    assert "Cerebellum-only RL" not in render_model_card(config, None, training_command="lerobot-train ...").text

@@ -154,13 +154,22 @@ def test_factorised_log_probs_and_kl():
 
 def test_the_rl_command_reports_its_iterations_not_its_log_rows(checkpoint, tmp_path, capsys):
     """`saivla rl` on two tasks for one iteration (one env: no update, which it says): one iteration of two task
-    rollouts, its checkpoint written."""
+    rollouts, its checkpoint written with its provenance."""
+    import shutil
+
     from lerobot_saivla.cli import main
 
-    output = tmp_path / "rl_cli"
-    code = main(["rl", "--policy-path", str(checkpoint), "--output-dir", str(output), "--task-ids", "0", "1",
+    source, output = tmp_path / "bc", tmp_path / "rl_cli"
+    shutil.copytree(checkpoint, source)
+    (source / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "local/saivla_sim_tiny"}}))
+    code = main(["rl", "--policy-path", str(source), "--output-dir", str(output), "--task-ids", "0", "1",
                  "--iterations", "1", "--num-envs", "1", "--chunks", "2", "--image-size", "32", "32"])  # fmt: skip
     assert code == 0
     printed = capsys.readouterr().out
     assert "RL done: 1 iterations (2 task rollouts); last rollout (task 1)" in printed and "KL – (no update)" in printed
-    assert (output / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors").is_file()
+    saved = output / "checkpoints" / "000001" / "pretrained_model"
+    assert (saved / "model.safetensors").is_file()
+    # How it was made travels with it: the BC run's train_config.json and this run's settings (no machine path).
+    assert (saved / "train_config.json").read_bytes() == (source / "train_config.json").read_bytes()
+    settings = json.loads((saved / "rl_config.json").read_text())
+    assert settings["policy_path"] == str(source) and settings["task_ids"] == [0, 1] and "output_dir" not in settings
