@@ -20,7 +20,7 @@ from lerobot_saivla.checkpoint import (
     required_files,
 )
 from lerobot_saivla.eval.runner import format_mean_std
-from lerobot_saivla.model_card import render_model_card, rl_command_from_config, train_command_from_config
+from lerobot_saivla.model_card import render_model_card, train_command_from_config
 from lerobot_saivla.utils.io import atomic_write_json
 
 CARD_FILE = "README.md"
@@ -63,6 +63,33 @@ def evaluation_protocol(results: dict) -> str | None:
     height, width = config["image_size"]
     return (f"{config['runs']} run(s) × {config['episodes']} episodes per task, seeds from {config['seed']} "
             f"(run r, episode e: {config['seed']} + 1000 r + e), {height}×{width} main view")  # fmt: skip
+
+
+def rl_command_from_config(settings: dict) -> str:
+    """A `saivla rl` command line that reproduces a checkpoint's `rl_config.json` (`rl.rl_settings`): the BC
+    checkpoint, suite, tasks, length and seed, then every other setting that differs from `RLConfig`'s default."""
+    from dataclasses import MISSING, fields
+
+    from lerobot_saivla.rl import RLConfig
+
+    def flag(name: str) -> str:
+        return "--" + name.replace("_", "-")
+
+    def words(value) -> list[str]:
+        return [str(v) for v in value] if isinstance(value, list | tuple) else [str(value)]
+
+    always = ("policy_path", "suite", "task_ids", "iterations", "num_envs", "chunks", "image_size", "seed")
+    parts = ["saivla rl", *(f"{flag(k)} {' '.join(words(settings[k]))}" for k in always if k in settings)]
+    parts.append("--output-dir <folder>")
+    for spec in fields(RLConfig):
+        name, value = spec.name, settings.get(spec.name)
+        if name in always or name == "output_dir" or name not in settings:
+            continue
+        default = spec.default if spec.default is not MISSING else spec.default_factory()  # type: ignore[misc]
+        if value == (list(default) if isinstance(default, tuple) else default):
+            continue
+        parts.append(flag(name) if value is True else f"{flag(name)} {' '.join(words(value))}")
+    return " ".join(parts)
 
 
 def stage_checkpoint(

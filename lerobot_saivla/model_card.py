@@ -185,30 +185,3 @@ def train_command_from_config(train: dict) -> str:
     if policy.get("pretrained_path"):
         parts.append(f"--policy.path={policy['pretrained_path']}")
     return " ".join(parts)
-
-
-def rl_command_from_config(settings: dict) -> str:
-    """A `saivla rl` command line that reproduces a checkpoint's `rl_config.json` (`rl.rl_settings`): the BC
-    checkpoint, suite, tasks, length and seed, then every other setting that differs from `RLConfig`'s default."""
-    from dataclasses import MISSING, fields
-
-    from lerobot_saivla.rl import RLConfig
-
-    def flag(name: str) -> str:
-        return "--" + name.replace("_", "-")
-
-    def words(value) -> list[str]:
-        return [str(v) for v in value] if isinstance(value, list | tuple) else [str(value)]
-
-    always = ("policy_path", "suite", "task_ids", "iterations", "num_envs", "chunks", "image_size", "seed")
-    parts = ["saivla rl", *(f"{flag(k)} {' '.join(words(settings[k]))}" for k in always if k in settings)]
-    parts.append("--output-dir <folder>")
-    for spec in fields(RLConfig):
-        name, value = spec.name, settings.get(spec.name)
-        if name in always or name == "output_dir" or name not in settings:
-            continue
-        default = spec.default if spec.default is not MISSING else spec.default_factory()  # type: ignore[misc]
-        if value == (list(default) if isinstance(default, tuple) else default):
-            continue
-        parts.append(flag(name) if value is True else f"{flag(name)} {' '.join(words(value))}")
-    return " ".join(parts)

@@ -392,14 +392,24 @@ def plot_log(log: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     metrics = ("return", "success", "jitter", "jerk", "kl", "final_error")
+    tasks = sorted({e["task_id"] for e in log})
     figure, axes = plt.subplots(1, len(metrics), figsize=(3 * len(metrics), 2.8))
     for axis, metric in zip(axes, metrics, strict=True):
-        values = [(e["iteration"], e[metric]) for e in log if e.get(metric) is not None]
-        if values:
-            axis.plot(*zip(*values, strict=True), marker="o", markersize=3)
+        by_iteration: dict[int, list[float]] = {}
+        for task in tasks:  # one line per task, and their mean when there are several
+            values = [(e["iteration"], e[metric]) for e in log if e["task_id"] == task and e.get(metric) is not None]
+            for iteration, value in values:
+                by_iteration.setdefault(iteration, []).append(value)
+            if values:
+                axis.plot(*zip(*values, strict=True), marker="o", markersize=3, alpha=0.5, label=f"task {task}")
+        if len(tasks) > 1 and by_iteration:
+            iterations = sorted(by_iteration)
+            axis.plot(iterations, [float(np.mean(by_iteration[i])) for i in iterations], color="black", label="mean")
         axis.set_title(metric)
         axis.set_xlabel("iteration")
         axis.grid(alpha=0.3)
+    if len(tasks) > 1:
+        axes[0].legend(fontsize=7)
     figure.tight_layout()
     atomic_savefig(figure, path, dpi=90)
     plt.close(figure)

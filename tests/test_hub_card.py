@@ -84,7 +84,7 @@ def test_the_rl_command_reproduces_the_run_and_the_card_shows_it(config):
     import shlex
 
     from lerobot_saivla.cli import build_parser
-    from lerobot_saivla.model_card import rl_command_from_config
+    from lerobot_saivla.hub import rl_command_from_config
     from lerobot_saivla.rl import RLConfig, rl_settings
 
     run = RLConfig(policy_path="pretrained/saivla-bimanual-sim", output_dir="/tmp/machine/path", suite="put_in_pot",
