@@ -241,8 +241,9 @@ class CerebellumRL:
 
     @property
     def gflop_per_sample(self) -> dict[str, float]:
-        """GFLOP per env of one Cerebrum call and one Cerebellum forward (`eval.probe.PolicyProbe`: counted on the
-        first call of each, fixed shapes afterwards, so the compute term is deterministic; 0 before the first)."""
+        """GFLOP per env of one Cerebrum call and one Cerebellum forward (`eval.probe.PolicyProbe`: counted once per
+        role, on a repeat of its first call; fixed shapes afterwards, so the compute term is deterministic; 0 before
+        the first)."""
         return {role: (flops or 0.0) / 1e9 for role, flops in self.probe.flops_per_sample.items()}
 
     def _envs(self, task_id: int) -> list:

@@ -156,7 +156,8 @@ def test_the_goal_is_read_on_the_first_chunks_and_held_while_the_object_is_read_
     for seed in (0, 1):
         observation, _ = env.reset(seed=seed)
         driver.reset()
-        inputs.clear(), readings.clear()
+        inputs.clear()
+        readings.clear()
         for _ in range(65):  # four chunks: decoded at steps 0, 20, 40 and 60
             observation, *_ = env.step(driver.act(env, observation))
         assert len(inputs) == 4
