@@ -16,6 +16,9 @@ environment state the policy is shown (the scene, the images and the robot state
   episode's main view at each step, the whole environment state; ``estimated_object`` / ``estimated_goal``: only
   the object's pose / only the goal read so, the rest the truth (which part of the estimate costs the success);
   ``held_goal``: the goal read on the episode's first view and held (as `estimator_goal_hold_chunks=1`), the rest true;
+  ``tracked_object``: the object's pose read once a chunk, its position carried with the hand that holds it
+  (`lerobot_saivla.estimator.ObjectInHandTracker`, from the robot state), the goal true; ``tracked_held_goal``: the
+  same with the goal read on the first view and held (everything from the view and the robot state);
 - ``yaw_mirrored``: the object's yaw reported with the opposite sign (quaternion z negated); ``yaw_zero``: reported
   as 0 (identity quaternion). The grasp position should not depend on the yaw at all: the scripted expert grasps at
   the object's centre whatever its yaw.
@@ -48,9 +51,13 @@ from lerobot_saivla.robot.kinematics import quaternion_yaw as yaw_of
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 LIES = ("truth", "x+4cm", "y+4cm", "yaw_mirrored", "yaw_zero", "goal_x+4cm", "goal_y+4cm", "error1cm", "error2cm",
-        "estimated", "estimated_object", "estimated_goal", "held_goal")  # fmt: skip
-# The estimator's reading: all, the object, the goal; the goal read on the episode's first view and held.
-ESTIMATED = ("estimated", "estimated_object", "estimated_goal", "held_goal")
+        "estimated", "estimated_object", "estimated_goal", "held_goal", "tracked_object",
+        "tracked_held_goal")  # fmt: skip
+# The estimator's reading: all, the object, the goal; the goal read on the episode's first view and held; the object
+# carried with the hand that holds it (`ObjectInHandTracker`), the goal true or held.
+ESTIMATED = ("estimated", "estimated_object", "estimated_goal", "held_goal", "tracked_object", "tracked_held_goal")
+TRACKED = ("tracked_object", "tracked_held_goal")
+READ_EVERY = 20  # the tracked lies read the view once a chunk (the probed checkpoints' 20 steps), as a policy would
 OBJECT_POSE, GOAL = slice(0, 7), slice(7, 10)
 SHIFT_M = 0.04
 LIFT_M = 0.02  # object height above its rest that counts as lifted (as experiments/set_down.py)
@@ -117,6 +124,35 @@ def tell(environment_state: np.ndarray, lie: str, seed: int = 0, image=None, est
     return told
 
 
+def tracked_state(observation: dict, step: int, lie: str, image: np.ndarray, estimator, held: dict) -> np.ndarray:
+    """The environment state the tracked lies tell at ``step``: the view read every `READ_EVERY` steps (the object's
+    position then carried by an `ObjectInHandTracker` fed the end-effector state every step), the goal true
+    (``tracked_object``) or the first reading's (``tracked_held_goal``). ``held``: the episode's memory."""
+    import torch
+
+    from lerobot_saivla.estimator import ObjectInHandTracker
+    from lerobot_saivla.robot.model import ARMS, EE_HAND_INDEX, EE_POSITION_SLICES
+
+    agent = np.asarray(observation["agent_pos"], dtype=np.float32)
+    if len(agent) != 14:
+        raise ValueError(f"The tracked lies need an end-effector checkpoint (14-D state); this one has {len(agent)}.")
+    centres = torch.from_numpy(np.stack([agent[EE_POSITION_SLICES[arm]] for arm in ARMS]))[None]  # (1, A, 3)
+    openings = torch.tensor([[agent[EE_HAND_INDEX[arm]] for arm in ARMS]])  # (1, A)
+    tracker = held.setdefault("tracker", ObjectInHandTracker())
+    reading = None
+    if step % READ_EVERY == 0 or "reading" not in held:
+        reading = held["reading"] = estimator(image)
+        held.setdefault("goal", reading[GOAL])
+    position = tracker.update(centres, openings, None if reading is None else torch.from_numpy(reading[:3])[None])
+    told = np.array(held["reading"], dtype=np.float32, copy=True)
+    told[:3] = position[0].numpy()
+    told[GOAL] = observation["environment_state"][GOAL] if lie == "tracked_object" else held["goal"]
+    if tracker.holder[0] >= 0:  # the told position's horizontal error while carried so (m)
+        truth = np.asarray(observation["environment_state"][:3])
+        held.setdefault("carry_errors", []).append(float(np.linalg.norm(told[:2] - truth[:2])))
+    return told
+
+
 def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None, estimator=None) -> dict:
     """One episode for the task's horizon, ``act(env, observation, step)`` shown the environment state under
     ``lie`` (``estimator``: a `PoseEstimate`, for the ``estimated`` lie). Returns the grasp point and the told / true
@@ -132,7 +168,9 @@ def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None, e
     def lying_act(env, observation, step):
         shown = dict(observation)
         image = observation["pixels"]["main"] if lie in ESTIMATED else None
-        if lie == "held_goal":  # the goal as the first view reads it, to the episode's end; the rest true
+        if lie in TRACKED:
+            told = tracked_state(observation, step, lie, image, estimator, held)
+        elif lie == "held_goal":  # the goal as the first view reads it, to the episode's end; the rest true
             if "goal" not in held:
                 held["goal"] = tell(observation["environment_state"], "estimated_goal", seed, image, estimator)[GOAL]
             told = np.array(observation["environment_state"], dtype=np.float32, copy=True)
@@ -158,6 +196,9 @@ def measure_episode(env, act, seed: int, lie: str, close_m: float, reset=None, e
 
     episode = rollout(env, lying_act, seed, max_steps=env.spec_task.max_steps, reset=reset, observers=[observe])
     record["success"] = bool(episode.info.get("is_success", False))
+    if lie in TRACKED:  # how long the tracker carried the object, and how far off it was then
+        errors = held.get("carry_errors", [])
+        record.update(tracked_steps=len(errors), tracked_error=float(np.median(errors)) if errors else None)
     return record
 
 

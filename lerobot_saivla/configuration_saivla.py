@@ -115,6 +115,11 @@ class SaiVLAConfig(PreTrainedConfig):
             chunks (after `reset()`) and holds it to the episode's end; the object's pose is still read every chunk
             (our addition). 0: the goal read from every chunk's view. Inference only (`select_action`); training,
             `predict_action_chunk` and RL read every view.
+        estimator_track_object_in_hand: with an estimator and the end-effector state (14-D), the object's position
+            is carried with the hand that holds it once that hand has closed on it and lifted it (its grasp centre,
+            from the robot state, plus the offset at closing; `estimator.ObjectInHandTracker`): a view reads a
+            carried object 1.5–3 cm off, the state gives the hand exactly (our addition). Inference only, as the
+            goal hold.
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
         roi_calibration: the main camera's calibration (K, R, t, width, height) the wrist ROIs are projected
             with; filled from the dataset's ``meta/saivla.json`` when ``use_roi`` and saved. Without it (datasets
@@ -270,6 +275,7 @@ class SaiVLAConfig(PreTrainedConfig):
     query_state_conditioning: bool = False  # every action query also reads an MLP of the state(s)
     environment_state_estimator: dict[str, Any] | None = None  # the env state read from a camera (attach-estimator)
     estimator_goal_hold_chunks: int = 0  # average the estimated goal over an episode's first n chunks, then hold it
+    estimator_track_object_in_hand: bool = False  # a held object's position follows the hand's grasp centre
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
     roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved
     roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
@@ -398,6 +404,12 @@ class SaiVLAConfig(PreTrainedConfig):
                 "`estimator_goal_hold_chunks` (n >= 0) holds the goal an `environment_state_estimator` reads; got "
                 f"{self.estimator_goal_hold_chunks} with estimator "
                 f"{'attached' if self.environment_state_estimator else 'none'}. Use 0, or attach an estimator first "
+                "(saivla attach-estimator)."
+            )
+        if self.estimator_track_object_in_hand and self.environment_state_estimator is None:
+            raise ValueError(
+                "`estimator_track_object_in_hand` carries the object an `environment_state_estimator` reads with the "
+                "hand that holds it; this config has no estimator. Set it to false, or attach an estimator first "
                 "(saivla attach-estimator)."
             )
         if self.dim_model % self.n_heads != 0:

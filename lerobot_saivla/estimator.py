@@ -209,3 +209,97 @@ def load_estimator(path: Path) -> tuple[StateEstimator, Tensor, Tensor]:
     model = StateEstimator(tuple(int(v) for v in weights.pop("image_size")), len(mean))
     model.load_state_dict(weights)
     return model.eval(), mean, std
+
+
+class ObjectInHandTracker:
+    """The estimated object position, carried with the hand that holds it (our addition).
+
+    A view reads the object to 0.2–0.9 cm while it rests on the table but 1.5–3 cm once a hand carries it (the hand
+    hides it; docs/experiments.md "Which part of the estimate breaks move_by_distance"), while the robot state gives
+    each grasp centre exactly, every control step. So the tracker keeps the object's latest resting estimate (on the
+    table, no grasp centre within ``clear_m``: a hand above the object hides it too) and, per hand, the grasp centre
+    at the step it closed (``close_m`` narrower than at the episode's first step). Once
+    a hand that closed within ``near_m`` of the resting object has risen ``lift_m`` above where it closed, it holds
+    the object: the object is that hand's grasp centre plus the offset it closed at (resting estimate − grasp centre
+    at closing), until the hand opens again (``close_m`` wider than when it closed) or a reading puts the object
+    ``lose_m`` from where the hand carries it (dropped). Without a hold the reading passes through.
+
+    Call ``update`` every control step of one batch of episodes with the robot state, and with the view's reading
+    where there is one (a chunk's first step); ``reset`` between episodes.
+    """
+
+    def __init__(self, close_m: float = 0.005, lift_m: float = 0.02, near_m: float = 0.04, clear_m: float = 0.05,
+                 lose_m: float = 0.08) -> None:  # fmt: skip
+        self.close_m, self.lift_m, self.near_m, self.clear_m, self.lose_m = close_m, lift_m, near_m, clear_m, lose_m
+        self.reset()
+
+    def reset(self) -> None:
+        self.first_opening: Tensor | None = None  # (B, A) the hands' openings at the episode's first step, m
+        self.closed_at: Tensor | None = None  # (B, A, 3) each hand's grasp centre when it closed (NaN: open)
+        self.closed_opening: Tensor | None = None  # (B, A) its opening then
+        self.resting: Tensor | None = None  # (B, 3) the object's latest estimate on the table, no hand holding it
+        self.latest: Tensor | None = None  # (B, 3) the latest reading
+        self.rest_z: Tensor | None = None  # (B,) the object's first estimated height
+        self.holder: Tensor | None = None  # (B,) the holding hand, −1: none
+        self.offset: Tensor | None = None  # (B, 3) object − the holding hand's grasp centre
+
+    def update(self, grasp_centres: Tensor, openings: Tensor, estimate: Tensor | None = None) -> Tensor | None:
+        """grasp_centres (B, A, 3) and openings (B, A) of this control step, estimate (B, 3) the view's object
+        position if read on it, m → (B, 3) the object position (the holding hand's grasp centre plus its offset,
+        else the latest reading), or None before the first reading."""
+        batch = grasp_centres.shape[0]
+        if grasp_centres.ndim != 3 or grasp_centres.shape[-1] != 3 or openings.shape != grasp_centres.shape[:2] or (
+                estimate is not None and tuple(estimate.shape) != (batch, 3)):  # fmt: skip
+            got = None if estimate is None else tuple(estimate.shape)
+            raise ValueError(f"ObjectInHandTracker.update expects grasp_centres (B, A, 3), openings (B, A) and an "
+                             f"estimate (B, 3) or None; got {tuple(grasp_centres.shape)}, {tuple(openings.shape)}, "
+                             f"{got}.")  # fmt: skip
+        if self.first_opening is not None and self.first_opening.shape != openings.shape:
+            raise ValueError(f"The tracker follows {tuple(self.first_opening.shape)} (episodes, hands); this "
+                             f"step has {tuple(openings.shape)}. Call reset() when a new batch of episodes "
+                             "starts.")  # fmt: skip
+        if self.first_opening is None:
+            self.first_opening = openings.clone()
+            self.closed_at = torch.full_like(grasp_centres, float("nan"))
+            self.closed_opening = openings.clone()
+            self.holder = torch.full((batch,), -1, dtype=torch.long, device=openings.device)
+            self.offset = torch.zeros(batch, 3, dtype=grasp_centres.dtype, device=grasp_centres.device)
+        rows = torch.arange(batch, device=openings.device)
+        # each hand's closing: the grasp centre at the first step it is close_m narrower; open again clears it
+        closed = openings < self.first_opening - self.close_m  # (B, A)
+        closing = closed & self.closed_at[..., 0].isnan()
+        self.closed_at = torch.where(closing[..., None], grasp_centres, self.closed_at)
+        self.closed_opening = torch.where(closing, openings, self.closed_opening)
+        reopened = openings > self.closed_opening + self.close_m
+        self.closed_at = torch.where((~closed | reopened)[..., None], float("nan"), self.closed_at)
+        held = self.holder >= 0
+        hand = self.holder.clamp_min(0)
+        carried = grasp_centres[rows, hand] + self.offset  # (B, 3)
+        let_go = held & self.closed_at[rows, hand, 0].isnan()
+        if estimate is not None:
+            lost = held & ((carried - estimate).norm(dim=-1) > self.lose_m)
+            let_go |= lost
+            dropped = lost[:, None] & (torch.arange(openings.shape[1], device=openings.device) == hand[:, None])
+            self.closed_at = torch.where(dropped[..., None], float("nan"), self.closed_at)  # re-grasp to take again
+            if self.resting is None:
+                self.resting, self.rest_z = estimate.clone(), estimate[:, 2].clone()
+        self.holder = torch.where(let_go, -1, self.holder)
+        if self.resting is None:
+            return None
+        # take hold: a hand that closed near the resting object and has risen lift_m since
+        offset = self.resting[:, None] - self.closed_at  # (B, A, 3), NaN for open hands
+        risen = grasp_centres[..., 2] > self.closed_at[..., 2] + self.lift_m
+        takes = (self.holder < 0)[:, None] & risen & (offset.norm(dim=-1) < self.near_m)  # NaN compares False
+        if takes.any():
+            new = torch.where(takes, offset.norm(dim=-1), float("inf")).argmin(dim=-1)  # the nearest such hand
+            taken = takes.any(dim=-1)
+            self.holder = torch.where(taken, new, self.holder)
+            self.offset = torch.where(taken[:, None], offset[rows, new], self.offset)
+        if estimate is not None:
+            self.latest = estimate.clone()
+            clear = (estimate[:, None] - grasp_centres).norm(dim=-1).min(dim=-1).values > self.clear_m  # unhidden
+            on_table = (self.holder < 0) & (estimate[:, 2] < self.rest_z + self.lift_m / 2) & clear
+            self.resting = torch.where(on_table[:, None], estimate, self.resting)
+        hand = self.holder.clamp_min(0)
+        carried = grasp_centres[rows, hand] + self.offset
+        return torch.where((self.holder >= 0)[:, None], carried, self.latest)

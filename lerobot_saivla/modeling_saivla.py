@@ -42,12 +42,19 @@ from lerobot_saivla.cerebrum.model import FrozenCerebrum
 from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from lerobot_saivla.checkpoint import HUB_DOWNLOAD_KWARGS, resolve_checkpoint
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
-from lerobot_saivla.estimator import estimator_from_spec, physical_estimate
+from lerobot_saivla.estimator import ObjectInHandTracker, estimator_from_spec, physical_estimate
 from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.model_card import render_model_card, train_command_from_config
 from lerobot_saivla.pons import PonsAdapter
-from lerobot_saivla.robot.model import ACTION_DIM, EE_ACTION_DIM, ENVIRONMENT_STATE_NAMES
+from lerobot_saivla.robot.model import (
+    ACTION_DIM,
+    ARMS,
+    EE_ACTION_DIM,
+    EE_HAND_INDEX,
+    EE_POSITION_SLICES,
+    ENVIRONMENT_STATE_NAMES,
+)
 from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
 from lerobot_saivla.schedule import ContextSchedule
 from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
@@ -158,6 +165,14 @@ class SaiVLAPolicy(PreTrainedPolicy):
                 raise ValueError(
                     f"estimator_goal_hold_chunks holds the goal of the sim's layout {ENVIRONMENT_STATE_NAMES}; this "
                     f"estimator reads {self.env_state_dim} values. Set it to 0."
+                )
+            if config.estimator_track_object_in_hand and (
+                self.env_state_dim != len(ENVIRONMENT_STATE_NAMES) or self.state_dim != EE_ACTION_DIM
+            ):
+                raise ValueError(
+                    "estimator_track_object_in_hand carries the sim's object (environment state "
+                    f"{ENVIRONMENT_STATE_NAMES}) with the grasp centres of the end-effector state ({EE_ACTION_DIM} "
+                    f"values); this policy reads {self.env_state_dim} and {self.state_dim}. Set it to false."
                 )
         if config.env_state_goal_offset and self.env_state_dim < len(ENVIRONMENT_STATE_NAMES):
             raise ValueError(
@@ -509,6 +524,9 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self._held_goal: Tensor | None = None  # (B, 3) m, the estimated goal averaged over the first chunks
         self._goal_readings = 0
         self._goal_read_at: int | None = None  # the control step of the last reading (one per chunk)
+        self._object_tracker = ObjectInHandTracker()  # estimator_track_object_in_hand: the object in a hand
+        self._tracked_object: Tensor | None = None  # (B, 3) m, its position at the last chunk's start
+        self._tracked_at: int | None = None
 
     def set_roi_confidence(self, confidence: Tensor) -> Tensor:
         """(B, R) confidences of the wrist ROIs for the current frame (`lerobot_saivla.roi.roi_confidence`).
@@ -627,6 +645,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
             self.start_chunk(batch, self._control_step)
         else:
             self._validate_observation(batch)
+            if self.config.estimator_track_object_in_hand:  # the hands move between readings: follow them
+                self._object_tracker.update(*self._grasp_centres(batch))
         self._control_step += 1
         return self.executor.step()
 
@@ -638,7 +658,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         context = self.context_schedule.context(step, lambda: self._context_in_background(batch))
         if self.use_roi:  # low-confidence ROIs: conservative decoding for this chunk (paper §ROI)
             self.set_roi_confidence(batch[ROI_CONFIDENCE_KEY])
-        logits = self.chunk_logits(batch, context, hold_goal=True)
+        logits = self.chunk_logits(batch, context, running_episode=True)
         measured = None if self.config.delta_actions else self.physical_state(batch)
         self.executor.start_chunk(logits, measured)
 
@@ -676,11 +696,12 @@ class SaiVLAPolicy(PreTrainedPolicy):
         context: Tensor,
         cerebellum: nn.Module | None = None,
         probe: bool = False,
-        hold_goal: bool = False,
+        running_episode: bool = False,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """(B, K, D, 3) logits of this policy's Cerebellum, or of another one with the same architecture (the frozen
         behaviour-cloning reference of Cerebellum-only RL); with ``probe``, also the visual probe's (B, 3) reading;
-        ``hold_goal``: a chunk of the running episode (`estimator_goal_hold_chunks`)."""
+        ``running_episode``: a chunk of the running episode (`estimator_goal_hold_chunks`,
+        `estimator_track_object_in_hand`)."""
         size = tuple(self.config.image_size)
         views = torch.stack(
             [
@@ -693,19 +714,25 @@ class SaiVLAPolicy(PreTrainedPolicy):
         )  # (B, V, 3, H, W): cameras of any size, resized to the ViT input
         text = self.text_encoder(_tasks(batch, views.shape[0]))
         state = batch[OBS_STATE] if self.state_dim else None
-        env_state = self._env_state_input(batch, hold_goal) if self.env_state_dim else None
+        env_state = self._env_state_input(batch, running_episode) if self.env_state_dim else None
         rois, confidence = self._rois(batch)
         return (cerebellum or self.cerebellum)(context, views, text, state, rois, confidence, env_state, probe=probe)
 
-    def _env_state_input(self, batch: dict[str, Tensor], hold_goal: bool = False) -> Tensor:
+    def _env_state_input(self, batch: dict[str, Tensor], running_episode: bool = False) -> Tensor:
         """(B, E) the normalized environment state; with `env_state_goal_offset` (B, E + 3): and the goal relative to
         the object in decimetres, from the state in physical units. With an `environment_state_estimator`, the state
-        is its reading of the camera, not the batch's (with ``hold_goal`` and `estimator_goal_hold_chunks`, its goal
-        the episode's held one)."""
+        is its reading of the camera, not the batch's (in a ``running_episode`` chunk, its goal the episode's held
+        one with `estimator_goal_hold_chunks`, its object carried by the hand with
+        `estimator_track_object_in_hand`)."""
         if self.state_estimator is None:
             env_state = batch[OBS_ENV_STATE]
-        elif hold_goal and self.config.estimator_goal_hold_chunks:
-            env_state = self._normalize_env_state(self._hold_goal(self.estimated_env_state(batch, normalized=False)))
+        elif running_episode and (self.config.estimator_goal_hold_chunks or self.config.estimator_track_object_in_hand):
+            physical = self.estimated_env_state(batch, normalized=False)
+            if self.config.estimator_goal_hold_chunks:
+                physical = self._hold_goal(physical)
+            if self.config.estimator_track_object_in_hand:
+                physical = self._track_object(batch, physical)
+            env_state = self._normalize_env_state(physical)
         else:
             env_state = self.estimated_env_state(batch)
         if not self.config.env_state_goal_offset:
@@ -749,6 +776,24 @@ class SaiVLAPolicy(PreTrainedPolicy):
             self._held_goal = held + (goal - held) / self._goal_readings
         physical = physical.clone()
         physical[:, GOAL_POSITION] = self._held_goal
+        return physical
+
+    def _grasp_centres(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(B, A, 3) the grasp centres and (B, A) the hand openings of the end-effector state, m."""
+        state = self.physical_state(batch)  # (B, 14)
+        centres = torch.stack([state[:, EE_POSITION_SLICES[arm]] for arm in ARMS], dim=1)
+        return centres, torch.stack([state[:, EE_HAND_INDEX[arm]] for arm in ARMS], dim=1)
+
+    def _track_object(self, batch: dict[str, Tensor], physical: Tensor) -> Tensor:
+        """(B, E) the estimate with its object position carried by the hand that holds it
+        (`estimator_track_object_in_hand`); one tracker update per control step (a second forward of a chunk, the
+        FLOP count's, reuses it)."""
+        if self._tracked_at != self._control_step:
+            self._tracked_at = self._control_step
+            centres, openings = self._grasp_centres(batch)
+            self._tracked_object = self._object_tracker.update(centres, openings, physical[:, OBJECT_POSITION])
+        physical = physical.clone()
+        physical[:, OBJECT_POSITION] = self._tracked_object.to(physical.dtype)
         return physical
 
     def _rois(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:

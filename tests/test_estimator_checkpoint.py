@@ -143,11 +143,11 @@ def test_the_goal_is_read_on_the_first_chunks_and_held_while_the_object_is_read_
     inputs, readings = [], []
     original = policy._env_state_input
 
-    def recording(batch, hold_goal=False):
+    def recording(batch, running_episode=False):
         readings.append(policy.estimated_env_state(batch, normalized=False))  # (1, 10) m, this chunk's view
-        value = original(batch, hold_goal)
-        if hold_goal:
-            original(batch, hold_goal)  # a second forward of the same chunk
+        value = original(batch, running_episode)
+        if running_episode:
+            original(batch, running_episode)  # a second forward of the same chunk
         inputs.append(value * policy.env_state_scale + policy.env_state_shift)  # back to metres
         return value
 
@@ -174,7 +174,7 @@ def test_the_goal_is_read_on_the_first_chunks_and_held_while_the_object_is_read_
     per_view = policy._env_state_input(view)  # not a running-episode chunk: the view's own reading
     torch.testing.assert_close(per_view, policy.estimated_env_state(view))
     with pytest.raises(ValueError, match="held goal is for a batch of 1 environments; this chunk has 2"):
-        policy._env_state_input(view, hold_goal=True)
+        policy._env_state_input(view, running_episode=True)
 
 
 def test_a_goal_hold_without_an_estimator_is_refused():
@@ -187,4 +187,68 @@ def test_a_goal_hold_without_an_estimator_is_refused():
         config.__post_init__()
     config.estimator_goal_hold_chunks = -1
     with pytest.raises(ValueError, match=r"n >= 0"):
+        config.__post_init__()
+
+
+def test_an_object_carried_by_the_expert_is_told_where_the_hand_holds_it():
+    """`estimator_track_object_in_hand`: the scripted expert grasps, carries and sets down the object while the
+    shipped checkpoint (R1 + estimator) reads every step through `select_action`. Before the grasp the object it is
+    told is the view's reading; while carried, the grasp centre (the robot state) plus one fixed offset, within a
+    centimetre of the true object, where the view alone reads it further off (it lags behind the hand)."""
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.eval.runner import PolicyDriver
+    from lerobot_saivla.modeling_saivla import OBJECT_POSITION
+    from lerobot_saivla.robot.model import EE_POSITION_SLICES
+
+    driver = PolicyDriver(SHIPPED, "move_by_distance", (64, 64),
+                          policy_overrides={"estimator_track_object_in_hand": True})  # fmt: skip
+    policy = driver.policy
+    chunks = []  # per decoded chunk: told object, the view's reading, the true object, the task hand (m)
+    original = policy._env_state_input
+
+    def recording(batch, running_episode=False):
+        value = original(batch, running_episode)
+        told = (value * policy.env_state_scale + policy.env_state_shift)[0, OBJECT_POSITION]
+        chunks.append((told, policy.estimated_env_state(batch, normalized=False)[0, OBJECT_POSITION]))
+        return value
+
+    policy._env_state_input = recording
+    env = SaiVLABimanualEnv("move_by_distance", 2, 64, 64, environment_state=True, action_mode="end_effector")
+    observation, _ = env.reset(seed=4)
+    expert = ScriptedExpert(env)
+    expert.reset()
+    driver.reset()
+    truths, hands, holding = [], [], []
+    for step in range(env.spec_task.max_steps):
+        shown = {key: value for key, value in observation.items() if key != "environment_state"}
+        driver.act(env, shown)  # the policy reads the step (its action is not played)
+        if step % 20 == 0:  # a chunk was decoded on this step
+            truths.append(torch.as_tensor(observation["environment_state"][:3]))
+            hands.append(torch.as_tensor(observation["agent_pos"][EE_POSITION_SLICES[env.spec_task.arm]]))
+            holding.append(bool(policy._object_tracker.holder[0] >= 0))
+        observation, _, terminated, _, info = env.step(expert.act())
+        if terminated:
+            break
+    env.close()
+    assert info["is_success"]
+    assert len(chunks) == len(truths)
+    carried = [i for i, held in enumerate(holding) if held]
+    assert len(carried) >= 3 and not holding[0]  # picked up after the start, carried over several chunks
+    offsets = torch.stack([chunks[i][0] - hands[i] for i in carried])
+    torch.testing.assert_close(offsets, offsets[:1].expand_as(offsets))  # one offset to the hand for the whole carry
+    told_error = torch.stack([(chunks[i][0] - truths[i])[:2].norm() for i in carried])
+    view_error = torch.stack([(chunks[i][1] - truths[i])[:2].norm() for i in carried])
+    assert told_error.max() < 0.01 and told_error.mean() < view_error.mean()
+    for i, held in enumerate(holding):
+        if not held:
+            torch.testing.assert_close(chunks[i][0], chunks[i][1])  # no hold: the view's reading
+
+
+def test_tracking_the_object_in_hand_needs_an_estimator_and_the_end_effector_state():
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = PreTrainedConfig.from_pretrained(R1)
+    config.estimator_track_object_in_hand = True
+    with pytest.raises(ValueError, match="this config has no estimator"):
         config.__post_init__()

@@ -239,3 +239,35 @@ def test_the_held_goal_lie_shows_the_first_views_goal_for_the_whole_episode():
     assert np.abs(shown[-1][1][:2] - shown[0][1][:2]).max() > 0.05  # the object pose shown moved with the object
     with pytest.raises(ValueError, match="play it with measure_episode"):
         pose_probe.tell(shown[0][2], "held_goal", 1, np.zeros((64, 64, 3), np.uint8), estimate)
+
+
+def test_the_tracked_lies_carry_the_object_with_the_expert_hand_and_say_how_far_off_it_was():
+    """pose_probe's ``tracked_held_goal`` / ``tracked_object`` (what `estimator_track_object_in_hand` tells the policy):
+    the view read once a chunk, the object carried with the hand once the expert has lifted it, within a centimetre
+    of the truth over the carry; the goal the first view's (held) or the truth."""
+    from experiments import pose_probe
+    from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
+    from lerobot_saivla.envs.expert import ScriptedExpert
+
+    estimate = pose_probe.PoseEstimate(Path("pretrained/pose-estimator-ee-64v-reach-long/estimator.safetensors"))
+    env = SaiVLABimanualEnv("move_by_distance", 2, 64, 64, environment_state=True, action_mode="end_effector")
+    expert = ScriptedExpert(env)
+    records = {}
+    for lie in ("tracked_held_goal", "tracked_object"):
+        shown = []
+
+        def act(env, observation, step, shown=shown):
+            shown.append((observation["environment_state"].copy(), env._environment_state()))
+            return expert.act()
+
+        records[lie] = pose_probe.measure_episode(env, act, 4, lie, 0.005, lambda env: expert.reset(), estimate)
+        told, truth = np.stack([s[0] for s in shown]), np.stack([s[1] for s in shown])
+        if lie == "tracked_object":
+            np.testing.assert_allclose(told[:, 7:10], truth[:, 7:10], atol=1e-6)
+        else:
+            np.testing.assert_array_equal(told[:, 7:10], told[:1, 7:10].repeat(len(told), 0))  # one goal, held
+        lifted = truth[:, 2] > truth[0, 2] + 0.05
+        assert lifted.sum() > 20 and np.linalg.norm(told[lifted, :2] - truth[lifted, :2], axis=1).max() < 0.01
+    env.close()
+    for record in records.values():
+        assert record["success"] and record["tracked_steps"] > 40 and record["tracked_error"] < 0.01

@@ -1,0 +1,83 @@
+"""`estimator.ObjectInHandTracker`: the estimated object carried with the hand that closed on it and lifted it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lerobot_saivla.estimator import ObjectInHandTracker
+
+OPEN, SHUT = 0.08, 0.04  # hand openings, m
+OBJECT = torch.tensor([0.10, 0.00, 0.02])  # where the object rests
+
+
+def hands(task_hand: list[float], task_opening: float, other_opening: float = OPEN):
+    """(1, 2, 3) grasp centres (the task hand, the other hand far away) and (1, 2) openings."""
+    centres = torch.tensor([[task_hand, [-0.3, 0.0, 0.2]]])
+    return centres, torch.tensor([[task_opening, other_opening]])
+
+
+def test_a_hand_that_closes_on_the_object_and_lifts_it_carries_it_until_it_opens():
+    tracker = ObjectInHandTracker()
+    resting_reading = OBJECT + torch.tensor([0.004, -0.003, 0.001])  # the view on the table: a few mm off
+    assert tracker.update(*hands([0.1, 0.0, 0.15], OPEN)) is None  # no reading yet
+    told = tracker.update(*hands([0.1, 0.0, 0.15], OPEN), resting_reading[None])
+    torch.testing.assert_close(told[0], resting_reading)  # no hold: the reading passes through
+    tracker.update(*hands([0.1, 0.0, 0.03], OPEN))  # down to the object, between readings
+    tracker.update(*hands([0.101, 0.001, 0.021], SHUT))  # closes here: the offset is kept from this step
+    offset = resting_reading - torch.tensor([0.101, 0.001, 0.021])
+    tracker.update(*hands([0.101, 0.001, 0.035], SHUT))  # 1.4 cm up: not yet lifted
+    assert tracker.holder.item() == -1
+    carried_reading = torch.tensor([0.13, 0.02, 0.08])  # the view of the hidden object, 2-3 cm off
+    told = tracker.update(*hands([0.12, 0.0, 0.07], SHUT), carried_reading[None])
+    assert tracker.holder.item() == 0
+    torch.testing.assert_close(told[0], torch.tensor([0.12, 0.0, 0.07]) + offset)
+    told = tracker.update(*hands([0.2, 0.05, 0.07], SHUT))  # carried further, no reading: follows the hand
+    torch.testing.assert_close(told[0], torch.tensor([0.2, 0.05, 0.07]) + offset)
+    tracker.update(*hands([0.2, 0.05, 0.03], OPEN))  # set down and opened: let go
+    set_down = torch.tensor([0.203, 0.052, 0.02])
+    told = tracker.update(*hands([0.2, 0.05, 0.1], OPEN), set_down[None])
+    assert tracker.holder.item() == -1
+    torch.testing.assert_close(told[0], set_down)
+
+
+def test_a_hand_that_closes_beside_the_object_or_drops_it_carries_nothing():
+    beside = ObjectInHandTracker()
+    beside.update(*hands([0.1, 0.0, 0.15], OPEN), OBJECT[None])
+    beside.update(*hands([0.16, 0.0, 0.02], SHUT))  # 6 cm beside: a miss
+    reading = OBJECT[None] + 0.001
+    told = beside.update(*hands([0.16, 0.0, 0.1], SHUT), reading)
+    assert beside.holder.item() == -1
+    torch.testing.assert_close(told, reading)
+
+    dropped = ObjectInHandTracker()
+    dropped.update(*hands([0.1, 0.0, 0.15], OPEN), OBJECT[None])
+    dropped.update(*hands([0.1, 0.0, 0.02], SHUT))
+    dropped.update(*hands([0.1, 0.0, 0.15], SHUT))
+    assert dropped.holder.item() == 0
+    carried_far_off = torch.tensor([[0.13, 0.03, 0.12]])  # 5 cm off: a poor view of the hidden object, still held
+    torch.testing.assert_close(
+        dropped.update(*hands([0.1, 0.0, 0.15], SHUT), carried_far_off), torch.tensor([[0.1, 0.0, 0.15]])
+    )
+    on_the_table = torch.tensor([[0.1, 0.0, 0.02]])  # the view sees it back on the table, 13 cm below the hand
+    torch.testing.assert_close(dropped.update(*hands([0.1, 0.0, 0.15], SHUT), on_the_table), on_the_table)
+    assert dropped.holder.item() == -1
+
+
+def test_the_other_hand_closed_from_the_start_takes_nothing_and_episodes_are_independent():
+    tracker = ObjectInHandTracker()
+    tracker.update(*hands([0.1, 0.0, 0.15], OPEN, other_opening=SHUT), OBJECT[None])
+    tracker.update(*hands([0.1, 0.0, 0.15], OPEN, other_opening=SHUT - 0.01))  # narrows further, far away
+    tracker.update(*hands([0.1, 0.0, 0.15], OPEN, other_opening=SHUT - 0.01))
+    assert tracker.holder.item() == -1
+    tracker.reset()
+    assert tracker.update(*hands([0.1, 0.0, 0.15], OPEN)) is None
+
+
+def test_bad_shapes_and_a_new_batch_without_reset_are_refused():
+    tracker = ObjectInHandTracker()
+    with pytest.raises(ValueError, match=r"grasp_centres \(B, A, 3\), openings \(B, A\) and an estimate \(B, 3\)"):
+        tracker.update(torch.zeros(1, 2, 3), torch.zeros(1, 2), torch.zeros(1, 10))
+    tracker.update(torch.zeros(1, 2, 3), torch.zeros(1, 2), torch.zeros(1, 3))
+    with pytest.raises(ValueError, match=r"follows \(1, 2\) \(episodes, hands\); this step has \(2, 2\). Call reset"):
+        tracker.update(torch.zeros(2, 2, 3), torch.zeros(2, 2))
