@@ -131,6 +131,7 @@ def tracked_state(observation: dict, step: int, lie: str, image: np.ndarray, est
     import torch
 
     from lerobot_saivla.estimator import ObjectInHandTracker
+    from lerobot_saivla.robot.kinematics import closing_axes
     from lerobot_saivla.robot.model import ARMS, EE_HAND_INDEX, EE_POSITION_SLICES
 
     agent = np.asarray(observation["agent_pos"], dtype=np.float32)
@@ -143,7 +144,9 @@ def tracked_state(observation: dict, step: int, lie: str, image: np.ndarray, est
     if step % READ_EVERY == 0 or "reading" not in held:
         reading = held["reading"] = estimator(image)
         held.setdefault("goal", reading[GOAL])
-    position = tracker.update(centres, openings, None if reading is None else torch.from_numpy(reading[:3])[None])
+    axes = torch.from_numpy(closing_axes(agent)[None]).float()  # (1, A, 3)
+    position = tracker.update(centres, openings, None if reading is None else torch.from_numpy(reading[:3])[None],
+                              axes)  # fmt: skip
     told = np.array(held["reading"], dtype=np.float32, copy=True)
     told[:3] = position[0].numpy()
     told[GOAL] = observation["environment_state"][GOAL] if lie == "tracked_object" else held["goal"]

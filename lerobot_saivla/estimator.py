@@ -218,11 +218,12 @@ class ObjectInHandTracker:
     hides it; docs/experiments.md "Which part of the estimate breaks move_by_distance"), while the robot state gives
     each grasp centre exactly, every control step. So the tracker keeps the object's latest resting estimate (on the
     table, no grasp centre within ``clear_m``: a hand above the object hides it too) and, per hand, the grasp centre
-    at the step it closed (``close_m`` narrower than at the episode's first step). Once
-    a hand that closed within ``near_m`` of the resting object has risen ``lift_m`` above where it closed, it holds
-    the object: the object is that hand's grasp centre plus the offset it closed at (resting estimate − grasp centre
-    at closing), until the hand opens again (``close_m`` wider than when it closed) or a reading puts the object
-    ``lose_m`` from where the hand carries it (dropped). Without a hold the reading passes through.
+    at the step it closed (``close_m`` narrower than at the episode's first step). Once a hand that closed within
+    ``near_m`` of the resting object has risen ``lift_m`` above where it closed, it holds the object: the object is
+    that hand's grasp centre plus the offset it closed at (resting estimate − grasp centre at closing, less its
+    component along the hand's closing axis where given: the fingers centre it), until the hand opens again
+    (``close_m`` wider than when it closed) or a reading puts the object ``lose_m`` from where the hand carries it
+    (dropped). Without a hold the reading passes through.
 
     Call ``update`` every control step of one batch of episodes with the robot state, and with the view's reading
     where there is one (a chunk's first step); ``reset`` between episodes.
@@ -237,23 +238,28 @@ class ObjectInHandTracker:
         self.first_opening: Tensor | None = None  # (B, A) the hands' openings at the episode's first step, m
         self.closed_at: Tensor | None = None  # (B, A, 3) each hand's grasp centre when it closed (NaN: open)
         self.closed_opening: Tensor | None = None  # (B, A) its opening then
+        self.closed_axis: Tensor | None = None  # (B, A, 3) its closing axis then
         self.resting: Tensor | None = None  # (B, 3) the object's latest estimate on the table, no hand holding it
         self.latest: Tensor | None = None  # (B, 3) the latest reading
         self.rest_z: Tensor | None = None  # (B,) the object's first estimated height
         self.holder: Tensor | None = None  # (B,) the holding hand, −1: none
         self.offset: Tensor | None = None  # (B, 3) object − the holding hand's grasp centre
 
-    def update(self, grasp_centres: Tensor, openings: Tensor, estimate: Tensor | None = None) -> Tensor | None:
+    def update(self, grasp_centres: Tensor, openings: Tensor, estimate: Tensor | None = None,
+               closing_axes: Tensor | None = None) -> Tensor | None:  # fmt: skip
         """grasp_centres (B, A, 3) and openings (B, A) of this control step, estimate (B, 3) the view's object
         position if read on it, m → (B, 3) the object position (the holding hand's grasp centre plus its offset,
-        else the latest reading), or None before the first reading."""
+        else the latest reading), or None before the first reading. ``closing_axes`` (B, A, 3), unit: the fingers
+        centre the object along them, so the offset loses its component along the axis the hand closed on."""
         batch = grasp_centres.shape[0]
         if grasp_centres.ndim != 3 or grasp_centres.shape[-1] != 3 or openings.shape != grasp_centres.shape[:2] or (
-                estimate is not None and tuple(estimate.shape) != (batch, 3)):  # fmt: skip
+                estimate is not None and tuple(estimate.shape) != (batch, 3)) or (
+                closing_axes is not None and closing_axes.shape != grasp_centres.shape):  # fmt: skip
             got = None if estimate is None else tuple(estimate.shape)
-            raise ValueError(f"ObjectInHandTracker.update expects grasp_centres (B, A, 3), openings (B, A) and an "
-                             f"estimate (B, 3) or None; got {tuple(grasp_centres.shape)}, {tuple(openings.shape)}, "
-                             f"{got}.")  # fmt: skip
+            axes = None if closing_axes is None else tuple(closing_axes.shape)
+            raise ValueError(f"ObjectInHandTracker.update expects grasp_centres (B, A, 3), openings (B, A), an "
+                             f"estimate (B, 3) or None and closing_axes (B, A, 3) or None; got "
+                             f"{tuple(grasp_centres.shape)}, {tuple(openings.shape)}, {got}, {axes}.")  # fmt: skip
         if self.first_opening is not None and self.first_opening.shape != openings.shape:
             raise ValueError(f"The tracker follows {tuple(self.first_opening.shape)} (episodes, hands); this "
                              f"step has {tuple(openings.shape)}. Call reset() when a new batch of episodes "
@@ -262,6 +268,7 @@ class ObjectInHandTracker:
             self.first_opening = openings.clone()
             self.closed_at = torch.full_like(grasp_centres, float("nan"))
             self.closed_opening = openings.clone()
+            self.closed_axis = torch.zeros_like(grasp_centres)  # (B, A, 3) the closing axis then (0: unknown)
             self.holder = torch.full((batch,), -1, dtype=torch.long, device=openings.device)
             self.offset = torch.zeros(batch, 3, dtype=grasp_centres.dtype, device=grasp_centres.device)
         rows = torch.arange(batch, device=openings.device)
@@ -270,6 +277,8 @@ class ObjectInHandTracker:
         closing = closed & self.closed_at[..., 0].isnan()
         self.closed_at = torch.where(closing[..., None], grasp_centres, self.closed_at)
         self.closed_opening = torch.where(closing, openings, self.closed_opening)
+        if closing_axes is not None:
+            self.closed_axis = torch.where(closing[..., None], closing_axes, self.closed_axis)
         reopened = openings > self.closed_opening + self.close_m
         self.closed_at = torch.where((~closed | reopened)[..., None], float("nan"), self.closed_at)
         held = self.holder >= 0
@@ -288,6 +297,7 @@ class ObjectInHandTracker:
             return None
         # take hold: a hand that closed near the resting object and has risen lift_m since
         offset = self.resting[:, None] - self.closed_at  # (B, A, 3), NaN for open hands
+        offset = offset - (offset * self.closed_axis).sum(dim=-1, keepdim=True) * self.closed_axis  # centred on it
         risen = grasp_centres[..., 2] > self.closed_at[..., 2] + self.lift_m
         takes = (self.holder < 0)[:, None] & risen & (offset.norm(dim=-1) < self.near_m)  # NaN compares False
         if takes.any():

@@ -47,6 +47,7 @@ from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.model_card import render_model_card, train_command_from_config
 from lerobot_saivla.pons import PonsAdapter
+from lerobot_saivla.robot.kinematics import closing_axes
 from lerobot_saivla.robot.model import (
     ACTION_DIM,
     ARMS,
@@ -778,11 +779,14 @@ class SaiVLAPolicy(PreTrainedPolicy):
         physical[:, GOAL_POSITION] = self._held_goal
         return physical
 
-    def _grasp_centres(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """(B, A, 3) the grasp centres and (B, A) the hand openings of the end-effector state, m."""
+    def _grasp_centres(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, None, Tensor]:
+        """The end-effector state's (B, A, 3) grasp centres and (B, A) hand openings (m), no estimate, and the
+        hands' (B, A, 3) closing axes: `ObjectInHandTracker.update`'s arguments for a step without a reading."""
         state = self.physical_state(batch)  # (B, 14)
         centres = torch.stack([state[:, EE_POSITION_SLICES[arm]] for arm in ARMS], dim=1)
-        return centres, torch.stack([state[:, EE_HAND_INDEX[arm]] for arm in ARMS], dim=1)
+        openings = torch.stack([state[:, EE_HAND_INDEX[arm]] for arm in ARMS], dim=1)
+        axes = torch.as_tensor(closing_axes(state.double().cpu().numpy()), dtype=centres.dtype, device=centres.device)
+        return centres, openings, None, axes
 
     def _track_object(self, batch: dict[str, Tensor], physical: Tensor) -> Tensor:
         """(B, E) the estimate with its object position carried by the hand that holds it
@@ -790,8 +794,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
         FLOP count's, reuses it)."""
         if self._tracked_at != self._control_step:
             self._tracked_at = self._control_step
-            centres, openings = self._grasp_centres(batch)
-            self._tracked_object = self._object_tracker.update(centres, openings, physical[:, OBJECT_POSITION])
+            centres, openings, _, axes = self._grasp_centres(batch)
+            self._tracked_object = self._object_tracker.update(centres, openings, physical[:, OBJECT_POSITION], axes)
         physical = physical.clone()
         physical[:, OBJECT_POSITION] = self._tracked_object.to(physical.dtype)
         return physical

@@ -76,8 +76,41 @@ def test_the_other_hand_closed_from_the_start_takes_nothing_and_episodes_are_ind
 
 def test_bad_shapes_and_a_new_batch_without_reset_are_refused():
     tracker = ObjectInHandTracker()
-    with pytest.raises(ValueError, match=r"grasp_centres \(B, A, 3\), openings \(B, A\) and an estimate \(B, 3\)"):
+    with pytest.raises(ValueError, match=r"grasp_centres \(B, A, 3\), openings \(B, A\), an estimate \(B, 3\) or None"):
         tracker.update(torch.zeros(1, 2, 3), torch.zeros(1, 2), torch.zeros(1, 10))
     tracker.update(torch.zeros(1, 2, 3), torch.zeros(1, 2), torch.zeros(1, 3))
     with pytest.raises(ValueError, match=r"follows \(1, 2\) \(episodes, hands\); this step has \(2, 2\). Call reset"):
         tracker.update(torch.zeros(2, 2, 3), torch.zeros(2, 2))
+
+
+def test_the_offset_loses_its_component_along_the_axis_the_hand_closed_on():
+    """The fingers centre the object between them: a hand that closes 1.5 cm off the object along its closing axis
+    (and 0.5 cm off across it) carries it 0.5 cm off, across the axis only."""
+    tracker = ObjectInHandTracker()
+    axes = torch.tensor([[[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]])  # (1, A, 3): the task hand closes along y
+    tracker.update(*hands([0.1, 0.0, 0.15], OPEN), OBJECT[None], closing_axes=axes)
+    tracker.update(*hands([0.105, -0.015, 0.02], SHUT), closing_axes=axes)
+    told = tracker.update(*hands([0.105, -0.015, 0.1], SHUT), closing_axes=axes)
+    torch.testing.assert_close(told[0], torch.tensor([0.1, -0.015, 0.1]))  # offset (-0.5 cm, 0, 0)
+    with pytest.raises(ValueError, match=r"closing_axes \(B, A, 3\) or None; got .*\(1, 3\)"):
+        tracker.update(*hands([0.1, 0.0, 0.1], SHUT), closing_axes=torch.zeros(1, 3))
+
+
+def test_the_closing_axis_is_the_grasp_frames_y_axis_and_turns_with_the_wrist():
+    import math
+
+    import numpy as np
+
+    from lerobot_saivla.robot.kinematics import closing_axes, end_effector_state, home_rotations, rotation_matrix
+    from lerobot_saivla.robot.model import ARMS, EE_ROTATION_SLICES, HOME_STATE
+
+    home = end_effector_state(HOME_STATE)  # (14,): zero rotation vectors
+    axes = closing_axes(home)
+    for index, arm in enumerate(ARMS):
+        np.testing.assert_allclose(axes[index], home_rotations()[arm][:, 1], atol=1e-9)
+    turned = home.copy()
+    turned[EE_ROTATION_SLICES["right"]] = [0.0, 0.0, math.radians(30)]  # the wrist yawed 30° about the world z
+    np.testing.assert_allclose(closing_axes(turned)[ARMS.index("right")],
+                               rotation_matrix(np.array([0.0, 0.0, math.radians(30)])) @ axes[ARMS.index("right")],
+                               atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(closing_axes(np.stack([home, turned])), np.stack([axes, closing_axes(turned)]))

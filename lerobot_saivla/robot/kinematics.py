@@ -143,6 +143,15 @@ def end_effector_rotation(arm: str, vector: np.ndarray) -> np.ndarray:
     return rotation_matrix(vector) @ home_rotations()[arm]
 
 
+def closing_axes(state: np.ndarray) -> np.ndarray:
+    """End-effector state(s) (…, 14) → (…, 2, 3) each hand's closing axis (its grasp frame's y axis, world; `ARMS`
+    order): the fingers close along it, so a grasped object sits centred on it."""
+    state = np.asarray(state, dtype=np.float64)
+    home = home_rotations()
+    return np.stack([(rotation_matrix(state[..., EE_ROTATION_SLICES[arm]]) @ home[arm])[..., :, 1] for arm in ARMS],
+                    axis=-2)  # fmt: skip
+
+
 def rotate_towards(current: np.ndarray, goal: np.ndarray, max_angle: float) -> np.ndarray:
     """Rotation (3, 3) ``current`` turned towards ``goal`` by at most ``max_angle`` rad (about their relative axis)."""
     relative = rotation_vector(goal @ current.T)  # world frame
