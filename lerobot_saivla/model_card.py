@@ -107,10 +107,19 @@ def environment_state_summary(config) -> str:
         size = sum(p.numel() for p in estimator_from_spec(spec).parameters())
         members = spec.get("members", 1)
         what = "a frozen StateEstimator" if members == 1 else f"an ensemble of {members} frozen StateEstimators"
-        return (
+        summary = (
             f"read from the {spec['image_key'].split('.')[-1]} view ({'x'.join(map(str, spec['image_size']))}) by "
             f"{what} ({size / 1e3:.0f} k parameters, spatial soft-argmax): no privileged input"
         )
+        hold = getattr(config, "estimator_goal_hold_chunks", 0)
+        if hold:
+            summary += f"; the goal read on an episode's first {hold} chunk(s) and held (`estimator_goal_hold_chunks`)"
+        if getattr(config, "estimator_track_object_in_hand", False):
+            summary += (
+                "; a held object carried with its hand's grasp centre from the robot state "
+                "(`estimator_track_object_in_hand`)"
+            )
+        return summary
     if OBS_ENV_STATE in (config.input_features or {}):
         return "the env's privileged `observation.environment_state` (object pose and goal) as an input"
     return "none (cameras, robot state and instruction only)"

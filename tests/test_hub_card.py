@@ -110,3 +110,21 @@ def test_the_rl_command_reproduces_the_run_and_the_card_shows_it(config):
         < text.index(command)
     )
     assert "Cerebellum-only RL" not in render_model_card(config, None, training_command="lerobot-train ...").text
+
+
+def test_the_card_says_how_an_attached_estimator_is_read_at_inference(config):
+    from lerobot_saivla.estimator import StateEstimator, estimator_spec
+    from lerobot_saivla.model_card import environment_state_summary
+
+    config.environment_state_estimator = estimator_spec(StateEstimator((64, 64), 10), "observation.images.main",
+                                                        (3, 7))  # fmt: skip
+    plain = environment_state_summary(config)
+    assert plain.startswith("read from the main view (64x64) by a frozen StateEstimator (146 k parameters")
+    assert "held" not in plain and "grasp centre" not in plain
+    config.estimator_goal_hold_chunks, config.estimator_track_object_in_hand = 1, True
+    both = environment_state_summary(config)
+    assert both.startswith(plain)
+    assert "the goal read on an episode's first 1 chunk(s) and held (`estimator_goal_hold_chunks`)" in both
+    assert "carried with its hand's grasp centre from the robot state (`estimator_track_object_in_hand`)" in both
+    card = render_model_card(config, "local/x", training_command="lerobot-train ...")
+    assert f"| Environment state | {both} |" in card.text
