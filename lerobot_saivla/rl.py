@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -52,6 +53,8 @@ from lerobot_saivla.utils.io import atomic_savefig, atomic_write_json
 
 ROLLOUTS = ("executor", "integrate")
 REWARD_TERMS = ("success", "progress", "jerk", "jitter", "compute")  # `reward.ChunkReward`'s weighted terms
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -207,6 +210,17 @@ class ChunkSampler:
         self.chunks.append(chunk)
 
 
+def inference_only_options(config) -> list[str]:
+    """The options of ``config`` that act in `select_action` only (they hold per-episode state a rollout recomputed
+    from stored batches would not see): the held goal and the object carried in the hand."""
+    options = []
+    if getattr(config, "estimator_goal_hold_chunks", 0):
+        options.append(f"estimator_goal_hold_chunks={config.estimator_goal_hold_chunks}")
+    if getattr(config, "estimator_track_object_in_hand", False):
+        options.append("estimator_track_object_in_hand=true")
+    return options
+
+
 class CerebellumRL:
     """One RL run (`RLConfig`); `run()` does every iteration and returns the per-iteration log."""
 
@@ -221,6 +235,14 @@ class CerebellumRL:
             raise ValueError(f"Cerebellum-only RL fine-tunes saivla checkpoints; {config.policy_path} is "
                              f"{self.policy.config.type!r}.")  # fmt: skip
         self.policy.eval()  # no dropout; gradients still flow into the trainable parameters
+        episode_memory = inference_only_options(self.policy.config)
+        if episode_memory:
+            logger.warning(
+                "%s: %s act in evaluation only; the rollouts and updates read the estimator on every chunk's view "
+                "(the saved checkpoints keep the options for evaluation).",
+                config.policy_path,
+                ", ".join(episode_memory),
+            )
         self.environment_state = needs_environment_state(self.policy.config)  # privileged-state checkpoints
         self.reference = copy.deepcopy(self.policy.cerebellum).requires_grad_(False)  # the BC policy, for the KL
         self.parameters = trainable_parameters(self.policy, config.head_only)

@@ -124,7 +124,7 @@ def test_attach_refuses_what_it_cannot_attach(tmp_path):
     assert not (tmp_path / "c").exists()  # nothing written for a refused attach
 
 
-SHIPPED = Path("pretrained/saivla-bimanual-sim")  # R1 + the long-trained estimator, the Hub layout
+SHIPPED = Path("pretrained/saivla-bimanual-sim")  # R1 + the long-trained estimator (goal held, object tracked)
 
 
 @pytest.mark.parametrize("hold_chunks", [1, 2])
@@ -138,7 +138,8 @@ def test_the_goal_is_read_on_the_first_chunks_and_held_while_the_object_is_read_
     from lerobot_saivla.modeling_saivla import GOAL_POSITION, OBJECT_POSITION
 
     driver = PolicyDriver(SHIPPED, "move_by_distance", (64, 64),
-                          policy_overrides={"estimator_goal_hold_chunks": hold_chunks})  # fmt: skip
+                          policy_overrides={"estimator_goal_hold_chunks": hold_chunks,
+                                            "estimator_track_object_in_hand": False})  # the object as read  # fmt: skip
     policy = driver.policy
     inputs, readings = [], []
     original = policy._env_state_input

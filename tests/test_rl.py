@@ -173,3 +173,17 @@ def test_the_rl_command_reports_its_iterations_not_its_log_rows(checkpoint, tmp_
     assert (saved / "train_config.json").read_bytes() == (source / "train_config.json").read_bytes()
     settings = json.loads((saved / "rl_config.json").read_text())
     assert settings["policy_path"] == str(source) and settings["task_ids"] == [0, 1] and "output_dir" not in settings
+
+
+def test_rl_names_the_inference_only_options_it_does_not_roll_out_with():
+    """The shipped checkpoint holds the goal and carries the object in the hand at evaluation (`select_action`);
+    RL's rollouts and updates recompute chunks from stored batches, so `saivla rl` names what it leaves out."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_saivla.demo import SHIPPED_CHECKPOINT
+    from lerobot_saivla.rl import inference_only_options
+
+    shipped = PreTrainedConfig.from_pretrained(SHIPPED_CHECKPOINT)
+    assert inference_only_options(shipped) == ["estimator_goal_hold_chunks=1", "estimator_track_object_in_hand=true"]
+    shipped.estimator_goal_hold_chunks, shipped.estimator_track_object_in_hand = 0, False
+    assert inference_only_options(shipped) == []
