@@ -223,9 +223,7 @@ class ObjectInHandTracker:
     that hand's grasp centre plus the offset it closed at (resting estimate − grasp centre at closing, less its
     component along the hand's closing axis where given: the fingers centre it), until the hand opens again
     (``close_m`` wider than when it closed) or a reading puts the object ``lose_m`` from where the hand carries it
-    (dropped). Without a hold the reading passes through, except while it puts the object on the table within
-    ``clear_m`` of a hand: then the last unhidden resting reading stands in for it (the final approach, where the
-    grasp is placed, is where the hand hides the object).
+    (dropped). Without a hold the reading passes through.
 
     Call ``update`` every control step of one batch of episodes with the robot state, and with the view's reading
     where there is one (a chunk's first step); ``reset`` between episodes.
@@ -308,11 +306,10 @@ class ObjectInHandTracker:
             self.holder = torch.where(taken, new, self.holder)
             self.offset = torch.where(taken[:, None], offset[rows, new], self.offset)
         if estimate is not None:
+            self.latest = estimate.clone()
             clear = (estimate[:, None] - grasp_centres).norm(dim=-1).min(dim=-1).values > self.clear_m  # unhidden
-            on_table = (self.holder < 0) & (estimate[:, 2] < self.rest_z + self.lift_m / 2)
-            self.resting = torch.where((on_table & clear)[:, None], estimate, self.resting)
-            # a hand over the resting object hides it: keep telling the last unhidden reading
-            self.latest = torch.where((on_table & ~clear)[:, None], self.resting, estimate)
+            on_table = (self.holder < 0) & (estimate[:, 2] < self.rest_z + self.lift_m / 2) & clear
+            self.resting = torch.where(on_table[:, None], estimate, self.resting)
         hand = self.holder.clamp_min(0)
         carried = grasp_centres[rows, hand] + self.offset
         return torch.where((self.holder >= 0)[:, None], carried, self.latest)

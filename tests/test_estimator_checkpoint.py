@@ -194,9 +194,8 @@ def test_a_goal_hold_without_an_estimator_is_refused():
 def test_an_object_carried_by_the_expert_is_told_where_the_hand_holds_it():
     """`estimator_track_object_in_hand`: the scripted expert grasps, carries and sets down the object while the
     shipped checkpoint (R1 + estimator) reads every step through `select_action`. Before the grasp the object it is
-    told is the view's reading, or while the hand hides it the last reading with no hand near (closer to the truth);
-    while carried, the grasp centre (the robot state) plus one fixed offset, within a centimetre of the true object,
-    where the view alone reads it further off (it lags behind the hand)."""
+    told is the view's reading; while carried, the grasp centre (the robot state) plus one fixed offset, within a
+    centimetre of the true object, where the view alone reads it further off (it lags behind the hand)."""
     from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
     from lerobot_saivla.envs.expert import ScriptedExpert
     from lerobot_saivla.eval.runner import PolicyDriver
@@ -242,20 +241,9 @@ def test_an_object_carried_by_the_expert_is_told_where_the_hand_holds_it():
     told_error = torch.stack([(chunks[i][0] - truths[i])[:2].norm() for i in carried])
     view_error = torch.stack([(chunks[i][1] - truths[i])[:2].norm() for i in carried])
     assert told_error.max() < 0.01 and told_error.mean() < view_error.mean()
-    hidden = []  # chunks before the lift with the hand over the object: the last unhidden reading stands in
     for i, held in enumerate(holding):
-        if held:
-            continue
-        if (chunks[i][1] - hands[i]).norm() > 0.05:
-            torch.testing.assert_close(chunks[i][0], chunks[i][1])  # no hold, no hand near: the view's reading
-        else:
-            last_clear = max(j for j in range(i) if (chunks[j][1] - hands[j]).norm() > 0.05)
-            torch.testing.assert_close(chunks[i][0], chunks[last_clear][1])
-            hidden.append(i)
-    assert hidden and all(i < carried[0] for i in hidden)  # the final approach and the grasp
-    stand_in = torch.stack([(chunks[i][0] - truths[i])[:2].norm() for i in hidden])
-    hidden_view = torch.stack([(chunks[i][1] - truths[i])[:2].norm() for i in hidden])
-    assert stand_in.mean() < hidden_view.mean()  # the hidden view reads it further off (here 0.5 vs 1.2 cm)
+        if not held:
+            torch.testing.assert_close(chunks[i][0], chunks[i][1])  # no hold: the view's reading
 
 
 def test_tracking_the_object_in_hand_needs_an_estimator_and_the_end_effector_state():

@@ -114,16 +114,3 @@ def test_the_closing_axis_is_the_grasp_frames_y_axis_and_turns_with_the_wrist():
                                rotation_matrix(np.array([0.0, 0.0, math.radians(30)])) @ axes[ARMS.index("right")],
                                atol=1e-9)  # fmt: skip
     np.testing.assert_allclose(closing_axes(np.stack([home, turned])), np.stack([axes, closing_axes(turned)]))
-
-
-def test_a_reading_of_the_resting_object_hidden_by_a_hand_gives_way_to_the_last_unhidden_one():
-    """The hand descending onto the object hides it: a reading on the table within 5 cm of a grasp centre is
-    replaced by the last reading with no hand near; a lifted reading near the hand (no hold) passes through."""
-    tracker = ObjectInHandTracker()
-    clear_reading = OBJECT + torch.tensor([0.002, -0.001, 0.0])
-    tracker.update(*hands([0.1, 0.0, 0.15], OPEN), clear_reading[None])
-    hidden_reading = torch.tensor([[0.1, -0.017, 0.02]])  # 1.7 cm off: the fingers over it
-    told = tracker.update(*hands([0.1, 0.0, 0.04], OPEN), hidden_reading)
-    torch.testing.assert_close(told[0], clear_reading)
-    lifted_reading = torch.tensor([[0.1, 0.0, 0.06]])  # up with an open hand (no hold): the view is all there is
-    torch.testing.assert_close(tracker.update(*hands([0.1, 0.0, 0.07], OPEN), lifted_reading), lifted_reading)
