@@ -17,13 +17,19 @@ from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES, OBJECT_QUATERNIO
 
 
 def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[str | Path], output_dir: str | Path,
-                     image_key: str | None = None) -> Path:  # fmt: skip
+                     image_key: str | None = None, goal_hold_chunks: int = 0,
+                     track_object_in_hand: bool = False) -> Path:  # fmt: skip
     """A pose-given `saivla` checkpoint (one that reads `observation.environment_state`) + a trained estimator file
     (or a list of several: their ensemble, readings averaged) → one checkpoint in ``output_dir`` that reads that state
     from ``image_key`` (default: its first camera) and needs no privileged input: the same Cerebellum, Pons and
     processors, the estimator's weights in its model.safetensors (`SaiVLAConfig.environment_state_estimator`). The
     estimate is normalized with the checkpoint's own statistics of the state, so the policy sees what its
-    preprocessor would have made of the true state. Returns ``output_dir``."""
+    preprocessor would have made of the true state. ``goal_hold_chunks`` / ``track_object_in_hand``: the inference
+    options `SaiVLAConfig.estimator_goal_hold_chunks` / `estimator_track_object_in_hand` set in its config. Returns
+    ``output_dir``."""
+    if goal_hold_chunks < 0:
+        raise ValueError(f"goal_hold_chunks is a number of chunks (>= 0; 0: the goal read on every chunk), got "
+                         f"{goal_hold_chunks}.")  # fmt: skip
     folder, output_dir = check_checkpoint(policy_path), Path(output_dir)
     policy = SaiVLAPolicy.from_pretrained(folder)
     config = policy.config
@@ -55,6 +61,7 @@ def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[
     # The sim's layout: its object quaternion stays a unit one.
     quaternion = OBJECT_QUATERNION if width == len(ENVIRONMENT_STATE_NAMES) else None
     config.environment_state_estimator = estimator_spec(model, image_key, quaternion)
+    config.estimator_goal_hold_chunks, config.estimator_track_object_in_hand = goal_hold_chunks, track_object_in_hand
     config.validate_features()  # the environment state leaves the inputs
     attached = SaiVLAPolicy(config, dataset_stats=stats)
     weights = {**policy.state_dict(), **{f"state_estimator.{k}": v for k, v in model.state_dict().items()},

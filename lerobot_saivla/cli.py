@@ -600,13 +600,23 @@ def _add_attach_estimator_parser(subparsers: argparse._SubParsersAction) -> None
                         "readings averaged.")  # fmt: skip
     parser.add_argument("--output-dir", type=Path, required=True, help="Where to write the attached checkpoint.")
     parser.add_argument("--camera", default=None, help="The camera it reads (default: the checkpoint's first).")
+    parser.add_argument(
+        "--goal-hold-chunks",
+        type=int,
+        default=0,
+        help="Hold the goal read on an episode's first N chunks (estimator_goal_hold_chunks; 0: off).",
+    )
+    parser.add_argument("--track-object-in-hand", action="store_true",
+                        help="Carry a held object with its hand's grasp centre (estimator_track_object_in_hand; "
+                        "end-effector checkpoints).")  # fmt: skip
     parser.set_defaults(handler=_run_attach_estimator)
 
 
 def _run_attach_estimator(args: argparse.Namespace) -> int:
     from lerobot_saivla.attach import attach_estimator
 
-    folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera)
+    folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera, args.goal_hold_chunks,
+                              args.track_object_in_hand)  # fmt: skip
     files = ", ".join(map(str, args.estimator))
     print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({files}).")
     return 0

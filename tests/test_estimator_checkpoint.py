@@ -21,6 +21,7 @@ BIN = Path(sys.executable).parent
 R1 = Path("pretrained/ladder-r1-pose-ee-anneal/pretrained_model")
 ESTIMATOR = Path("pretrained/pose-estimator-ee-64v-reach/estimator.safetensors")
 OTHER_ESTIMATOR = Path("pretrained/pose-estimator-ee-64v/estimator.safetensors")  # another training (no reach frames)
+SHIPPED = Path("pretrained/saivla-bimanual-sim")  # R1 + the long-trained estimator (goal held, object tracked)
 
 
 def test_the_attached_checkpoint_acts_as_r1_told_the_estimate_without_the_state(tmp_path):
@@ -121,10 +122,32 @@ def test_attach_refuses_what_it_cannot_attach(tmp_path):
         attach_estimator(R1, tmp_path / "missing.safetensors", tmp_path / "b")
     with pytest.raises(ValueError, match="is not a camera"):
         attach_estimator(R1, ESTIMATOR, tmp_path / "c", image_key="observation.images.left")
+    with pytest.raises(ValueError, match=r"goal_hold_chunks is a number of chunks \(>= 0; 0: the goal read on every "
+                       r"chunk\), got -1"):  # fmt: skip
+        attach_estimator(R1, ESTIMATOR, tmp_path / "c", goal_hold_chunks=-1)
     assert not (tmp_path / "c").exists()  # nothing written for a refused attach
 
 
-SHIPPED = Path("pretrained/saivla-bimanual-sim")  # R1 + the long-trained estimator (goal held, object tracked)
+def test_the_shipped_checkpoint_is_the_attach_command_with_its_inference_options(tmp_path):
+    """`saivla attach-estimator R1 --estimator <the long estimator> --goal-hold-chunks 1 --track-object-in-hand`
+    reproduces the shipped folder: the same weights and processors, the same config but for the repo id `saivla
+    publish` sets."""
+    from safetensors.torch import load_file
+
+    out = tmp_path / "attached"
+    result = subprocess.run([str(BIN / "saivla"), "attach-estimator", str(R1), "--estimator",
+                             "pretrained/pose-estimator-ee-64v-reach-long/estimator.safetensors", "--output-dir",
+                             str(out), "--goal-hold-chunks", "1", "--track-object-in-hand"],
+                            capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    attached, shipped = (json.loads((folder / "config.json").read_text()) for folder in (out, SHIPPED))
+    assert attached["estimator_goal_hold_chunks"] == 1 and attached["estimator_track_object_in_hand"] is True
+    assert {k: v for k, v in attached.items() if k != "repo_id"} == {k: v for k, v in shipped.items() if k != "repo_id"}
+    weights, shipped_weights = (load_file(str(folder / "model.safetensors")) for folder in (out, SHIPPED))
+    assert weights.keys() == shipped_weights.keys()
+    assert all(torch.equal(weights[k], shipped_weights[k]) for k in weights)
+    for name in ("policy_preprocessor.json", "policy_postprocessor.json", "train_config.json"):
+        assert (out / name).read_bytes() == (SHIPPED / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("hold_chunks", [1, 2])
