@@ -84,17 +84,23 @@ def render_model_card(
         "env_flags": sim_env_flags(config),
         "environment_state": environment_state_summary(config),
         "estimator": config.environment_state_estimator is not None,
-        **_estimator_files(config.environment_state_estimator),
+        **_estimator_files(config),
     }
     template = files("lerobot_saivla.hub_cards").joinpath(TEMPLATE).read_text(encoding="utf-8")
     return ModelCard.from_template(card_data, template_str=template, **context)
 
 
-def _estimator_files(spec: dict | None) -> dict:
-    """The card's attach example: how many estimators the checkpoint holds and the files that made it."""
+def _estimator_files(config) -> dict:
+    """The card's attach example: how many estimators the checkpoint holds, the files that made it and the flags of
+    its inference options."""
+    spec = config.environment_state_estimator
     members = 0 if spec is None else spec.get("members", 1)
     files = ["estimator.safetensors"] if members == 1 else [f"estimator_{i}.safetensors" for i in range(members)]
-    return {"estimator_members": members, "estimator_files": " ".join(files) if members else ""}
+    hold = getattr(config, "estimator_goal_hold_chunks", 0)
+    flags = (f" --goal-hold-chunks {hold}" if hold else "") + (
+        " --track-object-in-hand" if getattr(config, "estimator_track_object_in_hand", False) else ""
+    )
+    return {"estimator_members": members, "estimator_files": " ".join(files) if members else "", "attach_flags": flags}
 
 
 def environment_state_summary(config) -> str:

@@ -128,3 +128,4 @@ def test_the_card_says_how_an_attached_estimator_is_read_at_inference(config):
     assert "carried with its hand's grasp centre from the robot state (`estimator_track_object_in_hand`)" in both
     card = render_model_card(config, "local/x", training_command="lerobot-train ...")
     assert f"| Environment state | {both} |" in card.text
+    assert "--output-dir <folder> --goal-hold-chunks 1 --track-object-in-hand`" in card.text  # how to attach it so
