@@ -130,21 +130,17 @@ def tracked_state(observation: dict, step: int, lie: str, image: np.ndarray, est
     (``tracked_object``) or the first reading's (``tracked_held_goal``). ``held``: the episode's memory."""
     import torch
 
-    from lerobot_saivla.estimator import ObjectInHandTracker
-    from lerobot_saivla.robot.kinematics import closing_axes
-    from lerobot_saivla.robot.model import ARMS, EE_HAND_INDEX, EE_POSITION_SLICES
+    from lerobot_saivla.estimator import ObjectInHandTracker, end_effector_hands
 
     agent = np.asarray(observation["agent_pos"], dtype=np.float32)
     if len(agent) != 14:
         raise ValueError(f"The tracked lies need an end-effector checkpoint (14-D state); this one has {len(agent)}.")
-    centres = torch.from_numpy(np.stack([agent[EE_POSITION_SLICES[arm]] for arm in ARMS]))[None]  # (1, A, 3)
-    openings = torch.tensor([[agent[EE_HAND_INDEX[arm]] for arm in ARMS]])  # (1, A)
+    centres, openings, axes = end_effector_hands(torch.from_numpy(agent)[None])  # (1, A, 3), (1, A), (1, A, 3)
     tracker = held.setdefault("tracker", ObjectInHandTracker())
     reading = None
     if step % READ_EVERY == 0 or "reading" not in held:
         reading = held["reading"] = estimator(image)
         held.setdefault("goal", reading[GOAL])
-    axes = torch.from_numpy(closing_axes(agent)[None]).float()  # (1, A, 3)
     position = tracker.update(centres, openings, None if reading is None else torch.from_numpy(reading[:3])[None],
                               axes)  # fmt: skip
     told = np.array(held["reading"], dtype=np.float32, copy=True)

@@ -549,6 +549,14 @@ class SaiVLAConfig(PreTrainedConfig):
         return None
 
 
+def episode_memory_options(config) -> dict[str, int | bool]:
+    """The options of ``config`` that are on and act in `select_action` only, holding per-episode state (the goal
+    held, the object carried in the hand): name → value. Empty for any other config."""
+    options = {"estimator_goal_hold_chunks": getattr(config, "estimator_goal_hold_chunks", 0),
+               "estimator_track_object_in_hand": getattr(config, "estimator_track_object_in_hand", False)}  # fmt: skip
+    return {name: value for name, value in options.items() if value}
+
+
 def preset_path(name: str, kind: str = "policy") -> Path:
     """The shipped preset ``configs/<kind>/<name>.json`` (package data `lerobot_saivla.presets`, also in a wheel)."""
     from importlib.resources import files

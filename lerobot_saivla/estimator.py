@@ -211,6 +211,19 @@ def load_estimator(path: Path) -> tuple[StateEstimator, Tensor, Tensor]:
     return model.eval(), mean, std
 
 
+def end_effector_hands(state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(B, 14) end-effector states in physical units (`EE_STATE_NAMES`) → what `ObjectInHandTracker.update` reads of
+    the robot: (B, A, 3) grasp centres and (B, A) hand openings (m), (B, A, 3) closing axes (`ARMS` order)."""
+    from lerobot_saivla.robot.kinematics import closing_axes
+    from lerobot_saivla.robot.model import ARMS, EE_HAND_INDEX, EE_POSITION_SLICES
+
+    centres = torch.stack([state[:, EE_POSITION_SLICES[arm]] for arm in ARMS], dim=1)
+    openings = torch.stack([state[:, EE_HAND_INDEX[arm]] for arm in ARMS], dim=1)
+    axes = torch.as_tensor(closing_axes(state.detach().double().cpu().numpy()), dtype=centres.dtype,
+                           device=centres.device)  # fmt: skip
+    return centres, openings, axes
+
+
 class ObjectInHandTracker:
     """The estimated object position, carried with the hand that holds it (our addition).
 

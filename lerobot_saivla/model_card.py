@@ -16,10 +16,20 @@ from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_saivla.cache.store import MANIFEST, CacheError, read_manifest
 from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID
+from lerobot_saivla.configuration_saivla import episode_memory_options
 from lerobot_saivla.robot.model import EE_ACTION_DIM
 
 TEMPLATE = "saivla_model_card.md"
 CARD_TAGS = ("lerobot", "saivla", "robotics", "vision-language-action")
+# The estimator's inference options (`episode_memory_options`): their `saivla attach-estimator` flags, their summary.
+ATTACH_FLAGS = {
+    "estimator_goal_hold_chunks": "--goal-hold-chunks",
+    "estimator_track_object_in_hand": "--track-object-in-hand",
+}
+OPTION_SUMMARIES = {
+    "estimator_goal_hold_chunks": "the goal read on an episode's first {} chunk(s) and held",
+    "estimator_track_object_in_hand": "a held object carried with its hand's grasp centre from the robot state",
+}
 
 
 def render_model_card(
@@ -96,9 +106,9 @@ def _estimator_files(config) -> dict:
     spec = config.environment_state_estimator
     members = 0 if spec is None else spec.get("members", 1)
     files = ["estimator.safetensors"] if members == 1 else [f"estimator_{i}.safetensors" for i in range(members)]
-    hold = getattr(config, "estimator_goal_hold_chunks", 0)
-    flags = (f" --goal-hold-chunks {hold}" if hold else "") + (
-        " --track-object-in-hand" if getattr(config, "estimator_track_object_in_hand", False) else ""
+    options = episode_memory_options(config)
+    flags = "".join(
+        f" {ATTACH_FLAGS[name]}" + ("" if value is True else f" {value}") for name, value in options.items()
     )
     return {"estimator_members": members, "estimator_files": " ".join(files) if members else "", "attach_flags": flags}
 
@@ -117,14 +127,8 @@ def environment_state_summary(config) -> str:
             f"read from the {spec['image_key'].split('.')[-1]} view ({'x'.join(map(str, spec['image_size']))}) by "
             f"{what} ({size / 1e3:.0f} k parameters, spatial soft-argmax): no privileged input"
         )
-        hold = getattr(config, "estimator_goal_hold_chunks", 0)
-        if hold:
-            summary += f"; the goal read on an episode's first {hold} chunk(s) and held (`estimator_goal_hold_chunks`)"
-        if getattr(config, "estimator_track_object_in_hand", False):
-            summary += (
-                "; a held object carried with its hand's grasp centre from the robot state "
-                "(`estimator_track_object_in_hand`)"
-            )
+        for name, value in episode_memory_options(config).items():
+            summary += f"; {OPTION_SUMMARIES[name].format(value)} (`{name}`)"
         return summary
     if OBS_ENV_STATE in (config.input_features or {}):
         return "the env's privileged `observation.environment_state` (object pose and goal) as an input"

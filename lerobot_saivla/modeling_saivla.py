@@ -42,20 +42,17 @@ from lerobot_saivla.cerebrum.model import FrozenCerebrum
 from lerobot_saivla.cerebrum.prompts import prompt_fields_for
 from lerobot_saivla.checkpoint import HUB_DOWNLOAD_KWARGS, resolve_checkpoint
 from lerobot_saivla.configuration_saivla import SaiVLAConfig
-from lerobot_saivla.estimator import ObjectInHandTracker, estimator_from_spec, physical_estimate
+from lerobot_saivla.estimator import (
+    ObjectInHandTracker,
+    end_effector_hands,
+    estimator_from_spec,
+    physical_estimate,
+)
 from lerobot_saivla.executor import ExecutorConfig, TernaryExecutor
 from lerobot_saivla.loss import paracat_loss
 from lerobot_saivla.model_card import render_model_card, train_command_from_config
 from lerobot_saivla.pons import PonsAdapter
-from lerobot_saivla.robot.kinematics import closing_axes
-from lerobot_saivla.robot.model import (
-    ACTION_DIM,
-    ARMS,
-    EE_ACTION_DIM,
-    EE_HAND_INDEX,
-    EE_POSITION_SLICES,
-    ENVIRONMENT_STATE_NAMES,
-)
+from lerobot_saivla.robot.model import ACTION_DIM, EE_ACTION_DIM, ENVIRONMENT_STATE_NAMES
 from lerobot_saivla.roi import ROI_CONFIDENCE_KEY, ROI_KEYS
 from lerobot_saivla.schedule import ContextSchedule
 from lerobot_saivla.tokenizer import TernaryActionTokenizer, TernaryCalibration
@@ -647,7 +644,8 @@ class SaiVLAPolicy(PreTrainedPolicy):
         else:
             self._validate_observation(batch)
             if self.config.estimator_track_object_in_hand:  # the hands move between readings: follow them
-                self._object_tracker.update(*self._grasp_centres(batch))
+                centres, openings, axes = end_effector_hands(self.physical_state(batch))
+                self._object_tracker.update(centres, openings, closing_axes=axes)
         self._control_step += 1
         return self.executor.step()
 
@@ -779,22 +777,13 @@ class SaiVLAPolicy(PreTrainedPolicy):
         physical[:, GOAL_POSITION] = self._held_goal
         return physical
 
-    def _grasp_centres(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, None, Tensor]:
-        """The end-effector state's (B, A, 3) grasp centres and (B, A) hand openings (m), no estimate, and the
-        hands' (B, A, 3) closing axes: `ObjectInHandTracker.update`'s arguments for a step without a reading."""
-        state = self.physical_state(batch)  # (B, 14)
-        centres = torch.stack([state[:, EE_POSITION_SLICES[arm]] for arm in ARMS], dim=1)
-        openings = torch.stack([state[:, EE_HAND_INDEX[arm]] for arm in ARMS], dim=1)
-        axes = torch.as_tensor(closing_axes(state.double().cpu().numpy()), dtype=centres.dtype, device=centres.device)
-        return centres, openings, None, axes
-
     def _track_object(self, batch: dict[str, Tensor], physical: Tensor) -> Tensor:
         """(B, E) the estimate with its object position carried by the hand that holds it
         (`estimator_track_object_in_hand`); one tracker update per control step (a second forward of a chunk, the
         FLOP count's, reuses it)."""
         if self._tracked_at != self._control_step:
             self._tracked_at = self._control_step
-            centres, openings, _, axes = self._grasp_centres(batch)
+            centres, openings, axes = end_effector_hands(self.physical_state(batch))
             self._tracked_object = self._object_tracker.update(centres, openings, physical[:, OBJECT_POSITION], axes)
         physical = physical.clone()
         physical[:, OBJECT_POSITION] = self._tracked_object.to(physical.dtype)

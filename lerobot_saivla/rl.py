@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from lerobot_saivla.checkpoint import CONFIG_FILE, RL_CONFIG_FILE, TRAIN_CONFIG_FILE, WEIGHTS_FILE, required_files
+from lerobot_saivla.configuration_saivla import episode_memory_options
 from lerobot_saivla.envs.bimanual_env import SaiVLABimanualEnv
 from lerobot_saivla.envs.configs import SaiVLABimanualEnvConfig
 from lerobot_saivla.eval.probe import PolicyProbe
@@ -211,14 +212,10 @@ class ChunkSampler:
 
 
 def inference_only_options(config) -> list[str]:
-    """The options of ``config`` that act in `select_action` only (they hold per-episode state a rollout recomputed
-    from stored batches would not see): the held goal and the object carried in the hand."""
-    options = []
-    if getattr(config, "estimator_goal_hold_chunks", 0):
-        options.append(f"estimator_goal_hold_chunks={config.estimator_goal_hold_chunks}")
-    if getattr(config, "estimator_track_object_in_hand", False):
-        options.append("estimator_track_object_in_hand=true")
-    return options
+    """``NAME=VALUE`` of the options of ``config`` that act in `select_action` only (`episode_memory_options`: they
+    hold per-episode state a rollout recomputed from stored batches would not see)."""
+    return [f"{name}={str(value).lower() if isinstance(value, bool) else value}"
+            for name, value in episode_memory_options(config).items()]  # fmt: skip
 
 
 class CerebellumRL:

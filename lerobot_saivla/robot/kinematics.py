@@ -147,8 +147,7 @@ def closing_axes(state: np.ndarray) -> np.ndarray:
     """End-effector state(s) (…, 14) → (…, 2, 3) each hand's closing axis (its grasp frame's y axis, world; `ARMS`
     order): the fingers close along it, so a grasped object sits centred on it."""
     state = np.asarray(state, dtype=np.float64)
-    home = home_rotations()
-    return np.stack([(rotation_matrix(state[..., EE_ROTATION_SLICES[arm]]) @ home[arm])[..., :, 1] for arm in ARMS],
+    return np.stack([end_effector_rotation(arm, state[..., EE_ROTATION_SLICES[arm]])[..., :, 1] for arm in ARMS],
                     axis=-2)  # fmt: skip
 
 
