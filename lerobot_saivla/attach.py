@@ -12,21 +12,25 @@ from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_saivla.checkpoint import TRAIN_CONFIG_FILE, check_checkpoint, required_files
 from lerobot_saivla.estimator import ensemble_of, estimator_spec, load_estimator
+from lerobot_saivla.executor import check_decoding
 from lerobot_saivla.modeling_saivla import SaiVLAPolicy
 from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES, OBJECT_QUATERNION
 
 
 def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[str | Path], output_dir: str | Path,
-                     image_key: str | None = None, goal_hold_chunks: int = 0,
-                     track_object_in_hand: bool = False) -> Path:  # fmt: skip
+                     image_key: str | None = None, goal_hold_chunks: int = 0, track_object_in_hand: bool = False,
+                     decoding: str | None = None) -> Path:  # fmt: skip
     """A pose-given `saivla` checkpoint (one that reads `observation.environment_state`) + a trained estimator file
     (or a list of several: their ensemble, readings averaged) → one checkpoint in ``output_dir`` that reads that state
     from ``image_key`` (default: its first camera) and needs no privileged input: the same Cerebellum, Pons and
     processors, the estimator's weights in its model.safetensors (`SaiVLAConfig.environment_state_estimator`). The
     estimate is normalized with the checkpoint's own statistics of the state, so the policy sees what its
     preprocessor would have made of the true state. ``goal_hold_chunks`` / ``track_object_in_hand``: the inference
-    options `SaiVLAConfig.estimator_goal_hold_chunks` / `estimator_track_object_in_hand` set in its config. Returns
+    options `SaiVLAConfig.estimator_goal_hold_chunks` / `estimator_track_object_in_hand` set in its config;
+    ``decoding``: the executor's `SaiVLAConfig.decoding` set in it (None: the checkpoint's own). Returns
     ``output_dir``."""
+    if decoding is not None:
+        check_decoding(decoding)
     if goal_hold_chunks < 0:
         raise ValueError(f"goal_hold_chunks is a number of chunks (>= 0; 0: the goal read on every chunk), got "
                          f"{goal_hold_chunks}.")  # fmt: skip
@@ -62,6 +66,7 @@ def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[
     quaternion = OBJECT_QUATERNION if width == len(ENVIRONMENT_STATE_NAMES) else None
     config.environment_state_estimator = estimator_spec(model, image_key, quaternion)
     config.estimator_goal_hold_chunks, config.estimator_track_object_in_hand = goal_hold_chunks, track_object_in_hand
+    config.decoding = decoding or config.decoding
     config.validate_features()  # the environment state leaves the inputs
     attached = SaiVLAPolicy(config, dataset_stats=stats)
     weights = {**policy.state_dict(), **{f"state_estimator.{k}": v for k, v in model.state_dict().items()},

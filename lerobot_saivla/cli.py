@@ -26,6 +26,7 @@ from pathlib import Path
 
 from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID
 from lerobot_saivla.cerebrum.prompts import PROMPT_TEMPLATES
+from lerobot_saivla.executor import DECODINGS
 
 
 def _add_cerebrum_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -609,6 +610,12 @@ def _add_attach_estimator_parser(subparsers: argparse._SubParsersAction) -> None
     parser.add_argument("--track-object-in-hand", action="store_true",
                         help="Carry a held object with its hand's grasp centre (estimator_track_object_in_hand; "
                         "end-effector checkpoints).")  # fmt: skip
+    parser.add_argument(
+        "--decoding",
+        choices=DECODINGS,
+        default=None,
+        help="The executor's decoding of the ternary logits (decoding; default: the checkpoint's).",
+    )
     parser.set_defaults(handler=_run_attach_estimator)
 
 
@@ -616,7 +623,7 @@ def _run_attach_estimator(args: argparse.Namespace) -> int:
     from lerobot_saivla.attach import attach_estimator
 
     folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera, args.goal_hold_chunks,
-                              args.track_object_in_hand)  # fmt: skip
+                              args.track_object_in_hand, args.decoding)  # fmt: skip
     files = ", ".join(map(str, args.estimator))
     print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({files}).")
     return 0

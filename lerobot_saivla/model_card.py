@@ -16,7 +16,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_saivla.cache.store import MANIFEST, CacheError, read_manifest
 from lerobot_saivla.cerebrum.embedded import EMBEDDED_CEREBRUM_ID
-from lerobot_saivla.configuration_saivla import episode_memory_options
+from lerobot_saivla.configuration_saivla import SaiVLAConfig, episode_memory_options
 from lerobot_saivla.robot.model import EE_ACTION_DIM
 
 TEMPLATE = "saivla_model_card.md"
@@ -102,7 +102,7 @@ def render_model_card(
 
 def _estimator_files(config) -> dict:
     """The card's attach example: how many estimators the checkpoint holds, the files that made it and the flags of
-    its inference options."""
+    its inference options (and of its decoding, where it is not the default)."""
     spec = config.environment_state_estimator
     members = 0 if spec is None else spec.get("members", 1)
     files = ["estimator.safetensors"] if members == 1 else [f"estimator_{i}.safetensors" for i in range(members)]
@@ -110,6 +110,8 @@ def _estimator_files(config) -> dict:
     flags = "".join(
         f" {ATTACH_FLAGS[name]}" + ("" if value is True else f" {value}") for name, value in options.items()
     )
+    if config.decoding != SaiVLAConfig.decoding:  # the class attribute is the field's default
+        flags += f" --decoding {config.decoding}"
     return {"estimator_members": members, "estimator_files": " ".join(files) if members else "", "attach_flags": flags}
 
 

@@ -125,7 +125,25 @@ def test_attach_refuses_what_it_cannot_attach(tmp_path):
     with pytest.raises(ValueError, match=r"goal_hold_chunks is a number of chunks \(>= 0; 0: the goal read on every "
                        r"chunk\), got -1"):  # fmt: skip
         attach_estimator(R1, ESTIMATOR, tmp_path / "c", goal_hold_chunks=-1)
+    with pytest.raises(ValueError, match=r"`decoding` must be one of \['hysteresis', 'sigma_delta'\].*got 'argmax'"):
+        attach_estimator(R1, ESTIMATOR, tmp_path / "c", decoding="argmax")
     assert not (tmp_path / "c").exists()  # nothing written for a refused attach
+
+
+def test_attach_sets_the_decoding_it_is_given_and_keeps_the_checkpoints_otherwise(tmp_path):
+    from lerobot_saivla.attach import attach_estimator
+    from lerobot_saivla.cli import build_parser
+
+    args = build_parser().parse_args(["attach-estimator", str(R1), "--estimator", str(ESTIMATOR), "--output-dir",
+                                      str(tmp_path / "h"), "--decoding", "hysteresis"])  # fmt: skip
+    assert args.decoding == "hysteresis"
+    assert build_parser().parse_args(["attach-estimator", str(R1), "--estimator", str(ESTIMATOR), "--output-dir",
+                                      str(tmp_path / "k")]).decoding is None  # fmt: skip
+    own = json.loads((R1 / "config.json").read_text())["decoding"]
+    for decoding, expected in ((None, own), ("hysteresis", "hysteresis")):
+        folder = attach_estimator(R1, ESTIMATOR, tmp_path / str(decoding), decoding=decoding)
+        assert json.loads((folder / "config.json").read_text())["decoding"] == expected
+    assert own == "sigma_delta"  # so the second attach changed it
 
 
 def test_the_shipped_checkpoint_is_the_attach_command_with_its_inference_options(tmp_path):

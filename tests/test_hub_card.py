@@ -129,3 +129,6 @@ def test_the_card_says_how_an_attached_estimator_is_read_at_inference(config):
     card = render_model_card(config, "local/x", training_command="lerobot-train ...")
     assert f"| Environment state | {both} |" in card.text
     assert "--output-dir <folder> --goal-hold-chunks 1 --track-object-in-hand`" in card.text  # how to attach it so
+    config.decoding = "hysteresis"  # not the default decoding: the attach example sets it too
+    card = render_model_card(config, "local/x", training_command="lerobot-train ...")
+    assert "--output-dir <folder> --goal-hold-chunks 1 --track-object-in-hand --decoding hysteresis`" in card.text
