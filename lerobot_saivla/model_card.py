@@ -94,13 +94,13 @@ def render_model_card(
         "env_flags": sim_env_flags(config),
         "environment_state": environment_state_summary(config),
         "estimator": config.environment_state_estimator is not None,
-        **_estimator_files(config),
+        **_attach_example(config),
     }
     template = files("lerobot_saivla.hub_cards").joinpath(TEMPLATE).read_text(encoding="utf-8")
     return ModelCard.from_template(card_data, template_str=template, **context)
 
 
-def _estimator_files(config) -> dict:
+def _attach_example(config) -> dict:
     """The card's attach example: how many estimators the checkpoint holds, the files that made it and the flags of
     its inference options (and of its decoding, where it is not the default)."""
     spec = config.environment_state_estimator
