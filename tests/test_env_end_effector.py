@@ -188,3 +188,49 @@ def test_recording_configs_check_the_action_mode(tmp_path):
         SaiVLASimConfig(action_mode="cartesian")
     with pytest.raises(ValueError, match=r"--teleop\.action_mode must be one of"):
         SaiVLAExpertConfig(action_mode="cartesian")
+
+
+@pytest.mark.parametrize(
+    ("suite", "task_id", "takeover_phase"),
+    [("move_by_distance", 0, 4), ("move_by_distance", 1, 5), ("put_in_pot", 1, 4)],
+)
+def test_an_expert_taking_over_a_held_object_carries_it_on_without_letting_go(suite, task_id, takeover_phase):
+    """A DAgger takeover mid-carry (phase 4: over the goal at carry height) or mid-set-down (phase 5: lowering onto
+    the goal) starts from the object in the hand: the new expert keeps the hand closed until it is over the goal
+    and places the object there, as a policy's recovery label should."""
+    from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.rollout import run_episode
+
+    env = SaiVLABimanualEnv(suite, task_id, 16, 16, action_mode="end_effector")
+    state = {"expert": None, "takeover": None, "offset": None}
+    openings = []  # (steps after the takeover, the task hand's commanded opening, the object's lift)
+
+    def reset(env):
+        state["expert"] = ScriptedExpert(env)
+        state["expert"].reset()
+
+    def act(env, observation, step):
+        expert = state["expert"]
+        if state["takeover"] is None and expert.controllers[0].phase_index == takeover_phase:
+            for _ in range(8):  # a few steps into the phase, so the hand is moving with the object
+                command = expert.act()
+                env.step(command)
+            state["takeover"], state["offset"] = step, ScriptedExpert(env).held_offset()
+            state["expert"] = ScriptedExpert(env)  # a new expert plans from the state reached
+            state["expert"].reset()
+        command = state["expert"].act()
+        if state["takeover"] is not None:
+            lift = float(env.data.xpos[env._object_body][2] - env._start_z)
+            hand = command[EE_HAND_INDEX[env.spec_task.arm]]
+            openings.append((state["expert"].controllers[0].phase_index, hand, lift))
+        return command
+
+    episode = run_episode(env, act, seed=1_000_003, max_steps=env.spec_task.max_steps, reset=reset)
+    assert state["takeover"] is not None and state["offset"] is not None  # the takeover found the object held
+    assert np.linalg.norm(state["offset"]) < 0.04
+    assert episode.info["is_success"] and episode.terminated
+    phases = len(state["expert"].controllers[0].phases)
+    assert phases == (4 if takeover_phase == 5 else 5)  # corrected in place near the goal, else carried over it
+    before_release = [(opening, lift) for phase, opening, lift in openings if phase < phases - 2]
+    assert before_release and all(opening <= GRIPPER_CLOSED + 1e-6 for opening, _ in before_release)
+    assert min(lift for _, lift in before_release[:-10]) > 0.005  # never dropped before the set-down

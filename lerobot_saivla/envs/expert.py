@@ -6,7 +6,11 @@ far inside Franka's velocity limits) and the hand at most `GRIPPER_STEP` (inside
 of its 4 cm range), so a SaiVLA policy can track the demonstrations on its ternary grid.
 
 Pick-and-place phases: above the object → down to the grasp → close → lift → over the goal → down → open → up.
-The other arm holds its home pose. Cloth folds: each arm pinches a corner, carries it in an arc over the cloth
+The other arm holds its home pose. A takeover with the object already in the hand (a DAgger recovery from a policy's
+carry or set-down) keeps it: carry height → over the goal → down → open → up, the set-down point shifted by the offset
+the hand holds the object at (near the goal and below carry height it corrects in place instead of lifting again).
+
+Cloth folds: each arm pinches a corner, carries it in an arc over the cloth
 and drops it onto the opposite corner; both arms move at once.
 
 In the env's end-effector mode the expert commands the same plan as grasp-centre poses: the carrot moves at most
@@ -51,6 +55,10 @@ GRASP_HEIGHT = 0.025  # m: lowest grasp-centre height above the table
 APPROACH_HEIGHT = 0.12  # m above the grasp height
 CARRY_HEIGHT = 0.17  # m: grasp-centre height while carrying
 POT_RELEASE_HEIGHT = 0.13  # m: grasp-centre height when releasing over the pot
+HELD_LIFT = 0.01  # m: a touched object this far above where it settled is held (a takeover keeps it in the hand)
+HELD_REACH = 0.04  # m: ... by the task arm, whose grasp centre is this close to the object's centre
+HELD_CORRECT_RADIUS = 0.04  # m: a held object this close to its goal (horizontally), low, is corrected in place
+HELD_CLEARANCE = 0.01  # m: ... this far above its set-down height
 CLOTH_PINCH_HEIGHT = 0.021  # m: grasp-centre height that pinches a cloth corner (pads just above the table)
 CLOTH_ARC_HEIGHT = 0.10  # m: top of the arc a cloth corner travels when folded
 CLOTH_PINCH_INSET = 0.008  # m: the pinch point lies this far inside the corner along its bisector
@@ -68,6 +76,15 @@ class Phase:
     gripper: float  # hand opening goal (m)
     settle: int = 0  # extra control steps to hold once reached
     tolerance: float = 0.004  # m
+
+
+def _place(release: np.ndarray) -> list[Phase]:
+    """The last phases of a pick-and-place: the grasp centre down to ``release`` (3,), open, back up."""
+    return [
+        Phase(release, GRIPPER_CLOSED, settle=4, tolerance=0.003),
+        Phase(release, GRIPPER_OPEN, settle=4),
+        Phase(release + np.array([0.0, 0.0, 0.10]), GRIPPER_OPEN),
+    ]
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -162,10 +179,15 @@ class ScriptedExpert:
             self.controllers = [self._plan_fold(arm, start, goal) for arm, start, goal in env.fold_plan()]
             return
         position = env.data.xpos[env._object_body].copy()
-        grasp_z = max(position[2], GRASP_HEIGHT)
         yaw = 0.0
         if task.obj.shape == "box":  # square the fingers with the box faces
             yaw = (env._object_yaw() + math.pi / 4) % (math.pi / 2) - math.pi / 4
+        rotation = self._home_rotation(task.arm, yaw)
+        held = self.held_offset()
+        if held is not None:  # a takeover with the object in the hand: carry it on from where it is
+            self.controllers = [_ArmController(self, task.arm, self._carry_held(position, held), rotation)]
+            return
+        grasp_z = max(position[2], GRASP_HEIGHT)
         grasp = np.array([position[0], position[1], grasp_z])
         if task.suite == "put_in_pot":
             pot = env.data.mocap_pos[env.model.body("pot").mocapid[0]]
@@ -178,11 +200,41 @@ class ScriptedExpert:
             Phase(grasp, GRIPPER_CLOSED, settle=6),
             Phase(np.array([grasp[0], grasp[1], CARRY_HEIGHT]), GRIPPER_CLOSED),
             Phase(np.array([release[0], release[1], CARRY_HEIGHT]), GRIPPER_CLOSED),
-            Phase(release, GRIPPER_CLOSED, settle=4, tolerance=0.003),
-            Phase(release, GRIPPER_OPEN, settle=4),
-            Phase(release + np.array([0.0, 0.0, 0.10]), GRIPPER_OPEN),
+            *_place(release),
         ]
-        self.controllers = [_ArmController(self, task.arm, phases, self._home_rotation(task.arm, yaw))]
+        self.controllers = [_ArmController(self, task.arm, phases, rotation)]
+
+    def held_offset(self) -> np.ndarray | None:
+        """(3,) the task arm's grasp centre minus the object's centre (m) while that hand holds the object — lifted
+        `HELD_LIFT` above where it settled, a finger pad on it, the grasp centre within `HELD_REACH` — else None."""
+        env = self.env
+        position = env.data.xpos[env._object_body]
+        tcp = env.data.site_xpos[env.index.tcp_sites[env.spec_task.arm]]
+        lifted = position[2] - env._start_z > HELD_LIFT
+        if not (lifted and env._touched_by_hand() and np.linalg.norm(tcp - position) < HELD_REACH):
+            return None
+        return np.array(tcp - position, dtype=np.float64)
+
+    def _carry_held(self, position: np.ndarray, offset: np.ndarray) -> list[Phase]:
+        """Phases for an object held at ``offset`` (grasp centre minus object centre): the grasp centre goes where
+        the object should end plus the offset. Near the goal and low (a set-down gone off) it corrects in place."""
+        env, task = self.env, self.env.spec_task
+        tcp = position + offset
+        if task.suite == "put_in_pot":
+            pot = env.data.mocap_pos[env.model.body("pot").mocapid[0]]
+            goal = np.array(pot[:2], dtype=np.float64)
+            release = np.array([goal[0] + offset[0], goal[1] + offset[1], POT_RELEASE_HEIGHT])
+        else:  # the object's centre set down where it settled at reset, moved by the task's displacement
+            goal = env._start_xy + np.asarray(task.displacement)
+            release = np.array([*(goal + offset[:2]), max(env._start_z + offset[2] + 0.002, GRASP_HEIGHT)])
+        near = float(np.linalg.norm(position[:2] - goal)) < HELD_CORRECT_RADIUS
+        if near and task.suite != "put_in_pot" and tcp[2] < CARRY_HEIGHT - HELD_CLEARANCE:
+            above = np.array([release[0], release[1], max(tcp[2], release[2] + HELD_CLEARANCE)])
+            carry = [Phase(above, GRIPPER_CLOSED, tolerance=0.003)]
+        else:
+            carry = [Phase(np.array([tcp[0], tcp[1], CARRY_HEIGHT]), GRIPPER_CLOSED),
+                     Phase(np.array([release[0], release[1], CARRY_HEIGHT]), GRIPPER_CLOSED)]  # fmt: skip
+        return carry + _place(release)
 
     def _plan_fold(self, arm: str, start: np.ndarray, goal: np.ndarray) -> _ArmController:
         """Pinch a cloth corner at ``start``, carry it in an arc and drop it onto ``goal``.
