@@ -23,7 +23,7 @@ STEP = 7250
 
 BALANCED = Path("pretrained/ladder-r1-scratch-balanced-query-conditioning")  # the run in progress (docs/experiments.md
 # "R1 from the start on the balanced set, the queries reading the state"), committed so another machine continues it
-RESUMABLE = [(CHECKPOINT, STEP, "data/ee_64v_move150", False), (BALANCED, 6500, "data/ee_64v_bal150", True)]
+RESUMABLE = [(CHECKPOINT, STEP, "data/ee_64v_move150", False), (BALANCED, 12500, "data/ee_64v_bal150", True)]
 
 
 @pytest.mark.parametrize(("checkpoint", "step", "dataset_root", "query_state_conditioning"), RESUMABLE)
