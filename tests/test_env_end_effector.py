@@ -234,3 +234,38 @@ def test_an_expert_taking_over_a_held_object_carries_it_on_without_letting_go(su
     before_release = [(opening, lift) for phase, opening, lift in openings if phase < phases - 2]
     assert before_release and all(opening <= GRIPPER_CLOSED + 1e-6 for opening, _ in before_release)
     assert min(lift for _, lift in before_release[:-10]) > 0.005  # never dropped before the set-down
+
+
+def test_an_expert_taking_over_beside_the_object_descends_to_the_grasp_without_going_back_up():
+    """A takeover mid-descent (phase 1, the hand above the object and open) plans its hover at the hand's own height,
+    not the approach height 12 cm up: the recovery's commanded height falls monotonically to the grasp (the labels
+    there point down, as the demonstrations' do), and the episode still succeeds."""
+    from lerobot_saivla.envs.expert import APPROACH_HEIGHT, ScriptedExpert
+    from lerobot_saivla.rollout import run_episode
+
+    env = SaiVLABimanualEnv("move_by_distance", 1, 16, 16, action_mode="end_effector")
+    state = {"expert": None, "takeover": False, "heights": []}
+    z = EE_POSITION_SLICES[env.spec_task.arm].stop - 1  # the task arm's commanded height in the pose command
+
+    def reset(env):
+        state["expert"] = ScriptedExpert(env)
+        state["expert"].reset()
+
+    def act(env, observation, step):
+        expert = state["expert"]
+        if not state["takeover"] and expert.controllers[0].phase_index == 1:
+            for _ in range(12):  # some 5 cm down from the approach height
+                env.step(expert.act())
+            state["takeover"], state["expert"] = True, ScriptedExpert(env)
+            state["expert"].reset()
+            hover, grasp = (phase.position for phase in state["expert"].controllers[0].phases[:2])
+            assert hover[2] - grasp[2] < APPROACH_HEIGHT - 0.03  # the hand's own height, not back up
+        command = state["expert"].act()
+        if state["takeover"] and state["expert"].controllers[0].phase_index <= 1:
+            state["heights"].append(float(command[z]))
+        return command
+
+    episode = run_episode(env, act, seed=1_000_004, max_steps=env.spec_task.max_steps, reset=reset)
+    assert state["takeover"] and len(state["heights"]) > 5
+    assert np.all(np.diff(state["heights"]) <= 1e-6)  # down all the way to the grasp
+    assert episode.info["is_success"] and episode.terminated

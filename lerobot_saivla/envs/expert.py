@@ -9,6 +9,9 @@ Pick-and-place phases: above the object → down to the grasp → close → lift
 The other arm holds its home pose. A takeover with the object already in the hand (a DAgger recovery from a policy's
 carry or set-down) keeps it: carry height → over the goal → down → open → up, the set-down point shifted by the offset
 the hand holds the object at (near the goal and below carry height it corrects in place instead of lifting again).
+A takeover with the hand already beside the object hovers at its own height (at least `HOVER_MIN` above the
+grasp) rather than going back up to the approach height, so a recovery's labels near the object point down
+to the grasp, as the demonstrations' do there.
 
 Cloth folds: each arm pinches a corner, carries it in an arc over the cloth
 and drops it onto the opposite corner; both arms move at once.
@@ -55,6 +58,8 @@ GRASP_HEIGHT = 0.025  # m: lowest grasp-centre height above the table
 APPROACH_HEIGHT = 0.12  # m above the grasp height
 CARRY_HEIGHT = 0.17  # m: grasp-centre height while carrying
 POT_RELEASE_HEIGHT = 0.13  # m: grasp-centre height when releasing over the pot
+HOVER_RADIUS = 0.08  # m: a hand this close (horizontally) to the object it is to grasp does not go back up to
+HOVER_MIN = 0.06  # m: ... `APPROACH_HEIGHT` above the grasp; it hovers at its own height, at least this high
 HELD_LIFT = 0.01  # m: a touched object this far above where it settled is held (a takeover keeps it in the hand)
 HELD_REACH = 0.04  # m: ... by the task arm, whose grasp centre is this close to the object's centre
 HELD_CORRECT_RADIUS = 0.04  # m: a held object this close to its goal (horizontally), low, is corrected in place
@@ -189,13 +194,17 @@ class ScriptedExpert:
             return
         grasp_z = max(position[2], GRASP_HEIGHT)
         grasp = np.array([position[0], position[1], grasp_z])
+        hover = APPROACH_HEIGHT  # from the home pose (50 cm up) the demonstrations' approach height
+        tcp = env.data.site_xpos[env.index.tcp_sites[task.arm]]
+        if np.linalg.norm(tcp[:2] - grasp[:2]) < HOVER_RADIUS:  # a takeover beside the object: no detour back up
+            hover = float(np.clip(tcp[2] - grasp_z, HOVER_MIN, APPROACH_HEIGHT))
         if task.suite == "put_in_pot":
             pot = env.data.mocap_pos[env.model.body("pot").mocapid[0]]
             release = np.array([pot[0], pot[1], POT_RELEASE_HEIGHT])
         else:  # the goal lies relative to where the object settled at reset (it may have moved since)
             release = np.array([*(env._start_xy + np.asarray(task.displacement)), grasp_z + 0.002])
         phases = [
-            Phase(grasp + np.array([0.0, 0.0, APPROACH_HEIGHT]), GRIPPER_OPEN),
+            Phase(grasp + np.array([0.0, 0.0, hover]), GRIPPER_OPEN),
             Phase(grasp, GRIPPER_OPEN, settle=2, tolerance=0.003),
             Phase(grasp, GRIPPER_CLOSED, settle=6),
             Phase(np.array([grasp[0], grasp[1], CARRY_HEIGHT]), GRIPPER_CLOSED),
