@@ -203,7 +203,7 @@ def test_an_expert_taking_over_a_held_object_carries_it_on_without_letting_go(su
 
     env = SaiVLABimanualEnv(suite, task_id, 16, 16, action_mode="end_effector")
     state = {"expert": None, "takeover": None, "offset": None}
-    openings = []  # (steps after the takeover, the task hand's commanded opening, the object's lift)
+    openings = []  # after the takeover: (the new plan's phase, the task hand's commanded opening, the object's lift)
 
     def reset(env):
         state["expert"] = ScriptedExpert(env)
