@@ -198,11 +198,8 @@ class ScriptedExpert:
         tcp = env.data.site_xpos[env.index.tcp_sites[task.arm]]
         if np.linalg.norm(tcp[:2] - grasp[:2]) < HOVER_RADIUS:  # a takeover beside the object: no detour back up
             hover = float(np.clip(tcp[2] - grasp_z, HOVER_MIN, APPROACH_HEIGHT))
-        if task.suite == "put_in_pot":
-            pot = env.data.mocap_pos[env.model.body("pot").mocapid[0]]
-            release = np.array([pot[0], pot[1], POT_RELEASE_HEIGHT])
-        else:  # the goal lies relative to where the object settled at reset (it may have moved since)
-            release = np.array([*(env._start_xy + np.asarray(task.displacement)), grasp_z + 0.002])
+        height = POT_RELEASE_HEIGHT if task.suite == "put_in_pot" else grasp_z + 0.002
+        release = np.array([*self._goal_xy(), height])
         phases = [
             Phase(grasp + np.array([0.0, 0.0, hover]), GRIPPER_OPEN),
             Phase(grasp, GRIPPER_OPEN, settle=2, tolerance=0.003),
@@ -212,6 +209,14 @@ class ScriptedExpert:
             *_place(release),
         ]
         self.controllers = [_ArmController(self, task.arm, phases, rotation)]
+
+    def _goal_xy(self) -> np.ndarray:
+        """(2,) where the object's centre should end: the pot's axis, or where it settled at reset (it may have moved
+        since) moved by the task's displacement."""
+        env, task = self.env, self.env.spec_task
+        if task.suite == "put_in_pot":
+            return np.array(env.data.mocap_pos[env.model.body("pot").mocapid[0]][:2], dtype=np.float64)
+        return env._start_xy + np.asarray(task.displacement)
 
     def held_offset(self) -> np.ndarray | None:
         """(3,) the task arm's grasp centre minus the object's centre (m) while that hand holds the object — lifted
@@ -228,14 +233,12 @@ class ScriptedExpert:
         """Phases for an object held at ``offset`` (grasp centre minus object centre): the grasp centre goes where
         the object should end plus the offset. Near the goal and low (a set-down gone off) it corrects in place."""
         env, task = self.env, self.env.spec_task
-        tcp = position + offset
+        tcp, goal = position + offset, self._goal_xy()
         if task.suite == "put_in_pot":
-            pot = env.data.mocap_pos[env.model.body("pot").mocapid[0]]
-            goal = np.array(pot[:2], dtype=np.float64)
-            release = np.array([goal[0] + offset[0], goal[1] + offset[1], POT_RELEASE_HEIGHT])
-        else:  # the object's centre set down where it settled at reset, moved by the task's displacement
-            goal = env._start_xy + np.asarray(task.displacement)
-            release = np.array([*(goal + offset[:2]), max(env._start_z + offset[2] + 0.002, GRASP_HEIGHT)])
+            height = POT_RELEASE_HEIGHT
+        else:  # the object's centre set down at the height it settled at, the grasp centre held above it
+            height = max(env._start_z + offset[2] + 0.002, GRASP_HEIGHT)
+        release = np.array([*(goal + offset[:2]), height])
         near = float(np.linalg.norm(position[:2] - goal)) < HELD_CORRECT_RADIUS
         if near and task.suite != "put_in_pot" and tcp[2] < CARRY_HEIGHT - HELD_CLEARANCE:
             above = np.array([release[0], release[1], max(tcp[2], release[2] + HELD_CLEARANCE)])
