@@ -396,8 +396,13 @@ def test_takeover_episodes_aggregate_with_the_plain_ones(takeover_base):
     assert meta["generator"]["takeover"]["policy_steps"] == [10, 40]
     dataset = LeRobotDataset(base["repo_id"], root=base["root"])
     assert dataset.num_episodes == 3 and dataset.num_frames == sum(e["length"] for e in meta["episodes"])
+    first, second = meta["generator"]["calls"]  # each call's provenance, not only the last call's
+    assert first["takeover"] is None and first["episodes_written"] == 1
+    assert second["takeover"]["policy_path"] == str(checkpoint) and second["episodes_written"] == 2
+    assert meta["generator"]["attempts"] == first["attempts"] + second["attempts"]
     again = generate_dataset(GeneratorConfig(episodes_per_task=1, resume=True, **base))  # plain: already 1
     assert len(again["episodes"]) == 3
+    assert len(again["generator"]["calls"]) == 3 and again["generator"]["calls"][2]["episodes_written"] == 0
     with pytest.raises(ValueError, match="0 <= lo <= hi"):
         GeneratorConfig(root=base["root"].parent / "x", takeover_policy=str(checkpoint), takeover_steps=(50, 10))
     with pytest.raises(FileNotFoundError, match="pretrained_model"):

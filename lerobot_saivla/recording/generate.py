@@ -414,7 +414,7 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
     previous_generator = dict(meta.get("generator", {}))  # this run's statistics add to the earlier runs'
     episodes: list[dict] = meta["episodes"]
     used = {(e["suite"], e["task_id"], e["seed"]) for e in episodes}
-    stats = {"attempts": 0, "failures": 0, "skipped_duplicate_seeds": 0, "policy_ended": 0}
+    stats = {"attempts": 0, "failures": 0, "skipped_duplicate_seeds": 0, "policy_ended": 0, "written": 0}
     source = config.takeover_policy  # plain and takeover episodes (per checkpoint) are counted apart
     todo = []  # (suite, task_id, candidate seeds)
     for k, (suite, task_id) in enumerate((s, t) for s, ids in config.tasks.items() for t in ids):
@@ -492,6 +492,7 @@ def _generate_dataset(config: GeneratorConfig, command: str) -> dict:
                         if config.rerun_path is not None and len(episodes) == 1:
                             save_episode_recording(config.rerun_path, result, result["meta"]["camera_calibration"])
                         written += 1
+                        stats["written"] += 1
                         progress.update(1)
                         since_durable += 1
                         if since_durable >= config.durable_every:  # what a kill -9 after this point keeps
@@ -514,6 +515,16 @@ def _update_meta(meta: dict, config: GeneratorConfig, sim_meta: dict | None, sta
     """The meta file's sim fields, splits and generator statistics (this run's added to ``previous`` runs')."""
     meta.update({k: v for k, v in (sim_meta or {}).items() if k != "tasks"})
     meta["splits"] = _stratified_splits(meta["episodes"], config.val_fraction)
+    this_call = {
+        "command": command,
+        "wall_s": elapsed_s,
+        "attempts": stats["attempts"],
+        "failures": stats["failures"],
+        "episodes_written": stats["written"],
+        "perturbation": _perturbation_meta(config),
+        "takeover": _takeover_meta(config, stats["policy_ended"]),
+        "interrupted": interrupted,
+    }
     meta["generator"] = {
         "command": command,
         "wall_s": previous.get("wall_s", 0.0) + elapsed_s,
@@ -525,6 +536,7 @@ def _update_meta(meta: dict, config: GeneratorConfig, sim_meta: dict | None, sta
         "takeover": _takeover_meta(config, stats["policy_ended"]),
         "interrupted": interrupted,
         "durable_every": config.durable_every,
+        "calls": [*_earlier_calls(previous), this_call],  # each call's own statistics, oldest first
     }
     meta["teleoperation"] = {"source": "scripted_expert (saivla generate)", "rate_hz": 20}
 
@@ -543,6 +555,17 @@ def _perturbation_meta(config: GeneratorConfig) -> dict | None:
         return None
     return {"kind": "dart_pushes", "push_deg": config.push_deg, "push_every": config.push_every,
             "push_steps": config.push_steps}  # fmt: skip
+
+
+def _earlier_calls(previous: dict) -> list[dict]:
+    """The call history before this call; a dataset written before the history was kept starts it with its one
+    summary block (statistics summed over those calls, the last call's command)."""
+    if "calls" in previous:
+        return list(previous["calls"])
+    if not previous:
+        return []
+    keys = ("command", "wall_s", "attempts", "failures", "perturbation", "takeover", "interrupted")
+    return [{**{k: previous.get(k) for k in keys}, "summed_over_earlier_calls": True}]
 
 
 def _takeover_meta(config: GeneratorConfig, policy_ended: int) -> dict | None:

@@ -12,6 +12,7 @@
   - ``tasks``: per task string, its suite, task id and JSON prompt fields (goal, constraints, objects,
     failure_cases, environment) for the Cerebrum's JSON template;
   - ``episodes``: per episode its task, seed and split; ``splits``: episode indices per split (stratified by task);
+  - ``generator`` (``saivla generate``): its settings and statistics summed over calls, ``calls`` each call's own;
   - ``teleoperation``: source, control rate, rate and safety limits, and counts of clamped / refused commands.
 
   Writes are atomic (`lerobot_saivla.utils.io.atomic_write_json`).
