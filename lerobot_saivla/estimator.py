@@ -236,15 +236,18 @@ class ObjectInHandTracker:
     that hand's grasp centre plus the offset it closed at (resting estimate − grasp centre at closing, less its
     component along the hand's closing axis where given: the fingers centre it), until the hand opens again
     (``close_m`` wider than when it closed) or a reading puts the object ``lose_m`` from where the hand carries it
-    (dropped). Without a hold the reading passes through.
+    (dropped). Without a hold the reading passes through; with ``hold_hidden``, a reading taken while a grasp centre
+    is within ``clear_m`` of the object (the hand hides it, and the estimator reads the hand as a cue) does not: the
+    object is its latest unhidden resting estimate until a hand holds it.
 
     Call ``update`` every control step of one batch of episodes with the robot state, and with the view's reading
     where there is one (a chunk's first step); ``reset`` between episodes.
     """
 
     def __init__(self, close_m: float = 0.005, lift_m: float = 0.02, near_m: float = 0.04, clear_m: float = 0.05,
-                 lose_m: float = 0.08) -> None:  # fmt: skip
+                 lose_m: float = 0.08, hold_hidden: bool = False) -> None:  # fmt: skip
         self.close_m, self.lift_m, self.near_m, self.clear_m, self.lose_m = close_m, lift_m, near_m, clear_m, lose_m
+        self.hold_hidden = hold_hidden
         self.reset()
 
     def reset(self) -> None:
@@ -325,4 +328,4 @@ class ObjectInHandTracker:
             self.resting = torch.where(on_table[:, None], estimate, self.resting)
         hand = self.holder.clamp_min(0)
         carried = grasp_centres[rows, hand] + self.offset
-        return torch.where((self.holder >= 0)[:, None], carried, self.latest)
+        return torch.where((self.holder >= 0)[:, None], carried, self.resting if self.hold_hidden else self.latest)

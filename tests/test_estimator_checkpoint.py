@@ -146,6 +146,26 @@ def test_attach_sets_the_decoding_it_is_given_and_keeps_the_checkpoints_otherwis
     assert own == "sigma_delta"  # so the second attach changed it
 
 
+def test_attach_sets_hold_hidden_object_with_the_tracker_and_the_card_names_its_flag(tmp_path):
+    from lerobot_saivla.attach import attach_estimator
+    from lerobot_saivla.cli import build_parser
+    from lerobot_saivla.configuration_saivla import SaiVLAConfig
+    from lerobot_saivla.model_card import _attach_example, environment_state_summary
+
+    args = build_parser().parse_args(["attach-estimator", str(R1), "--estimator", str(ESTIMATOR), "--output-dir",
+                                      str(tmp_path / "h"), "--track-object-in-hand",
+                                      "--hold-hidden-object"])  # fmt: skip
+    assert args.hold_hidden_object and args.track_object_in_hand
+    folder = attach_estimator(R1, ESTIMATOR, tmp_path / "h", track_object_in_hand=True, hold_hidden_object=True)
+    config = SaiVLAConfig.from_pretrained(folder)
+    assert config.estimator_hold_hidden_object and config.estimator_track_object_in_hand
+    assert _attach_example(config)["attach_flags"] == " --track-object-in-hand --hold-hidden-object"
+    assert "(`estimator_hold_hidden_object`)" in environment_state_summary(config)
+    with pytest.raises(ValueError, match="setting of the object-in-hand tracker"):
+        attach_estimator(R1, ESTIMATOR, tmp_path / "refused", hold_hidden_object=True)
+    assert not (tmp_path / "refused").exists()
+
+
 def test_the_shipped_checkpoint_is_the_attach_command_with_its_inference_options(tmp_path):
     """`saivla attach-estimator R1 --estimator <the long estimator> --goal-hold-chunks 1 --track-object-in-hand`
     reproduces the shipped folder: the same weights and processors, the same config but for the repo id `saivla

@@ -114,3 +114,29 @@ def test_the_closing_axis_is_the_grasp_frames_y_axis_and_turns_with_the_wrist():
                                rotation_matrix(np.array([0.0, 0.0, math.radians(30)])) @ axes[ARMS.index("right")],
                                atol=1e-9)  # fmt: skip
     np.testing.assert_allclose(closing_axes(np.stack([home, turned])), np.stack([axes, closing_axes(turned)]))
+
+
+def test_hold_hidden_keeps_the_unhidden_reading_while_a_hand_hides_the_object():
+    """`estimator_hold_hidden_object`: the estimator reads a hand near the object as a cue; its reading is not
+    passed on until the hand holds the object (then the hand carries it) or moves away."""
+    plain, holding = ObjectInHandTracker(), ObjectInHandTracker(hold_hidden=True)
+    clear = OBJECT + torch.tensor([0.003, 0.0, 0.0])  # arms away: the view reads it to 3 mm
+    lured = OBJECT + torch.tensor([0.03, 0.02, 0.0])  # the hand 3 cm above it: read 3.6 cm off, towards the hand
+    for tracker in (plain, holding):
+        tracker.update(*hands([0.1, 0.0, 0.3], OPEN), clear[None])
+    torch.testing.assert_close(plain.update(*hands([0.11, 0.01, 0.05], OPEN), lured[None])[0], lured)
+    torch.testing.assert_close(holding.update(*hands([0.11, 0.01, 0.05], OPEN), lured[None])[0], clear)
+    holding.update(*hands([0.1, 0.0, 0.021], SHUT))  # closes on it and lifts: the hand carries it from here
+    carried = holding.update(*hands([0.1, 0.0, 0.1], SHUT), torch.tensor([[0.12, 0.0, 0.09]]))  # read 2 cm off
+    assert holding.holder.item() == 0
+    torch.testing.assert_close(carried[0], torch.tensor([0.1, 0.0, 0.1]) + (clear - torch.tensor([0.1, 0.0, 0.021])))
+    holding.update(*hands([0.1, 0.0, 0.021], OPEN))  # set down, opened, the hand away: the readings pass again
+    moved = OBJECT + torch.tensor([0.0, 0.1, 0.0])
+    torch.testing.assert_close(holding.update(*hands([0.1, 0.0, 0.3], OPEN), moved[None])[0], moved)
+
+
+def test_hold_hidden_needs_the_tracker():
+    from lerobot_saivla.configuration_saivla import SaiVLAConfig
+
+    with pytest.raises(ValueError, match="setting of the object-in-hand tracker"):
+        SaiVLAConfig(estimator_hold_hidden_object=True)
