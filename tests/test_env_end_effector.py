@@ -19,6 +19,7 @@ from lerobot_saivla.robot.model import (
     EE_POSITION_SLICES,
     EE_ROTATION_SLICES,
     GRIPPER_CLOSED,
+    GRIPPER_OPEN,
     HOME_STATE,
 )
 
@@ -268,4 +269,53 @@ def test_an_expert_taking_over_beside_the_object_descends_to_the_grasp_without_g
     episode = run_episode(env, act, seed=1_000_004, max_steps=env.spec_task.max_steps, reset=reset)
     assert state["takeover"] and len(state["heights"]) > 5
     assert np.all(np.diff(state["heights"]) <= 1e-6)  # down all the way to the grasp
+    assert episode.info["is_success"] and episode.terminated
+
+
+@pytest.mark.parametrize(("suite", "task_id", "close_steps"), [("move_by_distance", 1, 14), ("put_in_pot", 1, 14),
+                                                               ("move_by_distance", 1, 0)])  # fmt: skip
+def test_an_expert_taking_over_at_the_grasp_finishes_it_without_opening_or_going_back_up(suite, task_id, close_steps):
+    """A takeover down at the object (phase 2, closing): ``close_steps`` into the closing, the pads on the object,
+    the new expert closes where the hand is and lifts (`closed_on_offset`); at its start (open, at the grasp) it
+    closes without a hover. Either way its labels there are the demonstrations' "close, then lift": the commanded
+    opening never widens before the set-down, the hand never rises before it has closed, and the episode succeeds."""
+    from lerobot_saivla.envs.expert import ScriptedExpert
+    from lerobot_saivla.rollout import run_episode
+
+    env = SaiVLABimanualEnv(suite, task_id, 16, 16, action_mode="end_effector")
+    arm = env.spec_task.arm
+    z = EE_POSITION_SLICES[arm].stop - 1
+    state = {"expert": None, "takeover": None, "closed_on": None, "commands": []}
+
+    def reset(env):
+        state["expert"] = ScriptedExpert(env)
+        state["expert"].reset()
+
+    def act(env, observation, step):
+        expert = state["expert"]
+        if state["takeover"] is None and expert.controllers[0].phase_index == 2:
+            for _ in range(close_steps):
+                env.step(expert.act())
+            state["takeover"], state["expert"] = step, ScriptedExpert(env)
+            state["closed_on"] = state["expert"].closed_on_offset()
+            state["expert"].reset()
+            state["z0"] = float(env.data.site_xpos[env.index.tcp_sites[arm]][2])
+        command = state["expert"].act()
+        if state["takeover"] is not None:
+            state["commands"].append((state["expert"].controllers[0].phase_index, command[EE_HAND_INDEX[arm]],
+                                      float(command[z])))  # fmt: skip
+        return command
+
+    episode = run_episode(env, act, seed=1_000_005, max_steps=env.spec_task.max_steps, reset=reset)
+    assert state["takeover"] is not None
+    assert (state["closed_on"] is not None) == (close_steps > 0)  # pads on it and narrower: closing on it
+    phases = state["expert"].controllers[0].phases
+    assert phases[0].gripper == (GRIPPER_CLOSED if close_steps else GRIPPER_OPEN)
+    assert phases[0].position[2] < state["z0"] + 0.01  # no hover above the object
+    release = len(phases) - 2
+    openings = [opening for phase, opening, _ in state["commands"] if phase < release]
+    assert np.all(np.diff(openings) <= 1e-6)  # closes, and stays closed until the set-down
+    first_lift = next(k for k, (_, opening, _) in enumerate(state["commands"]) if opening <= GRIPPER_CLOSED + 1e-6)
+    heights = [height for _, _, height in state["commands"][:first_lift]]
+    assert max(heights, default=state["z0"]) < state["z0"] + 0.005  # down at the object until the hand has closed
     assert episode.info["is_success"] and episode.terminated

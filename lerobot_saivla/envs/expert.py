@@ -62,6 +62,8 @@ HOVER_RADIUS = 0.08  # m: a hand this close (horizontally) to the object it is t
 HOVER_MIN = 0.06  # m: ... `APPROACH_HEIGHT` above the grasp; it hovers at its own height, at least this high
 HELD_LIFT = 0.01  # m: a touched object this far above where it settled is held (a takeover keeps it in the hand)
 HELD_REACH = 0.04  # m: ... by the task arm, whose grasp centre is this close to the object's centre
+CLOSED_ON_REACH = 0.015  # m: a hand closing (opening `CLOSED_ON_NARROWING` below open) with its grasp centre this
+CLOSED_ON_NARROWING = 0.005  # m: ... close to a touched object resting on the table grasps it: a takeover lifts it
 HELD_CORRECT_RADIUS = 0.04  # m: a held object this close to its goal (horizontally), low, is corrected in place
 HELD_CLEARANCE = 0.01  # m: ... this far above its set-down height
 CLOTH_PINCH_HEIGHT = 0.021  # m: grasp-centre height that pinches a cloth corner (pads just above the table)
@@ -192,6 +194,12 @@ class ScriptedExpert:
         if held is not None:  # a takeover with the object in the hand: carry it on from where it is
             self.controllers = [_ArmController(self, task.arm, self._carry_held(position, held), rotation)]
             return
+        closed_on = self.closed_on_offset()
+        if closed_on is not None:  # a takeover closing on the object: finish the grasp where the hand is, then carry
+            close = Phase(position + closed_on, GRIPPER_CLOSED, settle=6)
+            self.controllers = [_ArmController(self, task.arm, [close, *self._carry_held(position, closed_on)],
+                                               rotation)]  # fmt: skip
+            return
         grasp_z = max(position[2], GRASP_HEIGHT)
         grasp = np.array([position[0], position[1], grasp_z])
         hover = APPROACH_HEIGHT  # from the home pose (50 cm up) the demonstrations' approach height
@@ -200,8 +208,9 @@ class ScriptedExpert:
             hover = float(np.clip(tcp[2] - grasp_z, HOVER_MIN, APPROACH_HEIGHT))
         height = POT_RELEASE_HEIGHT if task.suite == "put_in_pot" else grasp_z + 0.002
         release = np.array([*self._goal_xy(), height])
+        at_grasp = np.linalg.norm(tcp - grasp) < CLOSED_ON_REACH  # a takeover already down at the object: close
         phases = [
-            Phase(grasp + np.array([0.0, 0.0, hover]), GRIPPER_OPEN),
+            *([] if at_grasp else [Phase(grasp + np.array([0.0, 0.0, hover]), GRIPPER_OPEN)]),
             Phase(grasp, GRIPPER_OPEN, settle=2, tolerance=0.003),
             Phase(grasp, GRIPPER_CLOSED, settle=6),
             Phase(np.array([grasp[0], grasp[1], CARRY_HEIGHT]), GRIPPER_CLOSED),
@@ -226,6 +235,21 @@ class ScriptedExpert:
         tcp = env.data.site_xpos[env.index.tcp_sites[env.spec_task.arm]]
         lifted = position[2] - env._start_z > HELD_LIFT
         if not (lifted and env._touched_by_hand() and np.linalg.norm(tcp - position) < HELD_REACH):
+            return None
+        return np.array(tcp - position, dtype=np.float64)
+
+    def closed_on_offset(self) -> np.ndarray | None:
+        """(3,) the task arm's grasp centre minus the object's centre (m) while that hand is closing on the object
+        where it rests — a finger pad on it, the hand `CLOSED_ON_NARROWING` narrower than open, the grasp centre
+        within `CLOSED_ON_REACH` of its centre, not lifted — else None. The demonstrations label this state "close,
+        then lift"; a takeover that re-planned from it would open and go back up instead."""
+        env = self.env
+        position = env.data.xpos[env._object_body]
+        tcp = env.data.site_xpos[env.index.tcp_sites[env.spec_task.arm]]
+        opening = float(env.data.qpos[env.index.arm_qpos[HAND_INDEX[env.spec_task.arm]]])
+        resting = position[2] - env._start_z <= HELD_LIFT
+        closing = opening < GRIPPER_OPEN - CLOSED_ON_NARROWING
+        if not (resting and closing and env._touched_by_hand() and np.linalg.norm(tcp - position) < CLOSED_ON_REACH):
             return None
         return np.array(tcp - position, dtype=np.float64)
 
