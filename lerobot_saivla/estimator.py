@@ -238,7 +238,7 @@ class ObjectInHandTracker:
     (``close_m`` wider than when it closed) or a reading puts the object ``lose_m`` from where the hand carries it
     (dropped). Without a hold the reading passes through; with ``hold_hidden``, a reading taken while a grasp centre
     is within ``clear_m`` of the object (the hand hides it, and the estimator reads the hand as a cue) does not: the
-    object is its latest unhidden resting estimate until a hand holds it.
+    object is its latest unhidden resting estimate (or where a hand let it go) until a hand holds it.
 
     Call ``update`` every control step of one batch of episodes with the robot state, and with the view's reading
     where there is one (a chunk's first step); ``reset`` between episodes.
@@ -308,6 +308,9 @@ class ObjectInHandTracker:
             self.closed_at = torch.where(dropped[..., None], float("nan"), self.closed_at)  # re-grasp to take again
             if self.resting is None:
                 self.resting, self.rest_z = estimate.clone(), estimate[:, 2].clone()
+        if self.resting is not None:  # a set-down leaves the object where the hand let it go (a drop: as read)
+            set_down = carried if estimate is None else torch.where(lost[:, None], estimate, carried)
+            self.resting = torch.where(let_go[:, None], set_down, self.resting)
         self.holder = torch.where(let_go, -1, self.holder)
         if self.resting is None:
             return None

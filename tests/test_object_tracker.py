@@ -130,8 +130,13 @@ def test_hold_hidden_keeps_the_unhidden_reading_while_a_hand_hides_the_object():
     carried = holding.update(*hands([0.1, 0.0, 0.1], SHUT), torch.tensor([[0.12, 0.0, 0.09]]))  # read 2 cm off
     assert holding.holder.item() == 0
     torch.testing.assert_close(carried[0], torch.tensor([0.1, 0.0, 0.1]) + (clear - torch.tensor([0.1, 0.0, 0.021])))
-    holding.update(*hands([0.1, 0.0, 0.021], OPEN))  # set down, opened, the hand away: the readings pass again
-    moved = OBJECT + torch.tensor([0.0, 0.1, 0.0])
+    holding.update(*hands([0.2, 0.05, 0.021], SHUT))  # carried 11 cm and set down
+    let_go = holding.update(*hands([0.2, 0.05, 0.021], OPEN))  # opened: the object is where the hand let it go
+    set_down = torch.tensor([0.2, 0.05, 0.021]) + (clear - torch.tensor([0.1, 0.0, 0.021]))
+    torch.testing.assert_close(let_go[0], set_down)
+    near_hand = set_down + torch.tensor([0.03, 0.02, 0.0])  # the hand still over it: a lured reading is not passed
+    torch.testing.assert_close(holding.update(*hands([0.2, 0.05, 0.05], OPEN), near_hand[None])[0], set_down)
+    moved = OBJECT + torch.tensor([0.0, 0.1, 0.0])  # the hand away: the readings pass again
     torch.testing.assert_close(holding.update(*hands([0.1, 0.0, 0.3], OPEN), moved[None])[0], moved)
 
 
