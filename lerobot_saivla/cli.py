@@ -613,6 +613,9 @@ def _add_attach_estimator_parser(subparsers: argparse._SubParsersAction) -> None
     parser.add_argument("--hold-hidden-object", action="store_true",
                         help="With --track-object-in-hand: while a hand is near the object, keep its last reading "
                         "with no hand near (estimator_hold_hidden_object).")  # fmt: skip
+    parser.add_argument("--object-hold-chunks", type=int, default=0,
+                        help="With --track-object-in-hand: hold the object read on an episode's first N chunks until "
+                        "a hand takes it (estimator_object_hold_chunks; 0: off).")  # fmt: skip
     parser.add_argument(
         "--decoding",
         choices=DECODINGS,
@@ -627,7 +630,8 @@ def _run_attach_estimator(args: argparse.Namespace) -> int:
 
     folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera, args.goal_hold_chunks,
                               args.track_object_in_hand, args.decoding,
-                              hold_hidden_object=args.hold_hidden_object)  # fmt: skip
+                              hold_hidden_object=args.hold_hidden_object,
+                              object_hold_chunks=args.object_hold_chunks)  # fmt: skip
     files = ", ".join(map(str, args.estimator))
     print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({files}).")
     return 0

@@ -140,8 +140,33 @@ def test_hold_hidden_keeps_the_unhidden_reading_while_a_hand_hides_the_object():
     torch.testing.assert_close(holding.update(*hands([0.1, 0.0, 0.3], OPEN), moved[None])[0], moved)
 
 
-def test_hold_hidden_needs_the_tracker():
+def test_hold_hidden_and_the_object_hold_need_the_tracker():
     from lerobot_saivla.configuration_saivla import SaiVLAConfig
 
-    with pytest.raises(ValueError, match="setting of the object-in-hand tracker"):
+    with pytest.raises(ValueError, match="`estimator_hold_hidden_object` is a setting of the object-in-hand tracker"):
         SaiVLAConfig(estimator_hold_hidden_object=True)
+    with pytest.raises(ValueError, match=r"`estimator_object_hold_chunks` is a setting .* got it \(2\) without"):
+        SaiVLAConfig(estimator_object_hold_chunks=2)
+
+
+def test_hold_first_averages_the_first_readings_and_holds_them_until_a_hand_takes_the_object():
+    """`estimator_object_hold_chunks`: the object is read on the first n chunks (arms at home), averaged and held
+    through the approach, however the later readings stray, until a hand takes it; then carried, and after the
+    set-down the unhidden readings pass again."""
+    tracker = ObjectInHandTracker(hold_first=2)
+    first, second = OBJECT + torch.tensor([0.004, 0.0, 0.0]), OBJECT + torch.tensor([-0.002, 0.002, 0.0])
+    tracker.update(*hands([0.1, 0.0, 0.3], OPEN), first[None])
+    held = tracker.update(*hands([0.1, 0.0, 0.3], OPEN), second[None])
+    torch.testing.assert_close(held[0], (first + second) / 2)
+    stray = OBJECT + torch.tensor([0.02, 0.0, 0.0])  # a later reading 2 cm off, the hand still 10 cm away
+    torch.testing.assert_close(tracker.update(*hands([0.1, 0.0, 0.12], OPEN), stray[None])[0], held[0])
+    tracker.update(*hands([0.1, 0.0, 0.021], SHUT))  # closes on it and lifts: carried from the held estimate
+    carried = tracker.update(*hands([0.1, 0.0, 0.1], SHUT), stray[None])
+    assert tracker.holder.item() == 0 and bool(tracker.ever_held.item())
+    torch.testing.assert_close(carried[0], torch.tensor([0.1, 0.0, 0.1]) + (held[0] - torch.tensor([0.1, 0.0, 0.021])))
+    tracker.update(*hands([0.2, 0.05, 0.021], SHUT))
+    tracker.update(*hands([0.2, 0.05, 0.021], OPEN))  # let go
+    moved = torch.tensor([0.25, 0.05, 0.02])  # the hand away: a clear reading passes again
+    torch.testing.assert_close(tracker.update(*hands([0.2, 0.05, 0.3], OPEN), moved[None])[0], moved)
+    with pytest.raises(ValueError, match=r"hold_first is a number of readings \(>= 0; 0: off\), got -1"):
+        ObjectInHandTracker(hold_first=-1)
