@@ -19,8 +19,7 @@ from lerobot_saivla.robot.model import ENVIRONMENT_STATE_NAMES, OBJECT_QUATERNIO
 
 def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[str | Path], output_dir: str | Path,
                      image_key: str | None = None, goal_hold_chunks: int = 0, track_object_in_hand: bool = False,
-                     decoding: str | None = None, hold_hidden_object: bool = False,
-                     object_hold_chunks: int = 0) -> Path:  # fmt: skip
+                     decoding: str | None = None) -> Path:  # fmt: skip
     """A pose-given `saivla` checkpoint (one that reads `observation.environment_state`) + a trained estimator file
     (or a list of several: their ensemble, readings averaged) → one checkpoint in ``output_dir`` that reads that state
     from ``image_key`` (default: its first camera) and needs no privileged input: the same Cerebellum, Pons and
@@ -28,22 +27,13 @@ def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[
     estimate is normalized with the checkpoint's own statistics of the state, so the policy sees what its
     preprocessor would have made of the true state. ``goal_hold_chunks`` / ``track_object_in_hand``: the inference
     options `SaiVLAConfig.estimator_goal_hold_chunks` / `estimator_track_object_in_hand` set in its config;
-    ``hold_hidden_object`` / ``object_hold_chunks``: `estimator_hold_hidden_object` / `estimator_object_hold_chunks`
-    (with ``track_object_in_hand``); ``decoding``: the
-    executor's `SaiVLAConfig.decoding` set in it (None: the checkpoint's own). Returns
+    ``decoding``: the executor's `SaiVLAConfig.decoding` set in it (None: the checkpoint's own). Returns
     ``output_dir``."""
     if decoding is not None:
         check_decoding(decoding)
     if goal_hold_chunks < 0:
         raise ValueError(f"goal_hold_chunks is a number of chunks (>= 0; 0: the goal read on every chunk), got "
                          f"{goal_hold_chunks}.")  # fmt: skip
-    for name, flag, on in (("hold_hidden_object", "--hold-hidden-object", hold_hidden_object),
-                           ("object_hold_chunks", "--object-hold-chunks", object_hold_chunks)):  # fmt: skip
-        if on and not track_object_in_hand:
-            raise ValueError(f"{name} ({flag}) is a setting of the object-in-hand tracker; got it ({on}) without "
-                             "track_object_in_hand. Add --track-object-in-hand.")  # fmt: skip
-    if object_hold_chunks < 0:
-        raise ValueError(f"object_hold_chunks is a number of chunks (>= 0; 0: off), got {object_hold_chunks}.")
     folder, output_dir = check_checkpoint(policy_path), Path(output_dir)
     policy = SaiVLAPolicy.from_pretrained(folder)
     config = policy.config
@@ -76,7 +66,6 @@ def attach_estimator(policy_path: str | Path, estimator_file: str | Path | list[
     quaternion = OBJECT_QUATERNION if width == len(ENVIRONMENT_STATE_NAMES) else None
     config.environment_state_estimator = estimator_spec(model, image_key, quaternion)
     config.estimator_goal_hold_chunks, config.estimator_track_object_in_hand = goal_hold_chunks, track_object_in_hand
-    config.estimator_hold_hidden_object, config.estimator_object_hold_chunks = hold_hidden_object, object_hold_chunks
     config.decoding = decoding or config.decoding
     config.validate_features()  # the environment state leaves the inputs
     attached = SaiVLAPolicy(config, dataset_stats=stats)

@@ -610,12 +610,6 @@ def _add_attach_estimator_parser(subparsers: argparse._SubParsersAction) -> None
     parser.add_argument("--track-object-in-hand", action="store_true",
                         help="Carry a held object with its hand's grasp centre (estimator_track_object_in_hand; "
                         "end-effector checkpoints).")  # fmt: skip
-    parser.add_argument("--hold-hidden-object", action="store_true",
-                        help="With --track-object-in-hand: while a hand is near the object, keep its last reading "
-                        "with no hand near (estimator_hold_hidden_object).")  # fmt: skip
-    parser.add_argument("--object-hold-chunks", type=int, default=0,
-                        help="With --track-object-in-hand: hold the object read on an episode's first N chunks until "
-                        "a hand takes it (estimator_object_hold_chunks; 0: off).")  # fmt: skip
     parser.add_argument(
         "--decoding",
         choices=DECODINGS,
@@ -629,9 +623,7 @@ def _run_attach_estimator(args: argparse.Namespace) -> int:
     from lerobot_saivla.attach import attach_estimator
 
     folder = attach_estimator(args.checkpoint, args.estimator, args.output_dir, args.camera, args.goal_hold_chunks,
-                              args.track_object_in_hand, args.decoding,
-                              hold_hidden_object=args.hold_hidden_object,
-                              object_hold_chunks=args.object_hold_chunks)  # fmt: skip
+                              args.track_object_in_hand, args.decoding)  # fmt: skip
     files = ", ".join(map(str, args.estimator))
     print(f"Wrote {folder}: {args.checkpoint} reading the environment state from its camera ({files}).")
     return 0

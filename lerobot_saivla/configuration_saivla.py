@@ -120,14 +120,6 @@ class SaiVLAConfig(PreTrainedConfig):
             from the robot state, plus the offset at closing; `estimator.ObjectInHandTracker`): a view reads a
             carried object 1.5–3 cm off, the state gives the hand exactly (our addition). Inference only, as the
             goal hold.
-        estimator_hold_hidden_object: with `estimator_track_object_in_hand`, a reading taken while a grasp centre
-            is within 5 cm of the object (the hand hides it, and the estimator learnt the hand as a cue) is not
-            passed on: until a hand holds it, the object is its latest reading with no hand near it (our addition;
-            inference only).
-        estimator_object_hold_chunks: with `estimator_track_object_in_hand`, n > 0 averages the object's position
-            over an episode's first n chunks (both arms at home, nothing hidden) and holds it until a hand takes the
-            object (it does not move before); after the first hold, as `estimator_hold_hidden_object` (our addition;
-            inference only). 0: off.
         roi_size: (H, W) of each wrist ROI crop (paper: 256x256).
         roi_calibration: the main camera's calibration (K, R, t, width, height) the wrist ROIs are projected
             with; filled from the dataset's ``meta/saivla.json`` when ``use_roi`` and saved. Without it (datasets
@@ -284,8 +276,6 @@ class SaiVLAConfig(PreTrainedConfig):
     environment_state_estimator: dict[str, Any] | None = None  # the env state read from a camera (attach-estimator)
     estimator_goal_hold_chunks: int = 0  # average the estimated goal over an episode's first n chunks, then hold it
     estimator_track_object_in_hand: bool = False  # a held object's position follows the hand's grasp centre
-    estimator_hold_hidden_object: bool = False  # with the tracker: a hand near the object keeps its unhidden reading
-    estimator_object_hold_chunks: int = 0  # with the tracker: the object read on the first n chunks, held until taken
     roi_size: tuple[int, int] = (256, 256)  # (H, W) of each wrist ROI (paper: 256x256)
     roi_calibration: dict[str, Any] | None = None  # main camera K, R, t; filled from the dataset meta; saved
     roi_confidence_threshold: float = 0.5  # below it (lowest ROI of a sample) the executor decodes conservatively
@@ -421,18 +411,6 @@ class SaiVLAConfig(PreTrainedConfig):
                 "`estimator_track_object_in_hand` carries the object an `environment_state_estimator` reads with the "
                 "hand that holds it; this config has no estimator. Set it to false, or attach an estimator first "
                 "(saivla attach-estimator)."
-            )
-        for name, on in (("estimator_hold_hidden_object", self.estimator_hold_hidden_object),
-                         ("estimator_object_hold_chunks", self.estimator_object_hold_chunks)):  # fmt: skip
-            if on and not self.estimator_track_object_in_hand:
-                raise ValueError(
-                    f"`{name}` is a setting of the object-in-hand tracker; got it ({on}) without "
-                    "`estimator_track_object_in_hand`. Set that to true, or this one off."
-                )
-        if self.estimator_object_hold_chunks < 0:
-            raise ValueError(
-                "`estimator_object_hold_chunks` is a number of chunks (>= 0; 0: off); got "
-                f"{self.estimator_object_hold_chunks}."
             )
         if self.dim_model % self.n_heads != 0:
             raise ValueError(f"`dim_model` must be divisible by `n_heads`. Got {self.dim_model=} and {self.n_heads=}")
@@ -575,9 +553,7 @@ def episode_memory_options(config) -> dict[str, int | bool]:
     """The options of ``config`` that are on and act in `select_action` only, holding per-episode state (the goal
     held, the object carried in the hand): name → value. Empty for any other config."""
     options = {"estimator_goal_hold_chunks": getattr(config, "estimator_goal_hold_chunks", 0),
-               "estimator_track_object_in_hand": getattr(config, "estimator_track_object_in_hand", False),
-               "estimator_hold_hidden_object": getattr(config, "estimator_hold_hidden_object", False),
-               "estimator_object_hold_chunks": getattr(config, "estimator_object_hold_chunks", 0)}  # fmt: skip
+               "estimator_track_object_in_hand": getattr(config, "estimator_track_object_in_hand", False)}  # fmt: skip
     return {name: value for name, value in options.items() if value}
 
 

@@ -236,23 +236,15 @@ class ObjectInHandTracker:
     that hand's grasp centre plus the offset it closed at (resting estimate − grasp centre at closing, less its
     component along the hand's closing axis where given: the fingers centre it), until the hand opens again
     (``close_m`` wider than when it closed) or a reading puts the object ``lose_m`` from where the hand carries it
-    (dropped). Without a hold the reading passes through; with ``hold_hidden``, a reading taken while a grasp centre
-    is within ``clear_m`` of the object (the hand hides it, and the estimator reads the hand as a cue) does not: the
-    object is its latest unhidden resting estimate (or where a hand let it go) until a hand holds it. With
-    ``hold_first`` = n > 0 the resting estimate before the first hold is the mean of the episode's first n readings
-    (both arms at home, nothing hidden; the object does not move until a hand takes it), passed on until a hand holds
-    the object; after the first hold, as ``hold_hidden``.
+    (dropped); let go, the object rests where the hand set it down. Without a hold the reading passes through.
 
     Call ``update`` every control step of one batch of episodes with the robot state, and with the view's reading
     where there is one (a chunk's first step); ``reset`` between episodes.
     """
 
     def __init__(self, close_m: float = 0.005, lift_m: float = 0.02, near_m: float = 0.04, clear_m: float = 0.05,
-                 lose_m: float = 0.08, hold_hidden: bool = False, hold_first: int = 0) -> None:  # fmt: skip
-        if hold_first < 0:
-            raise ValueError(f"hold_first is a number of readings (>= 0; 0: off), got {hold_first}.")
+                 lose_m: float = 0.08) -> None:  # fmt: skip
         self.close_m, self.lift_m, self.near_m, self.clear_m, self.lose_m = close_m, lift_m, near_m, clear_m, lose_m
-        self.hold_hidden, self.hold_first = hold_hidden or hold_first > 0, hold_first
         self.reset()
 
     def reset(self) -> None:
@@ -265,8 +257,6 @@ class ObjectInHandTracker:
         self.rest_z: Tensor | None = None  # (B,) the object's first estimated height
         self.holder: Tensor | None = None  # (B,) the holding hand, −1: none
         self.offset: Tensor | None = None  # (B, 3) object − the holding hand's grasp centre
-        self.readings = 0  # the readings so far (hold_first averages the first ones)
-        self.ever_held: Tensor | None = None  # (B,) whether a hand has held the object in this episode
 
     def update(self, grasp_centres: Tensor, openings: Tensor, estimate: Tensor | None = None,
                closing_axes: Tensor | None = None) -> Tensor | None:  # fmt: skip
@@ -294,7 +284,6 @@ class ObjectInHandTracker:
             self.closed_axis = torch.zeros_like(grasp_centres)  # (B, A, 3) the closing axis then (0: unknown)
             self.holder = torch.full((batch,), -1, dtype=torch.long, device=openings.device)
             self.offset = torch.zeros(batch, 3, dtype=grasp_centres.dtype, device=grasp_centres.device)
-            self.ever_held = torch.zeros(batch, dtype=torch.bool, device=openings.device)
         rows = torch.arange(batch, device=openings.device)
         # each hand's closing: the grasp centre at the first step it is close_m narrower; open again clears it
         closed = openings < self.first_opening - self.close_m  # (B, A)
@@ -319,6 +308,8 @@ class ObjectInHandTracker:
         if self.resting is not None:  # a set-down leaves the object where the hand let it go (a drop: as read)
             set_down = carried if estimate is None else torch.where(lost[:, None], estimate, carried)
             self.resting = torch.where(let_go[:, None], set_down, self.resting)
+            if self.latest is not None:  # and is passed on as such until the next reading
+                self.latest = torch.where(let_go[:, None], set_down, self.latest)
         self.holder = torch.where(let_go, -1, self.holder)
         if self.resting is None:
             return None
@@ -332,19 +323,11 @@ class ObjectInHandTracker:
             taken = takes.any(dim=-1)
             self.holder = torch.where(taken, new, self.holder)
             self.offset = torch.where(taken[:, None], offset[rows, new], self.offset)
-            self.ever_held |= taken
         if estimate is not None:
             self.latest = estimate.clone()
-            self.readings += 1
             clear = (estimate[:, None] - grasp_centres).norm(dim=-1).min(dim=-1).values > self.clear_m  # unhidden
             on_table = (self.holder < 0) & (estimate[:, 2] < self.rest_z + self.lift_m / 2) & clear
-            resting = estimate
-            if self.hold_first:  # before the first hold: the mean of the first readings, then held
-                first = self.readings <= self.hold_first
-                mean = self.resting + (estimate - self.resting) / self.readings
-                resting = torch.where(self.ever_held[:, None], estimate, mean)
-                on_table = torch.where(self.ever_held, on_table, torch.full_like(on_table, first))
-            self.resting = torch.where(on_table[:, None], resting, self.resting)
+            self.resting = torch.where(on_table[:, None], estimate, self.resting)
         hand = self.holder.clamp_min(0)
         carried = grasp_centres[rows, hand] + self.offset
-        return torch.where((self.holder >= 0)[:, None], carried, self.resting if self.hold_hidden else self.latest)
+        return torch.where((self.holder >= 0)[:, None], carried, self.latest)

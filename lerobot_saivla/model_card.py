@@ -25,14 +25,10 @@ CARD_TAGS = ("lerobot", "saivla", "robotics", "vision-language-action")
 ATTACH_FLAGS = {
     "estimator_goal_hold_chunks": "--goal-hold-chunks",
     "estimator_track_object_in_hand": "--track-object-in-hand",
-    "estimator_hold_hidden_object": "--hold-hidden-object",
-    "estimator_object_hold_chunks": "--object-hold-chunks",
 }
 OPTION_SUMMARIES = {
     "estimator_goal_hold_chunks": "the goal read on an episode's first {} chunk(s) and held",
     "estimator_track_object_in_hand": "a held object carried with its hand's grasp centre from the robot state",
-    "estimator_hold_hidden_object": "the object's last reading with no hand near it kept while a hand hides it",
-    "estimator_object_hold_chunks": "the object read on an episode's first {} chunk(s) and held until a hand takes it",
 }
 
 

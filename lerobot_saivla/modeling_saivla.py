@@ -522,9 +522,7 @@ class SaiVLAPolicy(PreTrainedPolicy):
         self._held_goal: Tensor | None = None  # (B, 3) m, the estimated goal averaged over the first chunks
         self._goal_readings = 0
         self._goal_read_at: int | None = None  # the control step of the last reading (one per chunk)
-        self._object_tracker = ObjectInHandTracker(  # estimator_track_object_in_hand: the object in a hand
-            hold_hidden=self.config.estimator_hold_hidden_object, hold_first=self.config.estimator_object_hold_chunks
-        )
+        self._object_tracker = ObjectInHandTracker()  # estimator_track_object_in_hand: the object in a hand
         self._tracked_object: Tensor | None = None  # (B, 3) m, its position at the last chunk's start
         self._tracked_at: int | None = None
 

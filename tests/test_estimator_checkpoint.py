@@ -146,38 +146,6 @@ def test_attach_sets_the_decoding_it_is_given_and_keeps_the_checkpoints_otherwis
     assert own == "sigma_delta"  # so the second attach changed it
 
 
-def test_attach_sets_the_trackers_object_holds_and_the_card_names_their_flags(tmp_path):
-    from lerobot_saivla.attach import attach_estimator
-    from lerobot_saivla.cli import build_parser
-    from lerobot_saivla.configuration_saivla import SaiVLAConfig
-    from lerobot_saivla.model_card import _attach_example, environment_state_summary
-
-    args = build_parser().parse_args(["attach-estimator", str(R1), "--estimator", str(ESTIMATOR), "--output-dir",
-                                      str(tmp_path / "h"), "--track-object-in-hand",
-                                      "--hold-hidden-object", "--object-hold-chunks", "2"])  # fmt: skip
-    assert args.hold_hidden_object and args.track_object_in_hand and args.object_hold_chunks == 2
-    folder = attach_estimator(R1, ESTIMATOR, tmp_path / "h", track_object_in_hand=True, hold_hidden_object=True,
-                              object_hold_chunks=2)  # fmt: skip
-    config = SaiVLAConfig.from_pretrained(folder)
-    assert config.estimator_hold_hidden_object and config.estimator_track_object_in_hand
-    assert config.estimator_object_hold_chunks == 2
-    from lerobot_saivla.modeling_saivla import SaiVLAPolicy
-
-    policy = SaiVLAPolicy.from_pretrained(folder)
-    policy.reset()  # each episode's tracker holds what the config says
-    assert policy._object_tracker.hold_first == 2 and policy._object_tracker.hold_hidden
-    flags = " --track-object-in-hand --hold-hidden-object --object-hold-chunks 2"
-    assert _attach_example(config)["attach_flags"] == flags
-    summary = environment_state_summary(config)
-    assert "(`estimator_hold_hidden_object`)" in summary and "first 2 chunk(s) and held until a hand takes" in summary
-    for refused in ({"hold_hidden_object": True}, {"object_hold_chunks": 1}):
-        with pytest.raises(ValueError, match="setting of the object-in-hand tracker"):
-            attach_estimator(R1, ESTIMATOR, tmp_path / "refused", **refused)
-    with pytest.raises(ValueError, match=r"object_hold_chunks is a number of chunks \(>= 0; 0: off\), got -1"):
-        attach_estimator(R1, ESTIMATOR, tmp_path / "refused", track_object_in_hand=True, object_hold_chunks=-1)
-    assert not (tmp_path / "refused").exists()
-
-
 def test_the_shipped_checkpoint_is_the_attach_command_with_its_inference_options(tmp_path):
     """`saivla attach-estimator R1 --estimator <the long estimator> --goal-hold-chunks 1 --track-object-in-hand`
     reproduces the shipped folder: the same weights and processors, the same config but for the repo id `saivla

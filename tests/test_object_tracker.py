@@ -116,57 +116,23 @@ def test_the_closing_axis_is_the_grasp_frames_y_axis_and_turns_with_the_wrist():
     np.testing.assert_allclose(closing_axes(np.stack([home, turned])), np.stack([axes, closing_axes(turned)]))
 
 
-def test_hold_hidden_keeps_the_unhidden_reading_while_a_hand_hides_the_object():
-    """`estimator_hold_hidden_object`: the estimator reads a hand near the object as a cue; its reading is not
-    passed on until the hand holds the object (then the hand carries it) or moves away."""
-    plain, holding = ObjectInHandTracker(), ObjectInHandTracker(hold_hidden=True)
-    clear = OBJECT + torch.tensor([0.003, 0.0, 0.0])  # arms away: the view reads it to 3 mm
-    lured = OBJECT + torch.tensor([0.03, 0.02, 0.0])  # the hand 3 cm above it: read 3.6 cm off, towards the hand
-    for tracker in (plain, holding):
-        tracker.update(*hands([0.1, 0.0, 0.3], OPEN), clear[None])
-    torch.testing.assert_close(plain.update(*hands([0.11, 0.01, 0.05], OPEN), lured[None])[0], lured)
-    torch.testing.assert_close(holding.update(*hands([0.11, 0.01, 0.05], OPEN), lured[None])[0], clear)
-    holding.update(*hands([0.1, 0.0, 0.021], SHUT))  # closes on it and lifts: the hand carries it from here
-    carried = holding.update(*hands([0.1, 0.0, 0.1], SHUT), torch.tensor([[0.12, 0.0, 0.09]]))  # read 2 cm off
-    assert holding.holder.item() == 0
-    torch.testing.assert_close(carried[0], torch.tensor([0.1, 0.0, 0.1]) + (clear - torch.tensor([0.1, 0.0, 0.021])))
-    holding.update(*hands([0.2, 0.05, 0.021], SHUT))  # carried 11 cm and set down
-    let_go = holding.update(*hands([0.2, 0.05, 0.021], OPEN))  # opened: the object is where the hand let it go
-    set_down = torch.tensor([0.2, 0.05, 0.021]) + (clear - torch.tensor([0.1, 0.0, 0.021]))
-    torch.testing.assert_close(let_go[0], set_down)
-    near_hand = set_down + torch.tensor([0.03, 0.02, 0.0])  # the hand still over it: a lured reading is not passed
-    torch.testing.assert_close(holding.update(*hands([0.2, 0.05, 0.05], OPEN), near_hand[None])[0], set_down)
-    moved = OBJECT + torch.tensor([0.0, 0.1, 0.0])  # the hand away: the readings pass again
-    torch.testing.assert_close(holding.update(*hands([0.1, 0.0, 0.3], OPEN), moved[None])[0], moved)
-
-
-def test_hold_hidden_and_the_object_hold_need_the_tracker():
-    from lerobot_saivla.configuration_saivla import SaiVLAConfig
-
-    with pytest.raises(ValueError, match="`estimator_hold_hidden_object` is a setting of the object-in-hand tracker"):
-        SaiVLAConfig(estimator_hold_hidden_object=True)
-    with pytest.raises(ValueError, match=r"`estimator_object_hold_chunks` is a setting .* got it \(2\) without"):
-        SaiVLAConfig(estimator_object_hold_chunks=2)
-
-
-def test_hold_first_averages_the_first_readings_and_holds_them_until_a_hand_takes_the_object():
-    """`estimator_object_hold_chunks`: the object is read on the first n chunks (arms at home), averaged and held
-    through the approach, however the later readings stray, until a hand takes it; then carried, and after the
-    set-down the unhidden readings pass again."""
-    tracker = ObjectInHandTracker(hold_first=2)
-    first, second = OBJECT + torch.tensor([0.004, 0.0, 0.0]), OBJECT + torch.tensor([-0.002, 0.002, 0.0])
-    tracker.update(*hands([0.1, 0.0, 0.3], OPEN), first[None])
-    held = tracker.update(*hands([0.1, 0.0, 0.3], OPEN), second[None])
-    torch.testing.assert_close(held[0], (first + second) / 2)
-    stray = OBJECT + torch.tensor([0.02, 0.0, 0.0])  # a later reading 2 cm off, the hand still 10 cm away
-    torch.testing.assert_close(tracker.update(*hands([0.1, 0.0, 0.12], OPEN), stray[None])[0], held[0])
-    tracker.update(*hands([0.1, 0.0, 0.021], SHUT))  # closes on it and lifts: carried from the held estimate
-    carried = tracker.update(*hands([0.1, 0.0, 0.1], SHUT), stray[None])
-    assert tracker.holder.item() == 0 and bool(tracker.ever_held.item())
-    torch.testing.assert_close(carried[0], torch.tensor([0.1, 0.0, 0.1]) + (held[0] - torch.tensor([0.1, 0.0, 0.021])))
-    tracker.update(*hands([0.2, 0.05, 0.021], SHUT))
-    tracker.update(*hands([0.2, 0.05, 0.021], OPEN))  # let go
-    moved = torch.tensor([0.25, 0.05, 0.02])  # the hand away: a clear reading passes again
-    torch.testing.assert_close(tracker.update(*hands([0.2, 0.05, 0.3], OPEN), moved[None])[0], moved)
-    with pytest.raises(ValueError, match=r"hold_first is a number of readings \(>= 0; 0: off\), got -1"):
-        ObjectInHandTracker(hold_first=-1)
+def test_an_object_let_go_rests_where_the_hand_set_it_down_for_the_next_grasp():
+    """A set-down leaves the object where the hand let it go, so a re-grasp there, the hand still hiding it (no
+    unhidden reading since), takes it at the offset it closed at, not from where it lay before the carry."""
+    tracker = ObjectInHandTracker()
+    tracker.update(*hands([0.1, 0.0, 0.3], OPEN), OBJECT[None])
+    tracker.update(*hands([0.1, 0.0, 0.021], SHUT))
+    tracker.update(*hands([0.1, 0.0, 0.1], SHUT))  # lifted: held
+    tracker.update(*hands([0.2, 0.05, 0.021], SHUT))  # carried 11 cm and set down
+    let_go = tracker.update(*hands([0.2, 0.05, 0.021], OPEN))
+    set_down = torch.tensor([0.2, 0.05, 0.021]) + (OBJECT - torch.tensor([0.1, 0.0, 0.021]))
+    assert tracker.holder.item() == -1
+    torch.testing.assert_close(tracker.resting[0], set_down)
+    torch.testing.assert_close(let_go[0], set_down)  # no reading since: where it was let go, not the last reading
+    hidden = set_down + torch.tensor([0.02, 0.0, 0.0])  # read with the hand over it: 2 cm off, not a resting reading
+    tracker.update(*hands([0.2, 0.05, 0.03], OPEN), hidden[None])
+    tracker.update(*hands([0.2, 0.05, 0.021], SHUT))  # re-grasps it where it lies and lifts
+    carried = tracker.update(*hands([0.2, 0.05, 0.1], SHUT))
+    assert tracker.holder.item() == 0
+    regrasp = torch.tensor([0.2, 0.05, 0.021])
+    torch.testing.assert_close(carried[0], torch.tensor([0.2, 0.05, 0.1]) + (set_down - regrasp))
