@@ -2,8 +2,9 @@
 
 Result (experiments/results/takeover_labels_*.md): in the campaign's DAgger round 2, 44 of the 200 takeovers start
 with the task hand closed on the object where it rests, and in all 44 the expert's first labels open the hand (42:
-and raise it), where the demonstrations label the same state "close, then lift" (docs/experiments.md "DAgger at the
-carries and set-downs").
+and raise it), where the demonstrations label the same state "close, then lift"; relabelled by the expert mended at
+the grasp (round 3), 46 start so and none is labelled to open and rise (docs/experiments.md "DAgger at the carries
+and set-downs").
 
     python -m experiments.takeover_labels --dataset-root data/ee_64v_bal150_dagger2 --name takeover_labels_r2
 
