@@ -56,20 +56,25 @@ def test_the_checkpoint_is_a_whole_training_state_without_machine_paths(
 
 ANNEALED = Path("pretrained/ladder-r1-scratch-goal-offset-anneal")
 ANNEALED_BALANCED = Path("pretrained/ladder-r1-scratch-goal-offset-anneal-balanced")  # its stage, balanced set
+BALANCED_ANNEALED = Path("pretrained/ladder-r1-scratch-balanced-query-conditioning-anneal")  # the balanced run's
 
 
-@pytest.mark.parametrize(("annealed", "dataset_root"), [(ANNEALED, "data/ee_64v_move150"),
-                                                         (ANNEALED_BALANCED, "data/ee_64v_bal150")])  # fmt: skip
-def test_the_annealed_checkpoint_is_the_committed_one_annealed_without_machine_paths(annealed, dataset_root):
-    """Step 7 250 annealed (batch 128, 800 steps to a zero learning rate) on the move-heavy set it was trained on or
-    on the balanced set, exported by `saivla export-checkpoint --weights-only`: its schedule is spent, so no training
-    state; it names the checkpoint it started from."""
+@pytest.mark.parametrize(("annealed", "start", "dataset_root"), [
+    (ANNEALED, CHECKPOINT, "data/ee_64v_move150"),
+    (ANNEALED_BALANCED, CHECKPOINT, "data/ee_64v_bal150"),
+    (BALANCED_ANNEALED, BALANCED, "data/ee_64v_bal150"),
+])  # fmt: skip
+def test_the_annealed_checkpoint_is_the_committed_one_annealed_without_machine_paths(annealed, start, dataset_root):
+    """A committed run's step annealed (batch 128, 800 steps to a zero learning rate) — the goal-offset run's 7 250 on
+    the move-heavy set it was trained on or on the balanced set, the balanced run's 12 500 on its own — exported by
+    `saivla export-checkpoint --weights-only`: its schedule is spent, so no training state; it names the committed
+    checkpoint it started from."""
     from lerobot_saivla.modeling_saivla import SaiVLAPolicy
 
     model_dir = annealed / "pretrained_model"
     assert sorted(p.name for p in annealed.iterdir()) == ["pretrained_model"]
     train = json.loads((model_dir / "train_config.json").read_text())
-    assert train["policy"]["pretrained_path"] == str(CHECKPOINT / "pretrained_model")
+    assert train["policy"]["pretrained_path"] == str(start / "pretrained_model")
     assert (train["steps"], train["batch_size"], train["scheduler"]["num_decay_steps"]) == (800, 128, 800)
     assert train["dataset"]["root"] == dataset_root
     for path in annealed.rglob("*.json"):
