@@ -11,9 +11,9 @@ and set-downs").
 Reads the end-effector aggregate's low-dimensional columns (`load_episode_columns`: no video decoding) and, per
 takeover episode (`meta/saivla.json`'s ``episodes[i].takeover``), classifies its first state:
 
-- ``closed on the resting object``: the task hand's opening below ``GRIPPER_OPEN - 5 mm``, its grasp centre within
-  ``--near-cm`` of the object's centre, the object within ``HELD_LIFT`` of the height it rests at (the median of the
-  task's plain episodes' first frames);
+- ``closed on the resting object``: the task hand's opening below ``GRIPPER_OPEN - CLOSED_ON_NARROWING`` (5 mm), its
+  grasp centre within ``--near-cm`` (default: the expert's ``CLOSED_ON_REACH``) of the object's centre, the object
+  within ``HELD_LIFT`` of the height it rests at (the median of the task's plain episodes' first frames);
 - ``other``: anything else (a hand beside or above the object, a lifted carry, an object set down off target).
 
 and its first ``--label-steps`` labels: does the commanded opening widen by more than 3 mm (``opens``), does the
@@ -39,12 +39,12 @@ def classify(state: np.ndarray, action: np.ndarray, environment_state: np.ndarra
     """One takeover episode's (T, 14) end-effector states and actions and (T, 10) environment states (``rest_z``: the
     height its object rests at, m) → its first state's class and whether its first ``label_steps`` labels open the
     hand / raise it."""
-    from lerobot_saivla.envs.expert import HELD_LIFT
+    from lerobot_saivla.envs.expert import CLOSED_ON_NARROWING, HELD_LIFT
     from lerobot_saivla.robot.model import EE_HAND_INDEX, EE_POSITION_SLICES, GRIPPER_OPEN
 
     hand, position = EE_HAND_INDEX[arm], EE_POSITION_SLICES[arm]
     grasp_centre, obj = state[0, position], environment_state[0, :3]
-    closed_on = bool(state[0, hand] < GRIPPER_OPEN - 0.005 and np.linalg.norm(grasp_centre - obj) < near_m
+    closed_on = bool(state[0, hand] < GRIPPER_OPEN - CLOSED_ON_NARROWING and np.linalg.norm(grasp_centre - obj) < near_m
                      and obj[2] < rest_z + HELD_LIFT)  # fmt: skip
     labels = action[: label_steps + 1]
     return {
@@ -57,7 +57,10 @@ def classify(state: np.ndarray, action: np.ndarray, environment_state: np.ndarra
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset-root", type=Path, required=True, help="An end-effector aggregate (saivla generate).")
-    parser.add_argument("--near-cm", type=float, default=1.5, help="Grasp centre to object centre, closed-on class.")
+    from lerobot_saivla.envs.expert import CLOSED_ON_REACH
+
+    parser.add_argument("--near-cm", type=float, default=100 * CLOSED_ON_REACH,
+                        help="Grasp centre to object centre, closed-on class (default: the expert's).")  # fmt: skip
     parser.add_argument("--label-steps", type=int, default=15, help="How many first labels are read.")
     parser.add_argument("--output-dir", type=Path, default=EXPERIMENT_RESULTS)
     parser.add_argument("--name", default="takeover_labels")

@@ -227,12 +227,16 @@ class ScriptedExpert:
             return np.array(env.data.mocap_pos[env.model.body("pot").mocapid[0]][:2], dtype=np.float64)
         return env._start_xy + np.asarray(task.displacement)
 
+    def _object_and_grasp_centre(self) -> tuple[np.ndarray, np.ndarray]:
+        """(3,) the object's centre and (3,) the task arm's grasp centre, m (views of the sim's state)."""
+        env = self.env
+        return env.data.xpos[env._object_body], env.data.site_xpos[env.index.tcp_sites[env.spec_task.arm]]
+
     def held_offset(self) -> np.ndarray | None:
         """(3,) the task arm's grasp centre minus the object's centre (m) while that hand holds the object — lifted
         `HELD_LIFT` above where it settled, a finger pad on it, the grasp centre within `HELD_REACH` — else None."""
         env = self.env
-        position = env.data.xpos[env._object_body]
-        tcp = env.data.site_xpos[env.index.tcp_sites[env.spec_task.arm]]
+        position, tcp = self._object_and_grasp_centre()
         lifted = position[2] - env._start_z > HELD_LIFT
         if not (lifted and env._touched_by_hand() and np.linalg.norm(tcp - position) < HELD_REACH):
             return None
@@ -244,8 +248,7 @@ class ScriptedExpert:
         within `CLOSED_ON_REACH` of its centre, not lifted — else None. The demonstrations label this state "close,
         then lift"; a takeover that re-planned from it would open and go back up instead."""
         env = self.env
-        position = env.data.xpos[env._object_body]
-        tcp = env.data.site_xpos[env.index.tcp_sites[env.spec_task.arm]]
+        position, tcp = self._object_and_grasp_centre()
         opening = float(env.data.qpos[env.index.arm_qpos[HAND_INDEX[env.spec_task.arm]]])
         resting = position[2] - env._start_z <= HELD_LIFT
         closing = opening < GRIPPER_OPEN - CLOSED_ON_NARROWING

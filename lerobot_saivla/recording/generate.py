@@ -515,16 +515,10 @@ def _update_meta(meta: dict, config: GeneratorConfig, sim_meta: dict | None, sta
     """The meta file's sim fields, splits and generator statistics (this run's added to ``previous`` runs')."""
     meta.update({k: v for k, v in (sim_meta or {}).items() if k != "tasks"})
     meta["splits"] = _stratified_splits(meta["episodes"], config.val_fraction)
-    this_call = {
-        "command": command,
-        "wall_s": elapsed_s,
-        "attempts": stats["attempts"],
-        "failures": stats["failures"],
-        "episodes_written": stats["written"],
-        "perturbation": _perturbation_meta(config),
-        "takeover": _takeover_meta(config, stats["policy_ended"]),
-        "interrupted": interrupted,
-    }
+    perturbation, takeover = _perturbation_meta(config), _takeover_meta(config, stats["policy_ended"])
+    this_call = {"command": command, "wall_s": elapsed_s, "attempts": stats["attempts"], "failures": stats["failures"],
+                 "episodes_written": stats["written"], "perturbation": perturbation, "takeover": takeover,
+                 "interrupted": interrupted}  # fmt: skip
     meta["generator"] = {
         "command": command,
         "wall_s": previous.get("wall_s", 0.0) + elapsed_s,
@@ -532,8 +526,8 @@ def _update_meta(meta: dict, config: GeneratorConfig, sim_meta: dict | None, sta
         "failures": previous.get("failures", 0) + stats["failures"],
         "skipped_duplicate_seeds": stats["skipped_duplicate_seeds"],
         "kept_failures": config.keep_failures,
-        "perturbation": _perturbation_meta(config),
-        "takeover": _takeover_meta(config, stats["policy_ended"]),
+        "perturbation": perturbation,
+        "takeover": takeover,
         "interrupted": interrupted,
         "durable_every": config.durable_every,
         "calls": [*_earlier_calls(previous), this_call],  # each call's own statistics, oldest first
